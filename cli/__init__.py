@@ -1,0 +1,1 @@
+"""The ``nmpc`` command line: thin adapters over the library stages."""

@@ -1,0 +1,7 @@
+"""`nmpc train` (to be implemented)."""
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Add the `train` command to the root app."""

@@ -1,0 +1,88 @@
+"""Atomic artefact writes, overwrite protection and content hashes."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+from nmpc import NmpcError
+
+__all__ = ["ArtefactError", "sha256_file", "sha256_dir", "check_output", "atomic_path", "atomic_dir"]
+
+
+class ArtefactError(NmpcError):
+    """An output that cannot be written, or exists without ``--force``."""
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def sha256_dir(path: str | Path) -> str:
+    """Hash of every file under ``path`` (relative names and contents, sorted)."""
+    root = Path(path)
+    h = hashlib.sha256()
+    for f in sorted(p for p in root.rglob("*") if p.is_file()):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(sha256_file(f).encode())
+    return h.hexdigest()
+
+
+def check_output(path: str | Path, force: bool) -> Path:
+    """Refuse an existing output without ``force`` and an unwritable parent directory."""
+    p = Path(path)
+    if p.exists() and not force:
+        raise ArtefactError(f"{p} exists; pass --force to overwrite it")
+    parent = p.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ArtefactError(f"cannot create output directory {parent}: {err.strerror}") from None
+    if not os.access(parent, os.W_OK):
+        raise ArtefactError(f"output directory {parent} is not writable")
+    return p
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path, force: bool = False) -> Iterator[Path]:
+    """Yield a temporary file name next to ``path``; rename onto ``path`` on success,
+    delete it on any failure, so no partial file is ever left under the final name."""
+    p = check_output(path, force)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    os.close(fd)
+    tmp_p = Path(tmp)
+    try:
+        yield tmp_p
+        os.replace(tmp_p, p)
+    except BaseException:
+        tmp_p.unlink(missing_ok=True)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | Path, force: bool = False) -> Iterator[Path]:
+    """Like :func:`atomic_path` for a directory artefact (model, report)."""
+    p = check_output(path, force)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent))
+    try:
+        yield tmp
+        if p.exists():
+            old = p.with_name(f".{p.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(p, old)
+            os.replace(tmp, p)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, p)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

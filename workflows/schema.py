@@ -1,0 +1,383 @@
+"""The workflow file: one validated TOML config for every stage.
+
+A workflow (``workflows/*.toml``) holds the plant parameters, the collection
+policy, the model and its training, the online learner, the NMPC, the path,
+the obstacles, the scenarios, the report and the CI checks. Every section is a
+frozen pydantic model with ``extra="forbid"``: an unknown key or an
+out-of-range value is an error that names the key. Units are SI unless a field
+name says otherwise (``*_deg``, ``*_deg_s``).
+
+Field reference: ``workflows/README.md``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from nmpc import NmpcError
+
+__all__ = [
+    "WorkflowError",
+    "Workflow",
+    "PlantConfig",
+    "CollectConfig",
+    "ModelConfig",
+    "TrainConfig",
+    "OnlineConfig",
+    "ControllerConfig",
+    "PathConfig",
+    "Obstacle",
+    "Event",
+    "Scenario",
+    "SimulateConfig",
+    "ReportConfig",
+    "ChecksConfig",
+    "load_workflow",
+    "parse_workflow",
+    "builtin_workflow",
+    "builtin_workflow_names",
+    "section_hash",
+]
+
+CONTROLLERS = ("neuro", "frozen", "oracle", "jacobian")
+
+
+class WorkflowError(NmpcError):
+    """The workflow file is missing, malformed or invalid."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PlantConfig(_Section):
+    """Plant (FMU) parameters. Names are the FMU's tunable parameters; defaults are SPEC §1."""
+
+    payload_mass: float = Field(0.0, ge=0.0, le=100.0, description="tip payload [kg]")
+    m2: float = Field(0.5, gt=0.0, description="mass of link 2 [kg]")
+    m3: float = Field(0.4, gt=0.0, description="mass of link 3 [kg]")
+    m4: float = Field(0.3, gt=0.0, description="mass of link 4 [kg]")
+    l2: float = Field(0.5, gt=0.0, description="length of link 2 [m]")
+    l3: float = Field(0.4, gt=0.0, description="length of link 3 [m]")
+    l4: float = Field(0.3, gt=0.0, description="length of link 4 [m]")
+    I1: float = Field(0.005, ge=0.0, description="inertia of link 1 about z0 [kg m^2]")
+    Ra: float = Field(0.25, gt=0.0, description="armature resistance [Ohm]")
+    KT: float = Field(0.0688, gt=0.0, description="motor torque constant [N m/A]")
+    KE: float = Field(0.0688, gt=0.0, description="back-EMF constant [V s/rad]")
+    Jm: float = Field(5e-5, ge=0.0, description="motor rotor inertia [kg m^2]")
+    Bm: float = Field(1e-4, ge=0.0, description="motor viscous damping [N m s/rad]")
+    r: float = Field(0.02, gt=0.0, le=1.0, description="gear ratio theta/theta_m [-]")
+    Dv: float = Field(0.2, ge=0.0, description="joint viscous friction [N m s/rad]")
+    Dd: float = Field(0.5, ge=0.0, description="joint Coulomb ('dynamic') friction [N m]")
+    friction_eps: float = Field(0.01, gt=0.0, description="tanh smoothing of sgn [rad/s]")
+    V_max: float = Field(24.0, gt=0.0, description="voltage saturation [V]")
+    g: float = Field(9.81, ge=0.0, description="gravity [m/s^2]")
+    solver_step: float = Field(1e-3, gt=0.0, le=0.01, description="FMU internal RK4 step [s]")
+
+    def fmu_parameters(self) -> dict[str, float]:
+        """All values as FMU parameter name -> value."""
+        return dict(self.model_dump())
+
+
+class CollectConfig(_Section):
+    """Excitation for offline data collection (``nmpc collect``)."""
+
+    episodes: int = Field(40, ge=1, description="number of episodes [-]")
+    steps_per_episode: int = Field(250, ge=2, description="sampling steps per episode [-]")
+    q_low_deg: tuple[float, float, float, float] = Field(
+        (-90.0, -30.0, -150.0, -150.0), description="lower edge of the safe joint box [deg]"
+    )
+    q_high_deg: tuple[float, float, float, float] = Field(
+        (90.0, 120.0, 30.0, 60.0), description="upper edge of the safe joint box [deg]"
+    )
+    dq_max_deg_s: float = Field(
+        350.0, gt=0.0, description="supervisor speed limit [deg/s]"
+    )
+    step_amplitude_V: float = Field(
+        8.0, ge=0.0, description="max amplitude of the pseudo-random voltage steps [V]"
+    )
+    hold_probability: float = Field(
+        0.3, ge=0.0, le=1.0, description="probability that a random step keeps its last value [-]"
+    )
+    target_walk_deg: float = Field(
+        15.0, ge=0.0, description="std of the per-step random walk of joint targets [deg]"
+    )
+    target_gain_V_per_rad: float = Field(
+        20.0, ge=0.0, description="proportional gain towards the walking target [V/rad]"
+    )
+    random_payload: bool = Field(False, description="draw a payload per episode")
+    payload_max_kg: float = Field(20.0, ge=0.0, description="max random payload [kg]")
+    seed: int = Field(0, ge=0, description="default seed of the collection [-]")
+
+
+class ModelConfig(_Section):
+    """Per-joint MLP prediction model (paper: 9 inputs, 10 tanh, 1 linear)."""
+
+    hidden: tuple[int, ...] = Field((10,), description="hidden layer widths [-]")
+    activation: Literal["tanh"] = "tanh"
+    predict_velocity: bool = Field(False, description="nets also predict dq(k+1)")
+    increment_target: bool = Field(True, description="train on q(k+1) - q(k)")
+
+    @field_validator("hidden")
+    @classmethod
+    def _positive(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        if len(v) == 0 or any(w < 1 for w in v):
+            raise ValueError("hidden widths must be a non-empty list of positive integers")
+        return v
+
+
+class TrainConfig(_Section):
+    """Offline training (``nmpc train``)."""
+
+    optimizer: Literal["lm", "adam", "lbfgs"] = "lm"
+    max_epochs: int = Field(200, ge=1)
+    patience: int = Field(15, ge=1, description="early-stopping patience [epochs]")
+    val_fraction: float = Field(0.2, gt=0.0, lt=1.0, description="episodes held out [-]")
+    learning_rate: float = Field(1e-2, gt=0.0, description="Adam/L-BFGS step size [-]")
+    batch_size: int = Field(1024, ge=1, description="Adam mini-batch size [-]")
+    lm_mu: float = Field(1e-3, gt=0.0, description="initial Levenberg-Marquardt damping [-]")
+    seed: int = Field(0, ge=0)
+
+
+class OnlineConfig(_Section):
+    """Online learning during control (``neuro`` controller)."""
+
+    enabled: bool = True
+    learning_rate: float = Field(0.05, gt=0.0, description="gradient step size [-]")
+    window: int = Field(20, ge=1, description="newest samples in the sliding window [-]")
+    steps_per_update: int = Field(5, ge=0, description="gradient steps per control step [-]")
+    replay: int = Field(0, ge=0, description="offline samples mixed into each update [-]")
+    guard: bool = Field(True, description="reject an update that worsens the window loss")
+
+
+class ControllerConfig(_Section):
+    """NMPC (paper eq. 10-13)."""
+
+    Np: int = Field(5, ge=1, description="prediction horizon [steps]")
+    Nc: int = Field(1, ge=1, description="control horizon [steps]")
+    Q: float = Field(1.0, ge=0.0, description="tracking weight [-]")
+    R: float = Field(0.1, ge=0.0, description="obstacle weight [-]")
+    DP_min: float = 0.0
+    DP_max: float = Field(2.4, description="tracking normalisation range max [m]")
+    DO_min: float = 0.0
+    DO_max: float = Field(1.2, description="obstacle normalisation range max [m]")
+    smooth_delta: float = Field(1e-4, ge=0.0, description="smooth-norm delta in D_P [m]")
+    link_radius: float = Field(0.025, ge=0.0, description="capsule radius of the links [m]")
+    hard_clearance: bool = Field(True, description="enforce D_O >= min_clearance")
+    min_clearance: float = Field(0.02, ge=0.0, description="hard clearance bound [m]")
+    V_max: float = Field(24.0, gt=0.0, description="input bound eq. 12 [V]")
+    dq_max_deg_s: float = Field(400.0, gt=0.0, description="velocity bound eq. 13 [deg/s]")
+    solver: Literal["sqp", "slsqp"] = Field("sqp", description="dedicated SQP or scipy SLSQP")
+    max_iter: int = Field(50, ge=1)
+    tol: float = Field(1e-8, gt=0.0)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> "ControllerConfig":
+        if self.Nc > self.Np:
+            raise ValueError("Nc must not exceed Np")
+        if self.DP_max <= self.DP_min:
+            raise ValueError("DP_max must exceed DP_min")
+        if self.DO_max <= self.DO_min:
+            raise ValueError("DO_max must exceed DO_min")
+        return self
+
+
+class PathConfig(_Section):
+    """Reference path: a polyline through waypoints, traversed at constant speed."""
+
+    waypoints: tuple[tuple[float, float, float], ...] = Field(
+        ((0.5, -0.3, 0.5), (0.5, 0.3, 0.5), (0.5, 0.3, 0.1), (0.5, -0.3, 0.1)),
+        description="polyline corners [m]",
+    )
+    closed: bool = Field(True, description="return to the first waypoint")
+    lap_time_s: float = Field(25.0, gt=0.0, description="time for one lap [s]")
+
+    @field_validator("waypoints")
+    @classmethod
+    def _two(cls, v: tuple) -> tuple:
+        if len(v) < 2:
+            raise ValueError("a path needs at least two waypoints")
+        return v
+
+
+class Obstacle(_Section):
+    center: tuple[float, float, float] = Field(description="sphere centre [m]")
+    radius: float = Field(gt=0.0, description="sphere radius [m]")
+
+
+class Event(_Section):
+    """A change of plant parameters at time ``t`` (e.g. the 20 kg payload)."""
+
+    t: float = Field(ge=0.0, description="event time [s]")
+    set: dict[str, float] = Field(description="FMU parameter name -> new value")
+
+    @field_validator("set")
+    @classmethod
+    def _known(cls, v: dict[str, float]) -> dict[str, float]:
+        known = set(PlantConfig.model_fields) - {"solver_step"}
+        for k, val in v.items():
+            if k not in known:
+                raise ValueError(f"unknown plant parameter {k!r} (tunable: {', '.join(sorted(known))})")
+            if not math.isfinite(val):
+                raise ValueError(f"value of {k!r} must be finite")
+        return v
+
+
+class Scenario(_Section):
+    duration_s: float = Field(50.0, gt=0.0, description="simulated time [s]")
+    events: tuple[Event, ...] = ()
+    description: str = ""
+
+
+class SimulateConfig(_Section):
+    """Closed-loop co-simulation (``nmpc simulate``)."""
+
+    log_rate_hz: float = Field(50.0, gt=0.0, description="plant logging rate [Hz]")
+    q0_deg: tuple[float, float, float, float] | None = Field(
+        None, description="start posture [deg]; None: inverse kinematics onto the first waypoint"
+    )
+    scenarios: tuple[str, ...] = Field(("nominal", "payload"), description="run by the pipeline")
+    controllers: tuple[str, ...] = Field(("neuro", "frozen", "oracle"), description="run by the pipeline")
+    warmup_s: float = Field(2.0, ge=0.0, description="excluded from error metrics [s]")
+
+    @field_validator("controllers")
+    @classmethod
+    def _ctrl(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        for c in v:
+            if c not in CONTROLLERS:
+                raise ValueError(f"unknown controller {c!r} (one of {', '.join(CONTROLLERS)})")
+        return v
+
+
+class ReportConfig(_Section):
+    formats: tuple[Literal["html", "png", "svg", "pdf"], ...] = ("html", "png")
+    dpi: int = Field(120, ge=30, le=600)
+
+
+class ChecksConfig(_Section):
+    """Quality gates of ``nmpc pipeline``; ``None`` disables a check."""
+
+    max_rms_error_m: float | None = Field(None, gt=0.0)
+    max_error_m: float | None = Field(None, gt=0.0)
+    min_clearance_m: float | None = None
+    max_collisions: int | None = Field(0, ge=0)
+    max_violations: int | None = Field(0, ge=0)
+    max_step_time_p99_s: float | None = Field(None, gt=0.0)
+
+
+class Workflow(_Section):
+    """A whole workflow file."""
+
+    name: str = "workflow"
+    description: str = ""
+    seed: int = Field(0, ge=0, description="default seed of every stage")
+    Ts: float = Field(0.5, gt=0.0, le=10.0, description="sampling time [s]")
+    plant: PlantConfig = PlantConfig()
+    collect: CollectConfig = CollectConfig()
+    model: ModelConfig = ModelConfig()
+    train: TrainConfig = TrainConfig()
+    online: OnlineConfig = OnlineConfig()
+    controller: ControllerConfig = ControllerConfig()
+    path: PathConfig = PathConfig()
+    obstacles: tuple[Obstacle, ...] = ()
+    scenarios: dict[str, Scenario] = Field(default_factory=lambda: {"nominal": Scenario()})
+    simulate: SimulateConfig = SimulateConfig()
+    report: ReportConfig = ReportConfig()
+    checks: ChecksConfig = ChecksConfig()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "Workflow":
+        if self.plant.solver_step > self.Ts:
+            raise ValueError("plant.solver_step must not exceed Ts")
+        for s in self.simulate.scenarios:
+            if s not in self.scenarios:
+                raise ValueError(
+                    f"simulate.scenarios names {s!r}, which is not under [scenarios] "
+                    f"(defined: {', '.join(self.scenarios) or 'none'})"
+                )
+        return self
+
+    def scenario(self, name: str) -> Scenario:
+        """The scenario ``name``; a :class:`WorkflowError` naming the known ones otherwise."""
+        if name not in self.scenarios:
+            raise WorkflowError(
+                f"unknown scenario {name!r} (this workflow has: {', '.join(self.scenarios)})"
+            )
+        return self.scenarios[name]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict of the resolved workflow (every default filled in)."""
+        return json.loads(self.model_dump_json())
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+
+
+def section_hash(*parts: Any) -> str:
+    """sha256 of a canonical JSON encoding of config sections / input hashes."""
+    blob = json.dumps(
+        [p.model_dump(mode="json") if isinstance(p, BaseModel) else p for p in parts],
+        sort_keys=True,
+        separators=(",", ":"),
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _format_error(err: ValidationError, source: str) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(x) for x in first["loc"]) or "(top level)"
+    msg = first["msg"]
+    if first["type"] == "extra_forbidden":
+        msg = "unknown key"
+    more = f" (+{err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    return f"{source}: {loc}: {msg}{more}"
+
+
+def parse_workflow(data: dict[str, Any], source: str = "workflow") -> Workflow:
+    """Validate a dict (parsed TOML) into a :class:`Workflow`."""
+    try:
+        return Workflow.model_validate(data)
+    except ValidationError as err:
+        raise WorkflowError(_format_error(err, source)) from None
+
+
+def load_workflow(path: str | Path) -> Workflow:
+    """Read and validate a workflow TOML file.
+
+    ``path`` may also be the name of a built-in workflow (``paper``, ``fast``, ``smoke``).
+    """
+    p = Path(path)
+    if not p.exists() and str(path) in builtin_workflow_names():
+        return builtin_workflow(str(path))
+    if not p.is_file():
+        raise WorkflowError(f"workflow file not found: {p}")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as err:
+        raise WorkflowError(f"{p}: malformed TOML: {err}") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise WorkflowError(f"{p}: cannot read: {err}") from None
+    return parse_workflow(data, source=str(p))
+
+
+def builtin_workflow_names() -> list[str]:
+    root = resources.files("nmpc.workflows")
+    return sorted(f.name[:-5] for f in root.iterdir() if f.name.endswith(".toml"))
+
+
+def builtin_workflow(name: str = "paper") -> Workflow:
+    """A workflow shipped with the package (``workflows/NAME.toml``)."""
+    f = resources.files("nmpc.workflows").joinpath(f"{name}.toml")
+    if not f.is_file():
+        raise WorkflowError(
+            f"no built-in workflow {name!r} (available: {', '.join(builtin_workflow_names())})"
+        )
+    return parse_workflow(tomllib.loads(f.read_text(encoding="utf-8")), source=f"workflows/{name}.toml")
