@@ -19,7 +19,7 @@ def test_builtin_paper_matches_spec():
         ({"Ts": 0}, "Ts"),
         ({"controller": {"Np": 2, "Nc": 3}}, "controller"),
         ({"collect": {"episodes": 0}}, "collect.episodes"),
-        ({"scenarios": {"a": {"events": [{"t": 1, "set": {"nope": 1}}]}}, "set"),
+        ({"scenarios": {"a": {"events": [{"t": 1, "set": {"nope": 1}}]}}}, "set"),
     ],
 )
 def test_bad_values_name_the_key(data, key):

@@ -1,0 +1,1 @@
+"""Figures, metrics and HTML reports from MCAP run logs."""
