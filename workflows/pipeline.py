@@ -1,0 +1,303 @@
+"""``nmpc pipeline``: collect -> train -> simulate (scenario x controller) -> report.
+
+Every artefact is addressed by a content key: the sha256 of the config
+sections it depends on and of the keys of its inputs. An artefact whose keyed
+file already exists is up to date and reused (stage writes are atomic, so a
+file under its final name is always complete); a changed config section
+re-runs exactly the stages downstream of it. ``manifest.json`` in the output
+directory lists every artefact with its key, inputs, file hash and timing, and
+which stages ran in the last invocation.
+
+Layout under ``--out``::
+
+    datasets/<key>.parquet   models/<key>/   runs/<scenario>-<controller>-<key>.mcap
+    report/                  manifest.json
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from nmpc import NmpcError, __version__
+from nmpc.data.artefact import atomic_path, sha256_dir, sha256_file
+from nmpc.workflows.schema import CONTROLLERS, Workflow, section_hash
+
+__all__ = [
+    "STAGES",
+    "PipelineResult",
+    "CheckResult",
+    "run_pipeline",
+    "evaluate_checks",
+    "artefact_keys",
+]
+
+STAGES = ("collect", "train", "simulate", "report")
+_KEY_LEN = 16
+_MODEL_FREE = ("oracle", "jacobian")  # controllers that do not read the trained model
+
+
+@dataclass
+class CheckResult:
+    name: str
+    run: str
+    value: float | int | None
+    limit: float | int
+    passed: bool
+
+    def describe(self) -> str:
+        op = ">=" if self.name.startswith("min_") else "<="
+        val = "n/a" if self.value is None else f"{self.value:.6g}"
+        state = "ok" if self.passed else "FAILED"
+        return f"{state}: {self.name} [{self.run}] = {val} (limit {op} {self.limit:g})"
+
+
+@dataclass
+class PipelineResult:
+    out_dir: Path
+    manifest_path: Path
+    ran: list[str] = field(default_factory=list)
+    reused: list[str] = field(default_factory=list)
+    checks: list[CheckResult] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    @property
+    def failed_checks(self) -> list[CheckResult]:
+        return [c for c in self.checks if not c.passed]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "out_dir": str(self.out_dir),
+            "manifest": str(self.manifest_path),
+            "ran": self.ran,
+            "reused": self.reused,
+            "wall_s": self.wall_s,
+            "checks": [c.__dict__ for c in self.checks],
+            "passed": not self.failed_checks,
+        }
+
+
+def _key(*parts: Any) -> str:
+    return section_hash(*parts)[:_KEY_LEN]
+
+
+def artefact_keys(wf: Workflow, fmu_sha256: str, seed: int) -> dict[str, str]:
+    """Content keys of every artefact of ``wf`` (pure function of config + inputs)."""
+    keys: dict[str, str] = {}
+    keys["collect"] = _key("collect", wf.Ts, wf.plant, wf.collect, seed, fmu_sha256)
+    keys["train"] = _key("train", wf.Ts, wf.model, wf.train, seed, keys["collect"])
+    for scen in wf.simulate.scenarios:
+        for ctrl in wf.simulate.controllers:
+            model_key = None if ctrl in _MODEL_FREE else keys["train"]
+            online = wf.online if ctrl == "neuro" else None
+            keys[f"simulate:{scen}:{ctrl}"] = _key(
+                "simulate", ctrl, wf.Ts, wf.plant, wf.controller, online, wf.path,
+                list(wf.obstacles), wf.scenarios[scen], wf.simulate.log_rate_hz,
+                wf.simulate.q0_deg, seed, fmu_sha256, model_key,
+            )
+    run_keys = [keys[k] for k in sorted(keys) if k.startswith("simulate:")]
+    keys["report"] = _key("report", wf.report, wf.simulate.warmup_s, run_keys)
+    return keys
+
+
+def _load_manifest(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}  # an unreadable manifest only costs re-validation, artefacts are keyed by name
+
+
+def _write_manifest(path: Path, manifest: dict[str, Any]) -> None:
+    with atomic_path(path, force=True) as tmp:
+        tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True))
+
+
+def _metric(metrics: dict[str, Any], *names: str) -> float | None:
+    for n in names:
+        if n in metrics and metrics[n] is not None:
+            return metrics[n]
+    return None
+
+
+# check name -> (metric names to look up, True if the limit is a lower bound)
+_CHECKS: dict[str, tuple[tuple[str, ...], bool]] = {
+    "max_rms_error_m": (("rms_tracking_error_m",), False),
+    "max_error_m": (("max_tracking_error_m",), False),
+    "min_clearance_m": (("min_clearance_m",), True),
+    "max_collisions": (("collision_count",), False),
+    "max_violations": (("violation_count",), False),
+    "max_step_time_p99_s": (("runtime_p99_s",), False),
+}
+
+
+def evaluate_checks(wf: Workflow, run_metrics: dict[str, dict[str, Any]]) -> list[CheckResult]:
+    """Evaluate ``[checks]`` on every run's metrics (``run name -> compute_metrics``)."""
+    results: list[CheckResult] = []
+    for name, limit in wf.checks.model_dump().items():
+        if limit is None:
+            continue
+        metric_names, lower = _CHECKS[name]
+        for run, metrics in run_metrics.items():
+            value = _metric(metrics, *metric_names)
+            if value is None:
+                passed = False
+            else:
+                passed = value >= limit if lower else value <= limit
+            results.append(CheckResult(name, run, value, limit, bool(passed)))
+    return results
+
+
+@dataclass
+class _Ctx:
+    wf: Workflow
+    out: Path
+    seed: int
+    keys: dict[str, str]
+    manifest: dict[str, Any]
+    manifest_path: Path
+    result: PipelineResult
+    force: bool
+    quiet: bool
+    only: set[str]
+    log: Callable[[str], None]
+
+    def run_or_reuse(
+        self, name: str, stage: str, path: Path, inputs: list[str], make: Callable[[], Path]
+    ) -> Path:
+        key = self.keys[name]
+        arts = self.manifest.setdefault("artefacts", {})
+        up_to_date = path.exists() and arts.get(name, {}).get("key") == key
+        if stage not in self.only:
+            if not path.exists():
+                raise NmpcError(
+                    f"--only skips {stage}, but its artefact {path.name} does not exist yet; run it first"
+                )
+            self.result.reused.append(name)
+            return path
+        if up_to_date and not self.force:
+            self.result.reused.append(name)
+            self.log(f"[dim]up to date[/dim] {name} -> {path}")
+            return path
+        self.log(f"[bold]running[/bold] {name}")
+        t0 = time.perf_counter()
+        produced = make()
+        wall = time.perf_counter() - t0
+        digest = sha256_dir(produced) if produced.is_dir() else sha256_file(produced)
+        arts[name] = {
+            "stage": stage,
+            "key": key,
+            "path": str(produced.relative_to(self.out)),
+            "sha256": digest,
+            "inputs": inputs,
+            "wall_s": round(wall, 3),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+        self.result.ran.append(name)
+        _write_manifest(self.manifest_path, self.manifest)
+        return produced
+
+
+def run_pipeline(
+    wf: Workflow,
+    out: str | Path,
+    *,
+    only: Sequence[str] | None = None,
+    force: bool = False,
+    seed: int | None = None,
+    quiet: bool = False,
+    log: Callable[[str], None] | None = None,
+) -> PipelineResult:
+    """Run (or reuse) every stage of ``wf`` under ``out``; evaluate the checks.
+
+    ``only`` restricts the stages that may run; the artefacts of the others
+    must exist already. ``force`` re-runs the selected stages even when up to date.
+    """
+    from nmpc.controller.closed_loop import simulate
+    from nmpc.controller.train import train
+    from nmpc.data.collect import collect
+    from nmpc.data.runlog import read_run
+    from nmpc.plant_fmu.build import ensure_fmu
+    from nmpc.report import compute_metrics, make_report
+
+    t_start = time.perf_counter()
+    only_set = set(only) if only else set(STAGES)
+    unknown = only_set - set(STAGES)
+    if unknown:
+        raise NmpcError(f"unknown stage(s) {', '.join(sorted(unknown))} (stages: {', '.join(STAGES)})")
+    for ctrl in wf.simulate.controllers:
+        if ctrl not in CONTROLLERS:
+            raise NmpcError(f"unknown controller {ctrl!r}")
+    out_dir = Path(out)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise NmpcError(f"cannot create output directory {out_dir}: {err.strerror}") from None
+    if not os.access(out_dir, os.W_OK):
+        raise NmpcError(f"output directory {out_dir} is not writable")
+    seed = wf.seed if seed is None else seed
+    fmu = ensure_fmu()
+    fmu_sha = sha256_file(fmu)
+    keys = artefact_keys(wf, fmu_sha, seed)
+    manifest_path = out_dir / "manifest.json"
+    manifest = _load_manifest(manifest_path)
+    manifest.update(
+        {"workflow": wf.name, "package_version": __version__, "seed": seed, "fmu_sha256": fmu_sha}
+    )
+    result = PipelineResult(out_dir=out_dir, manifest_path=manifest_path)
+    say = log or (lambda _msg: None)
+    ctx = _Ctx(wf, out_dir, seed, keys, manifest, manifest_path, result, force, quiet, only_set, say)
+
+    ds_path = out_dir / "datasets" / f"{keys['collect']}.parquet"
+    ds = ctx.run_or_reuse(
+        "collect", "collect", ds_path, [fmu_sha],
+        lambda: collect(wf, ds_path, seed=seed, force=True, quiet=quiet),
+    )
+    model_dir = out_dir / "models" / keys["train"]
+    needs_model = any(c not in _MODEL_FREE for c in wf.simulate.controllers)
+    model: Path | None = None
+    if needs_model:
+        model = ctx.run_or_reuse(
+            "train", "train", model_dir, [keys["collect"]],
+            lambda: train(ds, wf, model_dir, seed=seed, force=True, quiet=quiet),
+        )
+    runs: dict[str, Path] = {}
+    for scen in wf.simulate.scenarios:
+        for ctrl in wf.simulate.controllers:
+            name = f"simulate:{scen}:{ctrl}"
+            run_path = out_dir / "runs" / f"{scen}-{ctrl}-{keys[name]}.mcap"
+            inputs = [fmu_sha] + ([keys["train"]] if ctrl not in _MODEL_FREE else [])
+
+            def _sim(scen: str = scen, ctrl: str = ctrl, run_path: Path = run_path) -> Path:
+                return simulate(
+                    wf, None if ctrl in _MODEL_FREE else model, scen, ctrl, run_path,
+                    seed=seed, force=True, quiet=quiet,
+                )
+
+            runs[f"{scen}/{ctrl}"] = ctx.run_or_reuse(name, "simulate", run_path, inputs, _sim)
+    report_dir = out_dir / "report"
+    run_keys = [keys[k] for k in sorted(keys) if k.startswith("simulate:")]
+    ctx.run_or_reuse(
+        "report", "report", report_dir, run_keys,
+        lambda: make_report(list(runs.values()), report_dir, formats=wf.report.formats, force=True),
+    )
+    run_metrics = {}
+    for run_name, path in runs.items():
+        run_metrics[run_name] = compute_metrics(read_run(path))
+    result.checks = evaluate_checks(wf, run_metrics)
+    result.wall_s = time.perf_counter() - t_start
+    manifest["last_invocation"] = {
+        "ran": result.ran,
+        "reused": result.reused,
+        "wall_s": round(result.wall_s, 3),
+        "checks": [c.__dict__ for c in result.checks],
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    _write_manifest(manifest_path, manifest)
+    return result
