@@ -34,3 +34,26 @@ def test_malformed_toml(tmp_path):
         load_workflow(p)
     with pytest.raises(WorkflowError, match="not found"):
         load_workflow(tmp_path / "missing.toml")
+
+
+def test_extends_overrides_only_what_differs(tmp_path):
+    p = tmp_path / "mine.toml"
+    p.write_text('extends = "paper"\nname = "mine"\n[controller]\nNp = 7\n')
+    wf, base = load_workflow(p), builtin_workflow("paper")
+    assert wf.name == "mine" and wf.controller.Np == 7
+    assert wf.controller.Nc == base.controller.Nc and wf.obstacles == base.obstacles
+    child = tmp_path / "child.toml"
+    child.write_text('extends = "mine.toml"\n[controller]\nNc = 2\n')
+    wf2 = load_workflow(child)
+    assert (wf2.controller.Np, wf2.controller.Nc) == (7, 2)
+    bad = tmp_path / "bad.toml"
+    bad.write_text('extends = "no-such-workflow"\n')
+    with pytest.raises(WorkflowError, match="no workflow 'no-such-workflow'"):
+        load_workflow(bad)
+
+
+def test_smoke_workflow_is_small_version_of_paper():
+    smoke, paper = builtin_workflow("smoke"), builtin_workflow("paper")
+    assert smoke.obstacles == paper.obstacles and smoke.path == paper.path
+    assert smoke.collect.episodes * smoke.collect.steps_per_episode < paper.collect.episodes * paper.collect.steps_per_episode
+    assert all(s.duration_s <= 10.0 for s in smoke.scenarios.values())

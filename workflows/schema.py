@@ -88,7 +88,10 @@ class PlantConfig(_Section):
 
 
 class CollectConfig(_Section):
-    """Excitation for offline data collection (``nmpc collect``)."""
+    """Excitation for offline data collection (``nmpc collect``; design in ``nmpc.data.collect``).
+
+    The collection's seed is the workflow's ``seed`` (or ``--seed``).
+    """
 
     episodes: int = Field(40, ge=1, description="number of episodes [-]")
     steps_per_episode: int = Field(250, ge=2, description="sampling steps per episode [-]")
@@ -98,24 +101,38 @@ class CollectConfig(_Section):
     q_high_deg: tuple[float, float, float, float] = Field(
         (90.0, 120.0, 30.0, 60.0), description="upper edge of the safe joint box [deg]"
     )
+    edge_margin_deg: float = Field(
+        10.0, ge=0.0, description="inner margin of the box: start postures and targets stay inside it [deg]"
+    )
     dq_max_deg_s: float = Field(
         350.0, gt=0.0, description="supervisor speed limit [deg/s]"
     )
     step_amplitude_V: float = Field(
-        8.0, ge=0.0, description="max amplitude of the pseudo-random voltage steps [V]"
+        6.0, ge=0.0, description="max amplitude of the pseudo-random voltage steps [V]"
+    )
+    amplitude_hold_steps: float = Field(
+        12.0, ge=1.0, description="mean number of steps the step amplitude is held [steps]"
     )
     hold_probability: float = Field(
         0.3, ge=0.0, le=1.0, description="probability that a random step keeps its last value [-]"
     )
     target_walk_deg: float = Field(
-        15.0, ge=0.0, description="std of the per-step random walk of joint targets [deg]"
+        8.0, ge=0.0, description="std of the per-step random walk of joint targets [deg]"
     )
     target_gain_V_per_rad: float = Field(
-        20.0, ge=0.0, description="proportional gain towards the walking target [V/rad]"
+        3.0, ge=0.0, description="proportional gain towards the walking target [V/rad]"
     )
     random_payload: bool = Field(False, description="draw a payload per episode")
     payload_max_kg: float = Field(20.0, ge=0.0, description="max random payload [kg]")
-    seed: int = Field(0, ge=0, description="default seed of the collection [-]")
+
+    @model_validator(mode="after")
+    def _box(self) -> "CollectConfig":
+        for i, (lo, hi) in enumerate(zip(self.q_low_deg, self.q_high_deg), start=1):
+            if hi - lo <= 2.0 * self.edge_margin_deg:
+                raise ValueError(
+                    f"joint {i}: q_high_deg - q_low_deg must exceed 2 * edge_margin_deg"
+                )
+        return self
 
 
 class ModelConfig(_Section):
@@ -349,22 +366,61 @@ def parse_workflow(data: dict[str, Any], source: str = "workflow") -> Workflow:
         raise WorkflowError(_format_error(err, source)) from None
 
 
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """Deep-merge TOML tables: tables merge key by key, everything else replaces."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read_toml(path: Path | Any, source: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as err:
+        raise WorkflowError(f"{source}: malformed TOML: {err}") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise WorkflowError(f"{source}: cannot read: {err}") from None
+
+
+def _resolve_raw(data: dict[str, Any], here: Path | None, source: str, depth: int = 0) -> dict[str, Any]:
+    """Apply ``extends = "NAME_OR_PATH"``: the named workflow (built-in name, or a path
+    relative to the extending file) is loaded first and this file's keys override it."""
+    base_ref = data.pop("extends", None)
+    if base_ref is None:
+        return data
+    if not isinstance(base_ref, str):
+        raise WorkflowError(f"{source}: extends: must be a workflow name or path")
+    if depth > 8:
+        raise WorkflowError(f"{source}: extends: chain too deep (a cycle?)")
+    candidate = (here / base_ref) if here is not None else Path(base_ref)
+    if candidate.is_file():
+        base = _read_toml(candidate, str(candidate))
+        base = _resolve_raw(base, candidate.parent, str(candidate), depth + 1)
+    else:
+        f = resources.files("nmpc.workflows").joinpath(f"{base_ref}.toml")
+        if not f.is_file():
+            raise WorkflowError(
+                f"{source}: extends: no workflow {base_ref!r} "
+                f"(built-in: {', '.join(builtin_workflow_names())})"
+            )
+        base = _resolve_raw(_read_toml(f, f"workflows/{base_ref}.toml"), None, base_ref, depth + 1)
+    return _merge(base, data)
+
+
 def load_workflow(path: str | Path) -> Workflow:
     """Read and validate a workflow TOML file.
 
     ``path`` may also be the name of a built-in workflow (``paper``, ``fast``, ``smoke``).
+    A file may start from another workflow with ``extends = "paper"`` (or a relative
+    path) and override only what differs.
     """
     p = Path(path)
     if not p.exists() and str(path) in builtin_workflow_names():
         return builtin_workflow(str(path))
     if not p.is_file():
         raise WorkflowError(f"workflow file not found: {p}")
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as err:
-        raise WorkflowError(f"{p}: malformed TOML: {err}") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise WorkflowError(f"{p}: cannot read: {err}") from None
+    data = _resolve_raw(_read_toml(p, str(p)), p.parent, str(p))
     return parse_workflow(data, source=str(p))
 
 
@@ -380,4 +436,5 @@ def builtin_workflow(name: str = "paper") -> Workflow:
         raise WorkflowError(
             f"no built-in workflow {name!r} (available: {', '.join(builtin_workflow_names())})"
         )
-    return parse_workflow(tomllib.loads(f.read_text(encoding="utf-8")), source=f"workflows/{name}.toml")
+    source = f"workflows/{name}.toml"
+    return parse_workflow(_resolve_raw(_read_toml(f, source), None, source), source=source)
