@@ -1,0 +1,361 @@
+"""Float64 numpy inference for the four per-joint nets: the NMPC's hot path.
+
+The four nets are stacked along a leading joint axis (``(4, out, in)`` weight
+arrays), so one step of all four is a handful of array operations; the
+normalisation is folded into the first and last layers. :class:`FastPredictor`
+implements the ``Predictor`` protocol of ``docs/architecture.md``: a recursive
+``Np``-step rollout and its exact Jacobians with respect to the input sequence
+``V`` (and, on request, the initial state), by forward-mode propagation.
+
+:class:`NetParams` is the same set of weights in normalised units, with the
+batched per-sample parameter Jacobian that the Levenberg-Marquardt trainer and
+the online learner use.
+
+Input layout of net ``i`` (0-based joint index): ``[V_i, q1..q4, dq1..dq4]``
+(9 values, V in volts, q in rad, dq in rad/s). Output: ``q_i(k+1)`` [rad]
+(or its increment ``q_i(k+1) - q_i(k)`` when ``increment``), followed by
+``dq_i(k+1)`` [rad/s] (or its increment) when ``predict_velocity``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from nmpc import NmpcError
+
+__all__ = ["N_JOINTS", "N_INPUTS", "INPUT_LAYOUT", "NetParams", "FastPredictor"]
+
+N_JOINTS = 4
+N_INPUTS = 9
+INPUT_LAYOUT = ("V_i", "q1", "q2", "q3", "q4", "dq1", "dq2", "dq3", "dq4")
+"""Inputs of net ``i`` in order; ``V_i`` is the voltage of that net's own joint."""
+
+
+@dataclass(frozen=True)
+class NetParams:
+    """The four nets' weights, stacked, in normalised units, plus normalisation.
+
+    Attributes
+    ----------
+    weights : tuple of (4, out_l, in_l) arrays
+        Layer weights; the last layer is linear, the others are followed by tanh.
+    biases : tuple of (4, out_l) arrays
+    x_mean, x_std : (4, 9) arrays
+        Input normalisation of each net (physical units of :data:`INPUT_LAYOUT`).
+    y_mean, y_std : (4, n_out) arrays
+        Target normalisation (rad for q, rad/s for dq).
+    Ts : float
+        Sampling time [s].
+    increment : bool
+        Targets are increments ``s(k+1) - s(k)``.
+    predict_velocity : bool
+        Each net has a second output ``dq_i(k+1)``.
+    """
+
+    weights: tuple[np.ndarray, ...]
+    biases: tuple[np.ndarray, ...]
+    x_mean: np.ndarray
+    x_std: np.ndarray
+    y_mean: np.ndarray
+    y_std: np.ndarray
+    Ts: float
+    increment: bool = True
+    predict_velocity: bool = False
+
+    @property
+    def n_out(self) -> int:
+        return 2 if self.predict_velocity else 1
+
+    @property
+    def n_params(self) -> int:
+        """Parameters per net."""
+        return int(sum(w.shape[1] * w.shape[2] + b.shape[1] for w, b in zip(self.weights, self.biases)))
+
+    # -- parameter vector ------------------------------------------------------
+    def flat(self) -> np.ndarray:
+        """(4, P) parameters per net: ``[W1, b1, W2, b2, ...]`` row-major (torch order)."""
+        parts = []
+        for w, b in zip(self.weights, self.biases):
+            parts += [w.reshape(N_JOINTS, -1), b]
+        return np.concatenate(parts, axis=1)
+
+    def with_flat(self, theta: np.ndarray) -> "NetParams":
+        """A copy with the parameters ``theta`` (4, P)."""
+        theta = np.asarray(theta, dtype=np.float64)
+        ws, bs, o = [], [], 0
+        for w, b in zip(self.weights, self.biases):
+            n = w.shape[1] * w.shape[2]
+            ws.append(theta[:, o:o + n].reshape(w.shape).copy())
+            o += n
+            bs.append(theta[:, o:o + b.shape[1]].copy())
+            o += b.shape[1]
+        return replace(self, weights=tuple(ws), biases=tuple(bs))
+
+    # -- data in normalised units ---------------------------------------------
+    def inputs(self, q: np.ndarray, dq: np.ndarray, V: np.ndarray) -> np.ndarray:
+        """Normalised inputs (4, N, 9) from physical (N, 4) arrays."""
+        q, dq, V = (np.atleast_2d(np.asarray(a, dtype=np.float64)) for a in (q, dq, V))
+        n = q.shape[0]
+        x = np.empty((N_JOINTS, n, N_INPUTS))
+        x[:, :, 0] = V.T
+        x[:, :, 1:5] = q[None]
+        x[:, :, 5:9] = dq[None]
+        return (x - self.x_mean[:, None, :]) / self.x_std[:, None, :]
+
+    def raw_targets(self, q: np.ndarray, dq: np.ndarray, q_next: np.ndarray,
+                    dq_next: np.ndarray) -> np.ndarray:
+        """Physical targets (4, N, n_out) for samples (N, 4)."""
+        q, dq, q_next, dq_next = (np.atleast_2d(np.asarray(a, dtype=np.float64))
+                                  for a in (q, dq, q_next, dq_next))
+        cols = [q_next - q if self.increment else q_next]
+        if self.predict_velocity:
+            cols.append(dq_next - dq if self.increment else dq_next)
+        return np.stack(cols, axis=-1).transpose(1, 0, 2)
+
+    def targets(self, q: np.ndarray, dq: np.ndarray, q_next: np.ndarray,
+                dq_next: np.ndarray) -> np.ndarray:
+        """Normalised targets (4, N, n_out)."""
+        t = self.raw_targets(q, dq, q_next, dq_next)
+        return (t - self.y_mean[:, None, :]) / self.y_std[:, None, :]
+
+    def forward(self, x: np.ndarray) -> np.ndarray:
+        """Normalised outputs (4, N, n_out) for normalised inputs ``x`` (4, N, 9)."""
+        a = x
+        last = len(self.weights) - 1
+        for li, (w, b) in enumerate(zip(self.weights, self.biases)):
+            a = a @ w.transpose(0, 2, 1) + b[:, None, :]
+            if li < last:
+                a = np.tanh(a)
+        return a
+
+    def jacobian(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Outputs (4, N, n_out) and their exact Jacobian (4, N, n_out, P) w.r.t. :meth:`flat`."""
+        acts = [x]
+        a = x
+        last = len(self.weights) - 1
+        for li, (w, b) in enumerate(zip(self.weights, self.biases)):
+            a = a @ w.transpose(0, 2, 1) + b[:, None, :]
+            if li < last:
+                a = np.tanh(a)
+                acts.append(a)
+        y = a
+        nj, n, no = y.shape
+        blocks: list[np.ndarray] = []
+        # delta: d y[o] / d (pre-activation of the current layer), (4, N, O, width)
+        delta = np.broadcast_to(np.eye(no), (nj, n, no, no))
+        for li in range(last, -1, -1):
+            a_in = acts[li]
+            gw = delta[..., :, None] * a_in[:, :, None, None, :]
+            blocks.append(delta.copy())
+            blocks.append(gw.reshape(nj, n, no, -1))
+            if li > 0:
+                delta = (delta @ self.weights[li][:, None]) * (1.0 - acts[li] ** 2)[:, :, None, :]
+        return y, np.concatenate(blocks[::-1], axis=-1)
+
+    def predict(self, q: np.ndarray, dq: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One step in physical units: (N, 4) -> q_next, dq_next (N, 4)."""
+        q = np.atleast_2d(np.asarray(q, dtype=np.float64))
+        dq = np.atleast_2d(np.asarray(dq, dtype=np.float64))
+        y = self.forward(self.inputs(q, dq, V)) * self.y_std[:, None, :] + self.y_mean[:, None, :]
+        qn = y[:, :, 0].T + (q if self.increment else 0.0)
+        if self.predict_velocity:
+            dqn = y[:, :, 1].T + (dq if self.increment else 0.0)
+        else:
+            dqn = (qn - q) / self.Ts
+        return qn, dqn
+
+
+def _block_diag(w: np.ndarray) -> np.ndarray:
+    """(4, o, i) stacked weights -> (4 o, 4 i) block-diagonal matrix."""
+    nj, o, i = w.shape
+    out = np.zeros((nj * o, nj * i))
+    for j in range(nj):
+        out[j * o:(j + 1) * o, j * i:(j + 1) * i] = w[j]
+    return out
+
+
+class FastPredictor:
+    """Recursive multi-step prediction with exact Jacobians, numpy float64.
+
+    Internally the state is ``s = [q, d]`` with ``d = q(k) - q(k-1)`` (the step
+    increment, ``dq0 * Ts`` at the start) when the nets predict positions only,
+    or ``d = dq`` when they also predict velocity. The first layer of all four
+    nets acts on ``u = [s, V, 1]`` as one (4 H, 13) matrix.
+
+    Parameters
+    ----------
+    params : NetParams
+        The weights; :meth:`set_params` swaps them (the online learner does).
+    """
+
+    def __init__(self, params: NetParams) -> None:
+        self.set_params(params)
+
+    @property
+    def Ts(self) -> float:
+        """Sampling time [s]."""
+        return self._p.Ts
+
+    @property
+    def params(self) -> NetParams:
+        return self._p
+
+    def set_params(self, p: NetParams) -> None:
+        """Use new weights (folds the normalisation again; a few microseconds)."""
+        self._p = p
+        nj = N_JOINTS
+        w1 = p.weights[0] / p.x_std[:, None, :]                      # physical inputs
+        b1 = p.biases[0] - np.einsum("ihk,ik->ih", w1, p.x_mean)
+        h = w1.shape[1]
+        vel = p.predict_velocity
+        d_scale = 1.0 if vel else 1.0 / p.Ts                          # d -> dq
+        wa = np.zeros((nj * h, 13))
+        for i in range(nj):
+            rows = slice(i * h, (i + 1) * h)
+            wa[rows, 0:4] = w1[i, :, 1:5]
+            wa[rows, 4:8] = w1[i, :, 5:9] * d_scale
+            wa[rows, 8 + i] = w1[i, :, 0]
+            wa[rows, 12] = b1[i]
+        self._wa = wa
+        self._hidden = [(_block_diag(w), b.reshape(-1)) for w, b in zip(p.weights[1:-1], p.biases[1:-1])]
+        wo = p.weights[-1] * p.y_std[:, :, None]                      # (4, O, H)
+        bo = p.biases[-1] * p.y_std + p.y_mean                         # (4, O)
+        no = p.n_out
+        # output rows ordered [q-part of joints 1..4, dq-part of joints 1..4]
+        wo_bd = np.zeros((no * nj, wo.shape[2] * nj))
+        bo_v = np.zeros(no * nj)
+        hl = wo.shape[2]
+        for i in range(nj):
+            for o in range(no):
+                wo_bd[o * nj + i, i * hl:(i + 1) * hl] = wo[i, o]
+                bo_v[o * nj + i] = bo[i, o]
+        self._wo, self._bo = wo_bd, bo_v
+        # next internal state s' = A s + B y
+        I4, Z4 = np.eye(4), np.zeros((4, 4))
+        if vel:
+            A = np.eye(8) if p.increment else np.zeros((8, 8))
+            B = np.eye(8)
+        elif p.increment:
+            A = np.block([[I4, Z4], [Z4, Z4]])
+            B = np.vstack([I4, I4])
+        else:
+            A = np.block([[Z4, Z4], [-I4, Z4]])
+            B = np.vstack([I4, I4])
+        self._A, self._B = A, B
+        self._simple = (not vel) and p.increment
+
+    def _check(self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        V = np.asarray(V, dtype=np.float64)
+        if V.ndim != 2 or V.shape[1] != N_JOINTS or V.shape[0] < 1:
+            raise NmpcError(f"V must have shape (Np, 4), got {V.shape}")
+        q0 = np.asarray(q0, dtype=np.float64).reshape(N_JOINTS)
+        dq0 = np.asarray(dq0, dtype=np.float64).reshape(N_JOINTS)
+        s0 = np.empty(8)
+        s0[:4] = q0
+        s0[4:] = dq0 if self._p.predict_velocity else dq0 * self._p.Ts
+        return s0, V
+
+    def step(self, q: np.ndarray, dq: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One step for a batch: q, dq, V (N, 4) -> q_next, dq_next (N, 4) [rad, rad/s]."""
+        q = np.atleast_2d(np.asarray(q, dtype=np.float64))
+        dq = np.atleast_2d(np.asarray(dq, dtype=np.float64))
+        V = np.atleast_2d(np.asarray(V, dtype=np.float64))
+        n = q.shape[0]
+        d = dq if self._p.predict_velocity else dq * self._p.Ts
+        u = np.concatenate([q, d, V, np.ones((n, 1))], axis=1)
+        a = np.tanh(u @ self._wa.T)
+        for w, b in self._hidden:
+            a = np.tanh(a @ w.T + b)
+        y = a @ self._wo.T + self._bo
+        s = np.concatenate([q, d], axis=1) @ self._A.T + y @ self._B.T
+        qn = s[:, :4]
+        dqn = s[:, 4:] if self._p.predict_velocity else s[:, 4:] / self._p.Ts
+        return qn, dqn
+
+    def rollout(self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted q (Np, 4) [rad] and dq (Np, 4) [rad/s] at k+1..k+Np for inputs V (Np, 4) [V]."""
+        s, V = self._check(q0, dq0, V)
+        npred = V.shape[0]
+        S = np.empty((npred, 8))
+        u = np.empty(13)
+        u[12] = 1.0
+        wa, wo, bo, A, B = self._wa, self._wo, self._bo, self._A, self._B
+        for j in range(npred):
+            u[:8] = s
+            u[8:12] = V[j]
+            a = np.tanh(wa @ u)
+            for w, b in self._hidden:
+                a = np.tanh(w @ a + b)
+            y = wo @ a + bo
+            if self._simple:
+                s = s.copy()
+                s[:4] += y
+                s[4:] = y
+            else:
+                s = A @ s + B @ y
+            S[j] = s
+        return self._out(S)
+
+    def _out(self, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        q = S[:, :4].copy()
+        dq = S[:, 4:] if self._p.predict_velocity else S[:, 4:] / self._p.Ts
+        return q, dq
+
+    def rollout_jac(self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray, with_state: bool = False):
+        """Rollout and its exact Jacobians.
+
+        Returns ``q, dq`` (Np, 4), ``dq_dV, ddq_dV`` (Np, 4, Np, 4) with
+        ``dq_dV[j, i, l, m] = d q_i(k+j+1) / d V_m(k+l)`` [rad/V, rad/(s V)];
+        with ``with_state`` also ``dq_dx0, ddq_dx0`` (Np, 4, 8), the derivatives
+        w.r.t. the initial state ``x0 = [q0, dq0]``.
+        """
+        s, V = self._check(q0, dq0, V)
+        npred = V.shape[0]
+        ncol = 4 * npred + 8
+        # T: rows 0:8 d s / d [V_flat, s0]; rows 8:12 d V_j / d [V_flat, s0]
+        T = np.zeros((12, ncol))
+        T[0:8, 4 * npred:] = np.eye(8)
+        Sv = np.empty((npred, 8))
+        Sj = np.empty((npred, 8, ncol))
+        u = np.empty(13)
+        u[12] = 1.0
+        wa, wo, bo, A, B = self._wa, self._wo, self._bo, self._A, self._B
+        wa12 = wa[:, :12]
+        eye4 = np.eye(4)
+        simple = self._simple
+        for j in range(npred):
+            u[:8] = s
+            u[8:12] = V[j]
+            a = np.tanh(wa @ u)
+            G = (1.0 - a * a)[:, None] * wa12            # d a / d u[:12]
+            for w, b in self._hidden:
+                a = np.tanh(w @ a + b)
+                G = (1.0 - a * a)[:, None] * (w @ G)
+            y = bo + wo @ a
+            T[8:12, :] = 0.0
+            T[8:12, 4 * j:4 * j + 4] = eye4
+            Dy = (wo @ G) @ T                            # d y / d [V_flat, s0]
+            if simple:
+                s = s.copy()
+                s[:4] += y
+                s[4:] = y
+                T[0:4] += Dy
+                T[4:8] = Dy
+            else:
+                s = A @ s + B @ y
+                T[0:8] = A @ T[0:8] + B @ Dy
+            Sv[j] = s
+            Sj[j] = T[0:8]
+        q, dq = self._out(Sv)
+        scale = 1.0 if self._p.predict_velocity else 1.0 / self._p.Ts
+        JV = Sj[:, :, :4 * npred].reshape(npred, 8, npred, 4)
+        dq_dV = JV[:, :4].copy()
+        ddq_dV = JV[:, 4:] * scale
+        if not with_state:
+            return q, dq, dq_dV, ddq_dV
+        Jx = Sj[:, :, 4 * npred:].copy()              # w.r.t. internal s0 = [q0, d0]
+        ds0 = 1.0 if self._p.predict_velocity else self._p.Ts   # d d0 / d dq0
+        Jx[:, :, 4:] *= ds0
+        return q, dq, dq_dV, ddq_dV, Jx[:, :4], Jx[:, 4:] * scale

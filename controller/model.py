@@ -1,0 +1,309 @@
+"""The neural prediction model: four per-joint MLPs (torch), a normalising wrapper, save/load.
+
+Layers (STYLE §6): :class:`JointMLP` is a bare net on normalised data;
+:class:`NeuralModel` owns the four nets, the input/output normalisation and the
+increment targets, and works in physical units (rad, rad/s, V). The trainer is
+:mod:`nmpc.controller.train`; the NMPC uses the numpy twin
+:class:`nmpc.controller.fastpred.FastPredictor` (:meth:`NeuralModel.predictor`).
+
+Model artefact (a directory, written atomically):
+
+* ``weights.safetensors`` — the nets' state dict (float64), keys ``nets.<i>.layers.<l>.weight|bias``;
+* ``model.json`` — ``format``, ``n_joints``, ``input_layout``, architecture
+  (``hidden``, ``activation``, ``predict_velocity``, ``increment_target``), ``Ts``,
+  normalisation statistics, and whatever the trainer adds (training config,
+  seed, dataset sha256, package version, metrics);
+* ``model.onnx`` (optional) — the four nets as one graph ``x (N, 4, 9) -> y (N, 4, n_out)``
+  on normalised data (the statistics are in ``model.json``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from nmpc import NmpcError, __version__
+from nmpc.controller.fastpred import INPUT_LAYOUT, N_INPUTS, N_JOINTS, FastPredictor, NetParams
+from nmpc.data.artefact import atomic_dir
+from nmpc.workflows.schema import ModelConfig, Workflow
+
+__all__ = [
+    "MODEL_FORMAT",
+    "ModelError",
+    "JointMLP",
+    "NeuralModel",
+    "save_model",
+    "load_model",
+    "read_model_meta",
+    "export_onnx",
+]
+
+MODEL_FORMAT = 1
+_WEIGHTS = "weights.safetensors"
+_META = "model.json"
+
+
+class ModelError(NmpcError):
+    """A model artefact that is missing, malformed or does not fit the workflow."""
+
+
+class JointMLP(nn.Module):
+    """A bare MLP on normalised data: 9 inputs -> tanh hidden layers -> linear ``n_out``."""
+
+    def __init__(self, hidden: tuple[int, ...] = (10,), n_out: int = 1, n_in: int = N_INPUTS) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = n_in
+        for h in hidden:
+            layers += [nn.Linear(width, h, dtype=torch.float64), nn.Tanh()]
+            width = h
+        layers.append(nn.Linear(width, n_out, dtype=torch.float64))
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.layers(x)
+
+
+class NeuralModel(nn.Module):
+    """Four per-joint nets with normalisation, in physical units.
+
+    Parameters
+    ----------
+    cfg : ModelConfig
+        Architecture (``hidden``, ``predict_velocity``, ``increment_target``).
+    Ts : float
+        Sampling time the model predicts over [s].
+    x_mean, x_std : (4, 9) arrays, optional
+        Input statistics per net (default 0 / 1).
+    y_mean, y_std : (4, n_out) arrays, optional
+        Target statistics per net (default 0 / 1).
+    """
+
+    def __init__(self, cfg: ModelConfig, Ts: float, x_mean: np.ndarray | None = None,
+                 x_std: np.ndarray | None = None, y_mean: np.ndarray | None = None,
+                 y_std: np.ndarray | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.Ts = float(Ts)
+        self.n_out = 2 if cfg.predict_velocity else 1
+        self.nets = nn.ModuleList(JointMLP(tuple(cfg.hidden), self.n_out) for _ in range(N_JOINTS))
+        no = self.n_out
+
+        def stat(a: np.ndarray | None, shape: tuple[int, int], fill: float) -> torch.Tensor:
+            arr = np.full(shape, fill) if a is None else np.asarray(a, dtype=np.float64)
+            if arr.shape != shape:
+                raise ModelError(f"normalisation statistics: expected shape {shape}, got {arr.shape}")
+            return torch.as_tensor(arr.copy(), dtype=torch.float64)
+
+        self.register_buffer("x_mean", stat(x_mean, (N_JOINTS, N_INPUTS), 0.0), persistent=False)
+        self.register_buffer("x_std", stat(x_std, (N_JOINTS, N_INPUTS), 1.0), persistent=False)
+        self.register_buffer("y_mean", stat(y_mean, (N_JOINTS, no), 0.0), persistent=False)
+        self.register_buffer("y_std", stat(y_std, (N_JOINTS, no), 1.0), persistent=False)
+
+    # -- torch forward (physical units) ---------------------------------------
+    def inputs(self, q: torch.Tensor, dq: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
+        """Normalised inputs (N, 4, 9) from physical (N, 4) tensors."""
+        n = q.shape[0]
+        x = torch.cat([V.unsqueeze(-1), q.unsqueeze(1).expand(n, N_JOINTS, 4),
+                       dq.unsqueeze(1).expand(n, N_JOINTS, 4)], dim=-1)
+        return (x - self.x_mean) / self.x_std
+
+    def forward_norm(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised outputs (N, 4, n_out) for normalised inputs (N, 4, 9)."""
+        return torch.stack([net(x[:, i]) for i, net in enumerate(self.nets)], dim=1)
+
+    def forward(self, q: torch.Tensor, dq: torch.Tensor, V: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step: q [rad], dq [rad/s], V [V] (N, 4) -> q(k+1), dq(k+1) (N, 4)."""
+        y = self.forward_norm(self.inputs(q, dq, V)) * self.y_std + self.y_mean
+        inc = self.cfg.increment_target
+        qn = y[..., 0] + (q if inc else 0.0)
+        if self.cfg.predict_velocity:
+            dqn = y[..., 1] + (dq if inc else 0.0)
+        else:
+            dqn = (qn - q) / self.Ts
+        return qn, dqn
+
+    def rollout(self, q0: torch.Tensor, dq0: torch.Tensor, V: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Recursive prediction: q0, dq0 (N, 4), V (N, Np, 4) -> q, dq (N, Np, 4)."""
+        qs, dqs = [], []
+        q, dq = q0, dq0
+        for j in range(V.shape[1]):
+            q, dq = self.forward(q, dq, V[:, j])
+            qs.append(q)
+            dqs.append(dq)
+        return torch.stack(qs, dim=1), torch.stack(dqs, dim=1)
+
+    # -- statistics and the numpy twin ----------------------------------------
+    def set_normalisation(self, x_mean: np.ndarray, x_std: np.ndarray, y_mean: np.ndarray,
+                          y_std: np.ndarray) -> None:
+        """Replace the normalisation statistics (physical units)."""
+        for name, val in (("x_mean", x_mean), ("x_std", x_std), ("y_mean", y_mean), ("y_std", y_std)):
+            cur = getattr(self, name)
+            arr = np.asarray(val, dtype=np.float64)
+            if arr.shape != tuple(cur.shape):
+                raise ModelError(f"{name}: expected shape {tuple(cur.shape)}, got {arr.shape}")
+            cur.copy_(torch.as_tensor(arr))
+
+    def params(self) -> NetParams:
+        """The weights as stacked float64 numpy arrays (a copy)."""
+        ws, bs = [], []
+        linears = [[m for m in net.layers if isinstance(m, nn.Linear)] for net in self.nets]
+        for li in range(len(linears[0])):
+            ws.append(np.stack([lin[li].weight.detach().cpu().numpy() for lin in linears]).astype(np.float64))
+            bs.append(np.stack([lin[li].bias.detach().cpu().numpy() for lin in linears]).astype(np.float64))
+        return NetParams(
+            weights=tuple(ws), biases=tuple(bs),
+            x_mean=self.x_mean.numpy().copy(), x_std=self.x_std.numpy().copy(),
+            y_mean=self.y_mean.numpy().copy(), y_std=self.y_std.numpy().copy(),
+            Ts=self.Ts, increment=self.cfg.increment_target,
+            predict_velocity=self.cfg.predict_velocity,
+        )
+
+    def load_params(self, p: NetParams) -> None:
+        """Copy stacked numpy weights (same architecture) into the nets."""
+        linears = [[m for m in net.layers if isinstance(m, nn.Linear)] for net in self.nets]
+        if len(p.weights) != len(linears[0]):
+            raise ModelError("parameter set has a different number of layers")
+        with torch.no_grad():
+            for li, (w, b) in enumerate(zip(p.weights, p.biases)):
+                for i, lin in enumerate(linears):
+                    lin.weight.copy_(torch.as_tensor(w[i]))
+                    lin.bias.copy_(torch.as_tensor(b[i]))
+
+    def predictor(self) -> FastPredictor:
+        """The numpy fast path with the current weights."""
+        return FastPredictor(self.params())
+
+    # -- metadata --------------------------------------------------------------
+    def architecture(self) -> dict[str, Any]:
+        return {
+            "n_joints": N_JOINTS,
+            "input_layout": list(INPUT_LAYOUT),
+            "hidden": list(self.cfg.hidden),
+            "activation": self.cfg.activation,
+            "predict_velocity": self.cfg.predict_velocity,
+            "increment_target": self.cfg.increment_target,
+            "n_out": self.n_out,
+            "Ts": self.Ts,
+        }
+
+    def check_compatible(self, workflow: Workflow) -> None:
+        """Raise :class:`ModelError` unless ``workflow``'s Ts and ``[model]`` match this model."""
+        _check_compatible(self.architecture(), workflow)
+
+
+def _check_compatible(arch: dict[str, Any], workflow: Workflow) -> None:
+    if not np.isclose(arch["Ts"], workflow.Ts, rtol=1e-12, atol=0.0):
+        raise ModelError(f"model was trained for Ts = {arch['Ts']} s, the workflow has Ts = {workflow.Ts} s")
+    m = workflow.model
+    for key, want in (("hidden", list(m.hidden)), ("activation", m.activation),
+                      ("predict_velocity", m.predict_velocity), ("increment_target", m.increment_target)):
+        if arch[key] != want:
+            raise ModelError(f"model architecture differs from the workflow's [model]: "
+                             f"{key} = {arch[key]!r} in the model, {want!r} in the workflow")
+
+
+def save_model(model: NeuralModel, out: str | Path, meta: dict[str, Any] | None = None,
+               force: bool = False, onnx: bool = False) -> Path:
+    """Write the model artefact directory ``out`` atomically (see the module docstring).
+
+    ``meta`` (JSON-able) is merged into ``model.json`` (training config, metrics, ...).
+    Refuses an existing ``out`` without ``force``.
+    """
+    from safetensors.torch import save_file
+
+    doc: dict[str, Any] = {"format": MODEL_FORMAT, "version": __version__}
+    doc.update(model.architecture())
+    doc["normalisation"] = {k: getattr(model, k).numpy().tolist() for k in ("x_mean", "x_std", "y_mean", "y_std")}
+    for k, v in (meta or {}).items():
+        if k in doc:
+            raise ModelError(f"model metadata key {k!r} is reserved")
+        doc[k] = v
+    if onnx:
+        _require_onnx()
+    with atomic_dir(out, force=force) as tmp:
+        state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+        save_file(state, str(tmp / _WEIGHTS))
+        (tmp / _META).write_text(json.dumps(doc, indent=1, sort_keys=True), encoding="utf-8")
+        if onnx:
+            export_onnx(model, tmp / "model.onnx")
+    return Path(out)
+
+
+def read_model_meta(path: str | Path) -> dict[str, Any]:
+    """``model.json`` of a model artefact directory, checked for format and layout."""
+    p = Path(path)
+    f = p / _META
+    if not p.is_dir() or not f.is_file():
+        raise ModelError(f"not a model directory (no {_META}): {p}")
+    try:
+        doc = json.loads(f.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as err:
+        raise ModelError(f"{f}: cannot read: {err}") from None
+    if doc.get("format") != MODEL_FORMAT:
+        raise ModelError(f"{p}: model format {doc.get('format')!r} is not supported (this is {MODEL_FORMAT})")
+    if doc.get("n_joints") != N_JOINTS:
+        raise ModelError(f"{p}: model is for {doc.get('n_joints')} joints, this arm has {N_JOINTS}")
+    if doc.get("input_layout") != list(INPUT_LAYOUT):
+        raise ModelError(f"{p}: model input layout {doc.get('input_layout')} differs from "
+                         f"{list(INPUT_LAYOUT)}")
+    return doc
+
+
+def load_model(path: str | Path, workflow: Workflow | None = None) -> NeuralModel:
+    """Load a model artefact directory; with ``workflow``, also check it is compatible."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    doc = read_model_meta(path)
+    try:
+        cfg = ModelConfig(hidden=tuple(doc["hidden"]), activation=doc["activation"],
+                          predict_velocity=doc["predict_velocity"],
+                          increment_target=doc["increment_target"])
+        nrm = doc["normalisation"]
+        model = NeuralModel(cfg, doc["Ts"], *(np.asarray(nrm[k]) for k in ("x_mean", "x_std", "y_mean", "y_std")))
+    except (KeyError, TypeError, ValueError) as err:
+        raise ModelError(f"{path}: malformed {_META}: {err}") from None
+    try:
+        state = load_file(str(Path(path) / _WEIGHTS))
+        model.load_state_dict(state, strict=True)
+    except (OSError, SafetensorError, RuntimeError) as err:
+        raise ModelError(f"{path}: weights do not match the architecture in {_META}: "
+                         f"{' '.join(str(err).split())[:200]}") from None
+    model.eval()
+    if workflow is not None:
+        model.check_compatible(workflow)
+    return model
+
+
+def _require_onnx() -> None:
+    try:
+        import onnx  # noqa: F401
+    except ImportError:
+        raise ModelError("ONNX export needs the optional 'onnx' package: pip install 'nmpc-arm[onnx]'") from None
+
+
+class _OnnxNets(nn.Module):
+    def __init__(self, model: NeuralModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.model.forward_norm(x)
+
+
+def export_onnx(model: NeuralModel, path: str | Path) -> Path:
+    """Export the four nets (normalised data, ``x (N, 4, 9) -> y (N, 4, n_out)``) as ONNX."""
+    _require_onnx()
+    x = torch.zeros((1, N_JOINTS, N_INPUTS), dtype=torch.float64)
+    try:
+        torch.onnx.export(_OnnxNets(model), (x,), str(path), input_names=["x"], output_names=["y"],
+                          dynamic_axes={"x": {0: "N"}, "y": {0: "N"}}, dynamo=False)
+    except Exception as err:  # torch.onnx raises several unrelated types
+        raise ModelError(f"ONNX export failed: {' '.join(str(err).split())[:200]}") from None
+    return Path(path)
