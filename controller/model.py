@@ -172,8 +172,8 @@ class NeuralModel(nn.Module):
         with torch.no_grad():
             for li, (w, b) in enumerate(zip(p.weights, p.biases)):
                 for i, lin in enumerate(linears):
-                    lin.weight.copy_(torch.as_tensor(w[i]))
-                    lin.bias.copy_(torch.as_tensor(b[i]))
+                    lin[li].weight.copy_(torch.as_tensor(w[i]))
+                    lin[li].bias.copy_(torch.as_tensor(b[i]))
 
     def predictor(self) -> FastPredictor:
         """The numpy fast path with the current weights."""

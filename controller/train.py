@@ -1,0 +1,368 @@
+"""Offline training of the prediction model (``nmpc train``).
+
+Pipeline: read the dataset, drop rows with non-finite values (a warning gives
+the count; the count is recorded in ``model.json``), split **by episode** into
+training and validation sets (``[train] val_fraction``, seeded), fit the
+normalisation statistics on the training rows, train the four nets, keep the
+weights with the lowest validation loss (early stopping after ``patience``
+epochs without improvement) and write the model artefact.
+
+Optimisers (``[train] optimizer``):
+
+* ``lm`` — Levenberg-Marquardt on each net separately (the nets are
+  independent): exact per-sample parameter Jacobian from
+  :meth:`nmpc.controller.fastpred.NetParams.jacobian`, damped Gauss-Newton step
+  ``(J^T J + mu I) d = -J^T e``, ``mu`` divided by 10 after an accepted step and
+  multiplied by 10 after a rejected one (MATLAB ``trainlm``'s schedule);
+* ``adam`` — torch Adam on mini-batches of ``batch_size``;
+* ``lbfgs`` — torch L-BFGS, full batch, strong-Wolfe line search.
+
+The loss is the mean squared error of the normalised targets.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from nmpc import NmpcError, __version__
+from nmpc.controller.fastpred import N_JOINTS, NetParams
+from nmpc.controller.model import NeuralModel, save_model
+from nmpc.data.artefact import check_output
+from nmpc.data.types import Transitions
+from nmpc.workflows.schema import ModelConfig, TrainConfig, Workflow, section_hash
+
+__all__ = [
+    "TrainError",
+    "load_transitions",
+    "split_by_episode",
+    "fit_normalisation",
+    "fit",
+    "evaluate",
+    "train",
+]
+
+_MU_MAX = 1e10
+
+
+class TrainError(NmpcError):
+    """Training data that cannot be used, or a training request that cannot run."""
+
+
+def load_transitions(path: str | Path) -> tuple[Transitions, str, int]:
+    """Read a dataset; returns (finite rows, file sha256, number of dropped non-finite rows)."""
+    from nmpc.data.dataset import read_dataset
+
+    ds = read_dataset(path)
+    frame = ds.frame
+    if len(frame) == 0:
+        raise TrainError(f"dataset {path} has no rows")
+    num = frame.drop(columns=["episode", "k"]).to_numpy(np.float64)
+    good = np.isfinite(num).all(axis=1)
+    dropped = int((~good).sum())
+    if dropped == len(frame):
+        raise TrainError(f"dataset {path}: all {dropped} rows have non-finite values")
+    if dropped:
+        warnings.warn(f"dataset {path}: dropped {dropped} of {len(frame)} rows with non-finite values",
+                      stacklevel=2)
+        frame = frame[good]
+    return ds.transitions() if not dropped else _frame_tr(frame), ds.sha256, dropped
+
+
+def _frame_tr(frame: Any) -> Transitions:
+    from nmpc.data.dataset import frame_to_transitions
+
+    return frame_to_transitions(frame.reset_index(drop=True))
+
+
+def split_by_episode(tr: Transitions, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Boolean masks (train, val): whole episodes, ``round(val_fraction * n)`` (at least 1) held out."""
+    eps = np.unique(tr.episode)
+    if eps.size < 2:
+        raise TrainError(f"need at least 2 episodes to hold one out for validation, dataset has {eps.size}")
+    n_val = min(eps.size - 1, max(1, int(round(val_fraction * eps.size))))
+    val_eps = np.random.default_rng(seed).permutation(eps)[:n_val]
+    val = np.isin(tr.episode, val_eps)
+    return ~val, val
+
+
+def fit_normalisation(tr: Transitions, cfg: ModelConfig) -> tuple[np.ndarray, ...]:
+    """(x_mean, x_std (4, 9), y_mean, y_std (4, n_out)) from training rows, physical units."""
+    def ms(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s = a.std(axis=0)
+        return a.mean(axis=0), np.where(s > 1e-12, s, 1.0)
+
+    vm, vs = ms(tr.V)
+    qm, qs = ms(tr.q)
+    dm, ds = ms(tr.dq)
+    x_mean = np.stack([np.concatenate([[vm[i]], qm, dm]) for i in range(N_JOINTS)])
+    x_std = np.stack([np.concatenate([[vs[i]], qs, ds]) for i in range(N_JOINTS)])
+    cols = [tr.q_next - tr.q if cfg.increment_target else tr.q_next]
+    if cfg.predict_velocity:
+        cols.append(tr.dq_next - tr.dq if cfg.increment_target else tr.dq_next)
+    stats = [ms(c) for c in cols]
+    y_mean = np.stack([s[0] for s in stats], axis=1)
+    y_std = np.stack([s[1] for s in stats], axis=1)
+    return x_mean, x_std, y_mean, y_std
+
+
+@dataclass
+class _Data:
+    x: np.ndarray   # (4, N, 9) normalised inputs
+    t: np.ndarray   # (4, N, O) normalised targets
+
+
+def _data(p: NetParams, tr: Transitions) -> _Data:
+    return _Data(p.inputs(tr.q, tr.dq, tr.V), p.targets(tr.q, tr.dq, tr.q_next, tr.dq_next))
+
+
+def _net_loss(p: NetParams, d: _Data) -> np.ndarray:
+    """Mean squared normalised error per net (4,)."""
+    return ((p.forward(d.x) - d.t) ** 2).mean(axis=(1, 2))
+
+
+class _Progress:
+    def __init__(self, total: int, quiet: bool) -> None:
+        self.bar = None
+        if not quiet:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+            self.bar = Progress(TextColumn("train"), BarColumn(), TextColumn("epoch {task.completed}/{task.total}"),
+                                TextColumn("{task.fields[msg]}"), TimeElapsedColumn(), TextColumn("ETA"),
+                                TimeRemainingColumn(), transient=False)
+            self.bar.start()
+            self.task = self.bar.add_task("train", total=total, msg="")
+
+    def update(self, epoch: int, train_loss: float, val_loss: float) -> None:
+        if self.bar is not None:
+            self.bar.update(self.task, completed=epoch, msg=f"loss {train_loss:.3e} val {val_loss:.3e}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def fit(model: NeuralModel, tr_train: Transitions, tr_val: Transitions, cfg: TrainConfig,
+        seed: int = 0, quiet: bool = True) -> dict[str, Any]:
+    """Train ``model`` in place (its normalisation must already be set); returns the history.
+
+    The weights of the epoch with the lowest validation loss are kept (per net
+    for ``lm``, whose nets are trained independently). History keys:
+    ``epochs``, ``best_epoch``, ``train_loss``, ``val_loss`` (lists), ``stopped_early``.
+    """
+    torch.manual_seed(seed)
+    p = model.params()
+    dtr, dva = _data(p, tr_train), _data(p, tr_val)
+    prog = _Progress(cfg.max_epochs, quiet)
+    try:
+        if cfg.optimizer == "lm":
+            hist = _fit_lm(model, p, dtr, dva, cfg, prog)
+        else:
+            hist = _fit_torch(model, dtr, dva, cfg, prog, seed)
+    finally:
+        prog.close()
+    return hist
+
+
+def _fit_lm(model: NeuralModel, p: NetParams, dtr: _Data, dva: _Data, cfg: TrainConfig,
+            prog: _Progress) -> dict[str, Any]:
+    theta = p.flat()
+    P = theta.shape[1]
+    mu = np.full(N_JOINTS, cfg.lm_mu)
+    loss = _net_loss(p, dtr)
+    best_val = _net_loss(p, dva)
+    best_theta = theta.copy()
+    best_epoch = np.zeros(N_JOINTS, dtype=int)
+    hist: dict[str, Any] = {"train_loss": [float(loss.mean())], "val_loss": [float(best_val.mean())]}
+    eye = np.eye(P)
+    epoch = 0
+    stale = 0
+    for epoch in range(1, cfg.max_epochs + 1):
+        y, J = p.jacobian(dtr.x)
+        n = J.shape[1] * J.shape[2]
+        J = J.reshape(N_JOINTS, n, P)
+        e = (y - dtr.t).reshape(N_JOINTS, n)
+        JtJ = J.transpose(0, 2, 1) @ J
+        g = np.einsum("inp,in->ip", J, e)
+        active = mu < _MU_MAX
+        improved = np.zeros(N_JOINTS, dtype=bool)
+        while active.any():
+            A = JtJ + mu[:, None, None] * eye
+            try:
+                step = np.linalg.solve(A, -g[..., None])[..., 0]
+            except np.linalg.LinAlgError:
+                mu = np.where(active, mu * 10.0, mu)
+                continue
+            cand = np.where((active & ~improved)[:, None], theta + step, theta)
+            pc = p.with_flat(cand)
+            lc = _net_loss(pc, dtr)
+            ok = active & ~improved & np.isfinite(lc) & (lc < loss)
+            theta = np.where(ok[:, None], cand, theta)
+            loss = np.where(ok, lc, loss)
+            mu = np.where(ok, np.maximum(mu / 10.0, 1e-20), mu)
+            improved |= ok
+            bad = active & ~improved
+            mu = np.where(bad, mu * 10.0, mu)
+            active = bad & (mu < _MU_MAX)
+        p = p.with_flat(theta)
+        vl = _net_loss(p, dva)
+        better = vl < best_val
+        best_val = np.where(better, vl, best_val)
+        best_theta = np.where(better[:, None], theta, best_theta)
+        best_epoch = np.where(better, epoch, best_epoch)
+        hist["train_loss"].append(float(loss.mean()))
+        hist["val_loss"].append(float(vl.mean()))
+        prog.update(epoch, float(loss.mean()), float(vl.mean()))
+        stale = 0 if better.any() else stale + 1
+        if stale >= cfg.patience or not improved.any() and (mu >= _MU_MAX).all():
+            break
+    model.load_params(p.with_flat(best_theta))
+    hist.update(epochs=epoch, best_epoch=best_epoch.tolist(), stopped_early=epoch < cfg.max_epochs,
+                best_val_loss=best_val.tolist())
+    return hist
+
+
+def _fit_torch(model: NeuralModel, dtr: _Data, dva: _Data, cfg: TrainConfig, prog: _Progress,
+               seed: int) -> dict[str, Any]:
+    xt = torch.as_tensor(dtr.x.transpose(1, 0, 2).copy())
+    tt = torch.as_tensor(dtr.t.transpose(1, 0, 2).copy())
+    xv = torch.as_tensor(dva.x.transpose(1, 0, 2).copy())
+    tv = torch.as_tensor(dva.t.transpose(1, 0, 2).copy())
+    params = list(model.nets.parameters())
+    gen = torch.Generator().manual_seed(seed)
+
+    def loss_on(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return ((model.forward_norm(x) - t) ** 2).mean()
+
+    if cfg.optimizer == "adam":
+        opt: torch.optim.Optimizer = torch.optim.Adam(params, lr=cfg.learning_rate)
+    else:
+        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=20, history_size=20, line_search_fn="strong_wolfe")
+    best = float("inf")
+    best_state = {k: v.clone() for k, v in model.nets.state_dict().items()}
+    best_epoch, stale, epoch = 0, 0, 0
+    hist: dict[str, Any] = {"train_loss": [], "val_loss": []}
+    n = xt.shape[0]
+    for epoch in range(1, cfg.max_epochs + 1):
+        if cfg.optimizer == "adam":
+            perm = torch.randperm(n, generator=gen)
+            for s in range(0, n, cfg.batch_size):
+                idx = perm[s:s + cfg.batch_size]
+                opt.zero_grad()
+                loss_on(xt[idx], tt[idx]).backward()
+                opt.step()
+        else:
+            def closure() -> torch.Tensor:
+                opt.zero_grad()
+                lo = loss_on(xt, tt)
+                lo.backward()
+                return lo
+
+            opt.step(closure)
+        with torch.no_grad():
+            tl = float(loss_on(xt, tt))
+            vl = float(loss_on(xv, tv))
+        if not np.isfinite(tl):
+            break
+        hist["train_loss"].append(tl)
+        hist["val_loss"].append(vl)
+        prog.update(epoch, tl, vl)
+        if vl < best:
+            best, best_epoch, stale = vl, epoch, 0
+            best_state = {k: v.clone() for k, v in model.nets.state_dict().items()}
+        else:
+            stale += 1
+            if stale >= cfg.patience:
+                break
+    model.nets.load_state_dict(best_state)
+    hist.update(epochs=epoch, best_epoch=best_epoch, stopped_early=epoch < cfg.max_epochs,
+                best_val_loss=best)
+    return hist
+
+
+def _rmse(err: np.ndarray) -> list[float]:
+    return np.sqrt((err ** 2).mean(axis=0)).tolist()
+
+
+def evaluate(p: NetParams, tr: Transitions, horizon: int = 5) -> dict[str, Any]:
+    """Held-out metrics per joint [rad]: one-step and ``horizon``-step recursive RMSE of the
+    model and of the baselines ``hold`` (q stays put) and ``velocity`` (q moves with the last dq)."""
+    Ts = p.Ts
+    qn, _ = p.predict(tr.q, tr.dq, tr.V)
+    out: dict[str, Any] = {
+        "n_samples": len(tr),
+        "one_step_rmse": {
+            "model": _rmse(qn - tr.q_next),
+            "hold": _rmse(tr.q - tr.q_next),
+            "velocity": _rmse(tr.q + Ts * tr.dq - tr.q_next),
+        },
+    }
+    # starts s with rows s..s+horizon-1 consecutive steps of one episode
+    n = len(tr)
+    if n >= horizon:
+        starts = np.arange(n - horizon + 1)
+        ok = np.ones(starts.size, dtype=bool)
+        for j in range(1, horizon):
+            ok &= (tr.episode[starts + j] == tr.episode[starts]) & (tr.k[starts + j] == tr.k[starts] + j)
+        starts = starts[ok]
+    else:
+        starts = np.zeros(0, dtype=int)
+    if starts.size:
+        q, dq = tr.q[starts], tr.dq[starts]
+        for j in range(horizon):
+            q, dq = p.predict(q, dq, tr.V[starts + j])
+        target = tr.q_next[starts + horizon - 1]
+        out[f"{horizon}_step_rmse"] = {
+            "model": _rmse(q - target),
+            "hold": _rmse(tr.q[starts] - target),
+            "velocity": _rmse(tr.q[starts] + horizon * Ts * tr.dq[starts] - target),
+        }
+        out[f"{horizon}_step_windows"] = int(starts.size)
+    return out
+
+
+def train(dataset_path: str | Path, workflow: Workflow, out: str | Path, seed: int | None = None,
+          force: bool = False, onnx: bool = False, quiet: bool = False) -> Path:
+    """Train the model of ``workflow`` on ``dataset_path`` and write the artefact directory ``out``.
+
+    ``seed`` defaults to ``[train] seed``. Returns ``out``. Raises :class:`NmpcError`
+    for an unusable dataset or an existing ``out`` without ``force``.
+    """
+    check_output(out, force)
+    seed = workflow.train.seed if seed is None else int(seed)
+    t0 = time.perf_counter()
+    tr, sha, dropped = load_transitions(dataset_path)
+    m_train, m_val = split_by_episode(tr, workflow.train.val_fraction, seed)
+    tr_train, tr_val = tr.select(m_train), tr.select(m_val)
+    if len(tr_train) < 2:
+        raise TrainError(f"dataset {dataset_path}: only {len(tr_train)} training rows")
+    torch.manual_seed(seed)
+    model = NeuralModel(workflow.model, workflow.Ts, *fit_normalisation(tr_train, workflow.model))
+    hist = fit(model, tr_train, tr_val, workflow.train, seed=seed, quiet=quiet)
+    metrics = evaluate(model.params(), tr_val)
+    meta = {
+        "train_config": workflow.train.model_dump(mode="json"),
+        "workflow": workflow.to_dict(),
+        "workflow_sha256": section_hash(workflow.model, workflow.train, workflow.Ts),
+        "seed": seed,
+        "package_version": __version__,
+        "dataset": {
+            "path": str(dataset_path),
+            "sha256": sha,
+            "rows": len(tr) + dropped,
+            "dropped_nonfinite_rows": dropped,
+            "train_rows": len(tr_train),
+            "val_rows": len(tr_val),
+            "val_episodes": np.unique(tr_val.episode).tolist(),
+        },
+        "history": hist,
+        "metrics": metrics,
+        "train_time_s": time.perf_counter() - t0,
+    }
+    return save_model(model, out, meta, force=force, onnx=onnx)
