@@ -1,0 +1,204 @@
+/* Physics of the NmpcArm plant: 4-DOF arm (DH chain of SPEC 1) driven by four
+ * armature-controlled DC motors through gears. Equations: README.md.
+ *
+ * Links 2-4 are line masses (slender rods, plus the tip payload lumped into
+ * link 4), so the whole inertia is described by one 3x3 coefficient matrix A
+ * that depends on the parameters only. The accelerations then need three
+ * sincos, four tanh and a 3x3 Cholesky solve per evaluation; nothing is
+ * allocated. */
+#define _GNU_SOURCE
+#include <math.h>
+#include <stddef.h>
+#include "model.h"
+
+void model_derive(const double *r, Derived *p)
+{
+    const double l[3] = {r[VR_l2], r[VR_l3], r[VR_l4]};
+    const double mp = r[VR_payload_mass];
+    /* zeroth, first and second mass moments of each body about its joint */
+    const double M0[3] = {r[VR_m2], r[VR_m3], r[VR_m4] + mp};
+    const double M1[3] = {r[VR_m2] * l[0] / 2, r[VR_m3] * l[1] / 2,
+                          r[VR_m4] * l[2] / 2 + mp * l[2]};
+    const double M2[3] = {r[VR_m2] * l[0] * l[0] / 3, r[VR_m3] * l[1] * l[1] / 3,
+                          r[VR_m4] * l[2] * l[2] / 3 + mp * l[2] * l[2]};
+    double F[3], S = 0.0; /* S: mass outboard of body a */
+    for (int a = 2; a >= 0; a--) {
+        F[a] = M1[a] + l[a] * S;
+        p->A[a][a] = M2[a] + l[a] * l[a] * S;
+        S += M0[a];
+    }
+    for (int a = 0; a < 3; a++) {
+        for (int b = a + 1; b < 3; b++) {
+            p->A[a][b] = p->A[b][a] = l[a] * F[b];
+        }
+        p->gF[a] = r[VR_g] * F[a];
+        p->l[a] = l[a];
+    }
+    const double rr = r[VR_r];
+    p->Ja = r[VR_Jm] / (rr * rr);
+    p->I1a = r[VR_I1] + p->Ja;
+    p->b = (r[VR_Bm] + r[VR_KE] * r[VR_KT] / r[VR_Ra]) / (rr * rr) + r[VR_Dv];
+    p->ku = r[VR_KT] / (r[VR_Ra] * rr);
+    p->Dd = r[VR_Dd];
+    p->inv_eps = 1.0 / r[VR_friction_eps];
+    p->V_max = r[VR_V_max];
+}
+
+/* ddq at state x = (q1..q4, dq1..dq4) and saturated voltages u. */
+void model_accel(const Derived *p, const double *x, const double *u, double *ddq)
+{
+    double s0, c0, s1, c1, s2, c2;
+    const double ph0 = x[1], ph1 = ph0 + x[2], ph2 = ph1 + x[3];
+    sincos(ph0, &s0, &c0);
+    sincos(ph1, &s1, &c1);
+    sincos(ph2, &s2, &c2);
+    const double w0 = x[5], w1 = w0 + x[6], w2 = w1 + x[7], wz = x[4];
+    const double (*A)[3] = p->A;
+
+    const double c01 = c0 * c1 + s0 * s1, s01 = s0 * c1 - c0 * s1;
+    const double c02 = c0 * c2 + s0 * s2, s02 = s0 * c2 - c0 * s2;
+    const double c12 = c1 * c2 + s1 * s2, s12 = s1 * c2 - c1 * s2;
+
+    const double Ac0 = A[0][0] * c0 + A[0][1] * c1 + A[0][2] * c2;
+    const double Ac1 = A[0][1] * c0 + A[1][1] * c1 + A[1][2] * c2;
+    const double Ac2 = A[0][2] * c0 + A[1][2] * c1 + A[2][2] * c2;
+    const double J = c0 * Ac0 + c1 * Ac1 + c2 * Ac2; /* sum of m rho^2 about z0 */
+    const double wz2 = wz * wz;
+    const double a01 = A[0][1] * s01, a02 = A[0][2] * s02, a12 = A[1][2] * s12;
+
+    /* generalized forces on the absolute link angles (Coriolis, centrifugal, gravity) */
+    const double h0 = a01 * w1 * w1 + a02 * w2 * w2 + wz2 * s0 * Ac0 + p->gF[0] * c0;
+    const double h1 = -a01 * w0 * w0 + a12 * w2 * w2 + wz2 * s1 * Ac1 + p->gF[1] * c1;
+    const double h2 = -a02 * w0 * w0 - a12 * w1 * w1 + wz2 * s2 * Ac2 + p->gF[2] * c2;
+
+    /* joint-space inertia of joints 2-4: L^T K L with K_ab = A_ab cos(ph_a - ph_b) */
+    const double K00 = A[0][0], K11 = A[1][1], K22 = A[2][2];
+    const double K01 = A[0][1] * c01, K02 = A[0][2] * c02, K12 = A[1][2] * c12;
+    const double R22 = K22, R12 = K12 + K22, R02 = K02 + K12 + K22;
+    const double m22 = R22 + p->Ja;
+    const double m12 = R12;
+    const double m02 = R02;
+    const double m11 = K11 + 2 * K12 + K22 + p->Ja;
+    const double m01 = K01 + K02 + K11 + 2 * K12 + K22;
+    const double m00 = K00 + 2 * (K01 + K02 + K12) + K11 + K22 + p->Ja;
+
+    double tau[4];
+    for (int i = 0; i < 4; i++) {
+        const double dq = x[4 + i];
+        tau[i] = p->ku * u[i] - p->b * dq - p->Dd * tanh(dq * p->inv_eps);
+    }
+    const double Jdot = -2.0 * (s0 * w0 * Ac0 + s1 * w1 * Ac1 + s2 * w2 * Ac2);
+    ddq[0] = (tau[0] - Jdot * wz) / (p->I1a + J);
+
+    const double b0 = tau[1] - (h0 + h1 + h2);
+    const double b1 = tau[2] - (h1 + h2);
+    const double b2 = tau[3] - h2;
+    /* Cholesky of the 3x3 SPD matrix */
+    const double L00 = sqrt(m00);
+    const double L10 = m01 / L00, L20 = m02 / L00;
+    const double L11 = sqrt(m11 - L10 * L10);
+    const double L21 = (m12 - L20 * L10) / L11;
+    const double L22 = sqrt(m22 - L20 * L20 - L21 * L21);
+    const double y0 = b0 / L00;
+    const double y1 = (b1 - L10 * y0) / L11;
+    const double y2 = (b2 - L20 * y0 - L21 * y1) / L22;
+    ddq[3] = y2 / L22;
+    ddq[2] = (y1 - L21 * ddq[3]) / L11;
+    ddq[1] = (y0 - L10 * ddq[2] - L20 * ddq[3]) / L00;
+}
+
+static void saturate(const Derived *p, const double *V, double *u)
+{
+    for (int i = 0; i < 4; i++) {
+        u[i] = V[i] > p->V_max ? p->V_max : (V[i] < -p->V_max ? -p->V_max : V[i]);
+    }
+}
+
+void model_outputs(const Derived *p, ModelData *d)
+{
+    double *r = d->r;
+    double u[4], x[8];
+    for (int i = 0; i < 4; i++) {
+        x[i] = r[VR_q1 + i];
+        x[4 + i] = r[VR_dq1 + i];
+    }
+    saturate(p, &r[VR_V1], u);
+    model_accel(p, x, u, &r[VR_ddq1]);
+    const double ph0 = x[1], ph1 = ph0 + x[2], ph2 = ph1 + x[3];
+    const double rho = p->l[0] * cos(ph0) + p->l[1] * cos(ph1) + p->l[2] * cos(ph2);
+    r[VR_ee_x] = cos(x[0]) * rho;
+    r[VR_ee_y] = sin(x[0]) * rho;
+    r[VR_ee_z] = p->l[0] * sin(ph0) + p->l[1] * sin(ph1) + p->l[2] * sin(ph2);
+}
+
+/* Advance the state by h seconds with n equal RK4 sub-steps of at most solver_step. */
+void model_do_step(const Derived *p, ModelData *d, double h, double solver_step)
+{
+    double *r = d->r;
+    double u[4], x[8], xt[8], k1[4], k2[4], k3[4], k4[4];
+    if (h > 0.0) {
+        long n = (long)ceil(h / solver_step - 1e-9);
+        if (n < 1) n = 1;
+        const double dt = h / (double)n, hdt = 0.5 * dt, sdt = dt / 6.0;
+        saturate(p, &r[VR_V1], u);
+        for (int i = 0; i < 4; i++) {
+            x[i] = r[VR_q1 + i];
+            x[4 + i] = r[VR_dq1 + i];
+        }
+        for (long s = 0; s < n; s++) {
+            /* k for q is the velocity, for dq the acceleration */
+            model_accel(p, x, u, k1);
+            for (int i = 0; i < 4; i++) {
+                xt[i] = x[i] + hdt * x[4 + i];
+                xt[4 + i] = x[4 + i] + hdt * k1[i];
+            }
+            double v2[4], v3[4], v4[4];
+            for (int i = 0; i < 4; i++) v2[i] = xt[4 + i];
+            model_accel(p, xt, u, k2);
+            for (int i = 0; i < 4; i++) {
+                xt[i] = x[i] + hdt * v2[i];
+                xt[4 + i] = x[4 + i] + hdt * k2[i];
+            }
+            for (int i = 0; i < 4; i++) v3[i] = xt[4 + i];
+            model_accel(p, xt, u, k3);
+            for (int i = 0; i < 4; i++) {
+                xt[i] = x[i] + dt * v3[i];
+                xt[4 + i] = x[4 + i] + dt * k3[i];
+            }
+            for (int i = 0; i < 4; i++) v4[i] = xt[4 + i];
+            model_accel(p, xt, u, k4);
+            for (int i = 0; i < 4; i++) {
+                x[i] += sdt * (x[4 + i] + 2.0 * v2[i] + 2.0 * v3[i] + v4[i]);
+                x[4 + i] += sdt * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+            }
+        }
+        for (int i = 0; i < 4; i++) {
+            r[VR_q1 + i] = x[i];
+            r[VR_dq1 + i] = x[4 + i];
+        }
+        d->time += h;
+    }
+    model_outputs(p, d);
+}
+
+/* 0 if value is acceptable for parameter vr, else 1 with a reason. */
+int model_check_parameter(int vr, double value, const char **why)
+{
+    if (!isfinite(value)) {
+        *why = "is not finite";
+        return 1;
+    }
+    switch (vr) {
+    case VR_Ra: case VR_r: case VR_friction_eps: case VR_solver_step:
+    case VR_l2: case VR_l3: case VR_l4:
+        if (!(value > 0.0)) { *why = "must be > 0"; return 1; }
+        break;
+    case VR_payload_mass: case VR_m2: case VR_m3: case VR_m4: case VR_I1:
+    case VR_Jm: case VR_Bm: case VR_Dv: case VR_Dd: case VR_V_max:
+        if (value < 0.0) { *why = "must be >= 0"; return 1; }
+        break;
+    default:
+        break;
+    }
+    return 0;
+}
