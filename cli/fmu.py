@@ -1,5 +1,74 @@
-"""`nmpc fmu build|info|validate` (to be implemented)."""
+"""``nmpc fmu build|info|validate``: build, inspect and validate the plant FMU."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
 
 import typer
 
+from nmpc.cli._common import console, err_console, handle_errors
+
+__all__ = ["app"]
+
 app = typer.Typer(help="Build, inspect and validate the plant FMU.", no_args_is_help=True)
+
+
+def _default_fmu(fmu: Optional[Path]) -> Path:
+    if fmu is not None:
+        return fmu
+    from nmpc.plant_fmu.build import ensure_fmu
+
+    return ensure_fmu()
+
+
+@app.command("build")
+@handle_errors
+def _build(
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Directory for NmpcArm.fmu [default: the cache]."),
+    force: bool = typer.Option(False, "--force", help="Rebuild / overwrite an existing FMU."),
+) -> None:
+    """Compile the plant FMU; the last line printed is the path of the .fmu file."""
+    from nmpc.plant_fmu.build import build_fmu
+
+    path = build_fmu(out, force=force)
+    typer.echo(str(path))
+
+
+@app.command("info")
+@handle_errors
+def _info(
+    fmu: Optional[Path] = typer.Argument(None, help="FMU file [default: the cached build]."),
+) -> None:
+    """List the FMU's variables: name, causality, variability, start, unit."""
+    from rich.table import Table
+
+    from nmpc.plant_fmu.info import fmu_variables
+
+    path = _default_fmu(fmu)
+    table = Table(title=str(path))
+    for col in ("name", "causality", "variability", "start", "unit"):
+        table.add_column(col)
+    for v in fmu_variables(path):
+        table.add_row(v["name"], v["causality"], v["variability"], v["start"], v["unit"])
+    console.print(table)
+
+
+@app.command("validate")
+@handle_errors
+def _validate(
+    fmu: Optional[Path] = typer.Argument(None, help="FMU file [default: the cached build]."),
+) -> None:
+    """Run fmpy's validation; exit code 1 if it reports any problem."""
+    from nmpc.plant_fmu.info import validate
+
+    path = _default_fmu(fmu)
+    problems = validate(path)
+    for p in problems:
+        err_console.print(f"problem: {p}", markup=False, highlight=False)
+    if problems:
+        err_console.print(f"{path}: {len(problems)} problem(s)", markup=False, highlight=False)
+        raise typer.Exit(1)
+    console.print(f"{path}: no problems found", markup=False, highlight=False)
+
+
