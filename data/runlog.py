@@ -74,7 +74,7 @@ __all__ = [
 METADATA_NAME = "nmpc.run"
 _END_NAME = "nmpc.run.end"
 SCENE_TOPIC = "/scene"
-EVENT_PARAM_CHANGE = "param_change"
+EVENT_PARAM_CHANGE = "parameter_change"
 EVENT_PAYLOAD_CHANGE = "payload_change"
 EVENT_SOLVER_FALLBACK = "solver_fallback"
 _FRAME = "world"
@@ -168,7 +168,7 @@ TOPICS: dict[str, dict[str, Any]] = {
         "nmpc.Event",
         {
             "t": _T,
-            "kind": {"type": "string", "description": "param_change, payload_change, solver_fallback, ..."},
+            "kind": {"type": "string", "description": "parameter_change, payload_change, solver_fallback, ..."},
             "detail": {"type": "object", "description": "event parameters (SI units)"},
         },
     ),
@@ -332,7 +332,7 @@ class RunWriter:
         })
 
     def event(self, t: float, kind: str, detail: dict[str, Any] | None = None) -> None:
-        """``/events``: ``param_change``/``payload_change`` (detail: the parameters set) or
+        """``/events``: ``parameter_change``/``payload_change`` (detail: the parameters set) or
         ``solver_fallback`` (detail: reason); detail must be JSON-able."""
         try:
             json.dumps(detail or {})
@@ -355,6 +355,7 @@ class RunWriter:
         self._seq[SCENE_TOPIC] = 0
         self._trace: list[list[float]] = []
         self._trace_id = 0
+        self._last_arm_ns = -1
         try:
             wf = json.loads(self.metadata.get("workflow", "{}"))
         except json.JSONDecodeError as err:
@@ -409,8 +410,10 @@ class RunWriter:
 
     def scene(self, t: float, link_points: Any) -> None:
         """Move the arm in the Foxglove scene: link points (5,3) [m]. :meth:`plant_state`
-        already does this; call it only for postures not logged as a state sample."""
-        self._scene_arm(t, np.asarray(_floats(link_points, (5, 3), "link_points")))
+        already does this; a call for the time of the last state sample is ignored."""
+        pts = np.asarray(_floats(link_points, (5, 3), "link_points"))
+        if _ns(t) != self._last_arm_ns:
+            self._scene_arm(t, pts)
 
     def _scene_arm(self, t: float, links: np.ndarray) -> None:
         from foxglove_schemas_protobuf.Color_pb2 import Color
@@ -421,6 +424,7 @@ class RunWriter:
         from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 
         ns = _ns(t)
+        self._last_arm_ns = ns
         pts = [Point3(x=p[0], y=p[1], z=p[2]) for p in links.tolist()]
         line = LinePrimitive(type=LinePrimitive.LINE_STRIP, thickness=0.05, points=pts,
                              color=Color(r=0.3, g=0.3, b=0.3, a=1.0))
