@@ -173,6 +173,8 @@ class OnlineConfig(_Section):
     steps_per_update: int = Field(5, ge=0, description="gradient steps per control step [-]")
     replay: int = Field(0, ge=0, description="offline samples mixed into each update [-]")
     guard: bool = Field(True, description="reject an update that worsens the window loss")
+    method: Literal["gd", "lm"] = Field("gd", description="gradient descent or damped Gauss-Newton steps")
+    damping: float = Field(1e-2, gt=0.0, description="Gauss-Newton damping per sample ('lm') [-]")
 
 
 class ControllerConfig(_Section):
@@ -187,6 +189,9 @@ class ControllerConfig(_Section):
     DO_min: float = 0.0
     DO_max: float = Field(1.2, description="obstacle normalisation range max [m]")
     smooth_delta: float = Field(1e-4, ge=0.0, description="smooth-norm delta in D_P [m]")
+    softmin_sharpness: float = Field(
+        200.0, gt=0.0, description="sharpness kappa of the smooth min in the D_O cost [1/m]"
+    )
     link_radius: float = Field(0.025, ge=0.0, description="capsule radius of the links [m]")
     hard_clearance: bool = Field(True, description="enforce D_O >= min_clearance")
     min_clearance: float = Field(0.02, ge=0.0, description="hard clearance bound [m]")
