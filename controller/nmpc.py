@@ -1,0 +1,219 @@
+"""The NMPC block: measurement (t, q, dq) -> joint voltages (paper §3, §5).
+
+Decision variables are the voltages V(k..k+Nc-1) (``Nc * 4`` values, volts);
+V(k+Nc..k+Np-1) repeat the last one. Each step predicts the Np postures with the
+current :class:`~nmpc.controller.predictors.Predictor`, minimises cost eq. 10
+subject to eq. 12-13 and the hard clearance (:mod:`nmpc.controller.cost`) with
+the dedicated SQP or SLSQP (:mod:`nmpc.controller.solver`), warm-started from
+the last solution shifted by one step, and applies V(k).
+
+A solve that raises, returns non-finite values or fails in the QP never
+propagates: the block applies a safe input instead (the last good solution
+shifted by one step, clipped; before any good solution a velocity-damping
+input), sets ``fallback`` and counts it in :attr:`NMPC.fallbacks`.
+
+``predictor`` is a plain attribute: the online learner's loop assigns the
+updated predictor between steps.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from nmpc import NmpcError
+from nmpc.controller.cost import NmpcCost
+from nmpc.controller.geometry import Arm, Spheres, link_points
+from nmpc.controller.predictors import Predictor
+from nmpc.controller.solver import SolveResult, solve_slsqp, solve_sqp
+
+__all__ = ["StepResult", "NMPC"]
+
+
+@dataclass
+class StepResult:
+    """What one control step decided and predicted.
+
+    ``V`` (4,) [V] is applied now; ``status`` is ``"ok"`` (solution used, constraints
+    met), ``"infeasible"`` (solution used, predicted constraint violation
+    ``max_violation`` > 1e-6) or ``"fallback"`` (safe input; ``solver_status`` says
+    why). ``predicted_q`` (4,) is the one-step prediction q(k+1) [rad]; ``q_pred``,
+    ``dq_pred`` (Np, 4), ``ee_pred``, ``ref`` (Np, 3) [m], ``D_P`` and the true-min
+    ``D_O`` (Np,) [m] are the horizon at the solution.
+    """
+
+    V: np.ndarray
+    V_seq: np.ndarray
+    cost: float
+    status: str
+    solver_status: str
+    iterations: int
+    solve_time_s: float
+    converged: bool
+    fallback: bool
+    max_violation: float
+    predicted_q: np.ndarray | None
+    q_pred: np.ndarray | None
+    dq_pred: np.ndarray | None
+    ee_pred: np.ndarray | None
+    ref: np.ndarray
+    D_P: np.ndarray | None
+    D_O: np.ndarray | None
+
+
+class NMPC:
+    """Neuro-NMPC (or oracle-NMPC) for path tracking with obstacle avoidance.
+
+    Parameters
+    ----------
+    cfg : ControllerConfig
+        Horizons, weights, bounds, solver.
+    path : object with ``reference(t)`` (or ``position(t)``) -> (..., 3) [m]
+        The moving reference point.
+    obstacles : Spheres or sequence of workflow ``Obstacle`` entries
+    predictor : Predictor
+        Must have ``Ts`` equal to ``Ts``.
+    Ts : float
+        Sampling time [s].
+    arm : Arm, optional
+        Kinematics (link lengths) known to the controller; default the SPEC lengths
+        with ``cfg.link_radius``.
+    """
+
+    def __init__(
+        self,
+        cfg: object,
+        path: object,
+        obstacles: Spheres | Sequence[object],
+        predictor: Predictor,
+        Ts: float,
+        arm: Arm | None = None,
+    ):
+        if not (isinstance(Ts, (int, float)) and Ts > 0 and math.isfinite(Ts)):
+            raise NmpcError("Ts must be a positive number of seconds")
+        self.cfg = cfg
+        self.Ts = float(Ts)
+        self.Np = int(cfg.Np)  # type: ignore[attr-defined]
+        self.Nc = int(cfg.Nc)  # type: ignore[attr-defined]
+        self.arm = arm if arm is not None else Arm(link_radius=float(cfg.link_radius))  # type: ignore[attr-defined]
+        self.obstacles = obstacles if isinstance(obstacles, Spheres) else Spheres.from_config(list(obstacles))
+        self._ref = getattr(path, "reference", None) or getattr(path, "position")
+        self.path = path
+        self.cost = NmpcCost(cfg, self.arm, self.obstacles)
+        vmax = float(cfg.V_max)  # type: ignore[attr-defined]
+        self.lb = np.full(4 * self.Nc, -vmax)
+        self.ub = np.full(4 * self.Nc, vmax)
+        self._hold = np.minimum(np.arange(self.Np), self.Nc - 1)
+        self.predictor = predictor
+        self.reset()
+
+    @property
+    def predictor(self) -> Predictor:
+        """The prediction model used from the next step on."""
+        return self._predictor
+
+    @predictor.setter
+    def predictor(self, p: Predictor) -> None:
+        if abs(float(p.Ts) - self.Ts) > 1e-9 * self.Ts:
+            raise NmpcError(f"predictor sampling time {p.Ts} s differs from the controller's Ts = {self.Ts} s")
+        self._predictor = p
+
+    def reset(self, q: np.ndarray | None = None, dq: np.ndarray | None = None) -> None:
+        """Forget the warm start and the counters (``q``, ``dq`` accepted for the common interface)."""
+        self._u_prev = np.zeros(4 * self.Nc)
+        self._u_good: np.ndarray | None = None
+        self.steps = 0
+        self.fallbacks = 0
+
+    # -- helpers ---------------------------------------------------------------
+    def expand(self, u: np.ndarray) -> np.ndarray:
+        """Decision vector (Nc*4,) -> full input sequence (Np, 4) [V]."""
+        return u.reshape(self.Nc, 4)[self._hold]
+
+    def _map_jac(self, J: np.ndarray) -> np.ndarray:
+        """(Np, 4, Np, 4) d/dV -> (Np, 4, Nc*4) d/du: held steps add up."""
+        Nc = self.Nc
+        out = np.empty(J.shape[:2] + (Nc, 4))
+        out[:, :, : Nc - 1] = J[:, :, : Nc - 1]
+        out[:, :, Nc - 1] = J[:, :, Nc - 1 :].sum(axis=2)
+        return out.reshape(J.shape[0], 4, 4 * Nc)
+
+    def _shift(self, u: np.ndarray) -> np.ndarray:
+        U = u.reshape(self.Nc, 4)
+        return np.concatenate([U[1:], U[-1:]]).ravel() if self.Nc > 1 else u.copy()
+
+    def _damping(self, dq: np.ndarray) -> np.ndarray:
+        gain = float(self.cfg.V_max) / math.radians(float(self.cfg.dq_max_deg_s))  # type: ignore[attr-defined]
+        return np.clip(-gain * dq, self.lb[:4], self.ub[:4])
+
+    # -- the step --------------------------------------------------------------
+    def step(self, t: float, q: np.ndarray, dq: np.ndarray) -> StepResult:
+        """Voltages for the measurement ``q`` [rad], ``dq`` [rad/s] at time ``t`` [s]. Never raises
+        on a solver failure (falls back, see the module docstring)."""
+        q = np.asarray(q, dtype=float).reshape(4)
+        dq = np.asarray(dq, dtype=float).reshape(4)
+        ref = np.asarray(self._ref(t + self.Ts * np.arange(1, self.Np + 1)), dtype=float)
+        pred = self._predictor
+        last: dict[str, np.ndarray] = {}
+
+        def evaluate(u: np.ndarray, jac: bool):
+            V = self.expand(u)
+            if jac:
+                qp, dqp, dQ, dD = pred.rollout_jac(q, dq, V)
+                ev = self.cost.evaluate(qp, dqp, ref, self._map_jac(dQ), self._map_jac(dD))
+            else:
+                qp, dqp = pred.rollout(q, dq, V)
+                ev = self.cost.evaluate(qp, dqp, ref)
+            last["u"], last["q"], last["dq"] = u, qp, dqp
+            return ev
+
+        u0 = np.clip(self._shift(self._u_prev), self.lb, self.ub)
+        solver = solve_slsqp if getattr(self.cfg, "solver", "sqp") == "slsqp" else solve_sqp
+        t0 = time.perf_counter()
+        res: SolveResult | None = None
+        reason = ""
+        try:
+            res = solver(evaluate, u0, self.lb, self.ub, max_iter=int(self.cfg.max_iter), tol=float(self.cfg.tol))  # type: ignore[attr-defined]
+            if not (np.all(np.isfinite(res.u)) and math.isfinite(res.f)):
+                reason = "non_finite"
+            elif res.status in ("qp_failed", "non_finite"):
+                reason = res.status
+        except Exception as err:  # a broken model or solver must not stop the loop
+            reason = f"error: {type(err).__name__}: {err}"
+        solve_time = time.perf_counter() - t0
+        self.steps += 1
+        if reason:
+            self.fallbacks += 1
+            if self._u_good is not None:
+                u = np.clip(self._shift(self._u_good), self.lb, self.ub)
+                V_seq = u.reshape(self.Nc, 4)
+                self._u_good = u
+            else:
+                V_seq = np.tile(self._damping(dq), (self.Nc, 1))
+                u = V_seq.ravel()
+            self._u_prev = u
+            return StepResult(
+                V=V_seq[0].copy(), V_seq=V_seq.copy(), cost=float("nan"), status="fallback", solver_status=reason,
+                iterations=res.iterations if res is not None else 0, solve_time_s=solve_time, converged=False,
+                fallback=True, max_violation=float("nan"), predicted_q=None, q_pred=None, dq_pred=None,
+                ee_pred=None, ref=ref, D_P=None, D_O=None,
+            )
+        assert res is not None
+        u = res.u
+        if last.get("u") is None or not np.array_equal(last["u"], u):
+            evaluate(u, False)
+        qp, dqp = last["q"], last["dq"]
+        self._u_prev = u.copy()
+        self._u_good = u.copy()
+        V_seq = u.reshape(self.Nc, 4)
+        return StepResult(
+            V=V_seq[0].copy(), V_seq=V_seq.copy(), cost=float(res.f),
+            status="ok" if res.max_violation <= 1e-6 else "infeasible", solver_status=res.status,
+            iterations=res.iterations, solve_time_s=solve_time, converged=res.converged, fallback=False,
+            max_violation=res.max_violation, predicted_q=qp[0].copy(), q_pred=qp.copy(), dq_pred=dqp.copy(),
+            ee_pred=link_points(qp, self.arm)[:, 3].copy(), ref=ref, D_P=res.ev.D_P.copy(), D_O=res.ev.D_O.copy(),
+        )
