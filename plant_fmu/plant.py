@@ -113,6 +113,12 @@ class Plant:
         missing = [n for n in (*_Q, *_DQ, *_DDQ, *_EE, *_V, *_Q0, *_DQ0) if n not in self._vr]
         if missing:
             raise PlantError(f"{path} lacks the variables {', '.join(missing)}")
+        self._params: dict[str, float] = {n: self._start[n] for n in PARAMETER_NAMES if n in self._start}
+        base = dict(params or {})
+        base.setdefault("solver_step", solver_step)
+        self._check_names(base)
+        self._params.update({k: float(v) for k, v in base.items()})
+        self._closed = True  # until the instance exists
         self._tmp = tempfile.mkdtemp(prefix="nmpc-plant-")
         try:
             with zipfile.ZipFile(path) as zf:
@@ -142,14 +148,9 @@ class Plant:
         self._out = np.zeros(self._n_out)
         self._out_ptr = self._out.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
         self._states: weakref.WeakSet[PlantState] = weakref.WeakSet()
-        self._params: dict[str, float] = {n: self._start[n] for n in PARAMETER_NAMES if n in self._start}
         self._t = 0.0
-        self._closed = False
         self._initialized = False
-        base = dict(params or {})
-        base.setdefault("solver_step", solver_step)
-        self._check_names(base)
-        self._params.update({k: float(v) for k, v in base.items()})
+        self._closed = False
 
     # -- helpers -----------------------------------------------------------
     def _check_names(self, params: dict[str, float]) -> None:
