@@ -154,6 +154,28 @@ class NetParams:
                 delta = (delta @ self.weights[li][:, None]) * (1.0 - acts[li] ** 2)[:, :, None, :]
         return y, np.concatenate(blocks[::-1], axis=-1)
 
+    def loss_grad(self, x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-net mean squared error (4,) on (x, t) and its gradient (4, P) w.r.t. :meth:`flat` (backprop)."""
+        acts = [x]
+        a = x
+        last = len(self.weights) - 1
+        for li, (w, b) in enumerate(zip(self.weights, self.biases)):
+            a = a @ w.transpose(0, 2, 1) + b[:, None, :]
+            if li < last:
+                a = np.tanh(a)
+                acts.append(a)
+        e = a - t
+        n = e.shape[1] * e.shape[2]
+        loss = (e * e).sum(axis=(1, 2)) / n
+        delta = e * (2.0 / n)                                  # (4, N, out)
+        blocks: list[np.ndarray] = []
+        for li in range(last, -1, -1):
+            blocks.append(delta.sum(axis=1))
+            blocks.append((delta.transpose(0, 2, 1) @ acts[li]).reshape(N_JOINTS, -1))
+            if li > 0:
+                delta = (delta @ self.weights[li]) * (1.0 - acts[li] ** 2)
+        return loss, np.concatenate(blocks[::-1], axis=1)
+
     def predict(self, q: np.ndarray, dq: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One step in physical units: (N, 4) -> q_next, dq_next (N, 4)."""
         q = np.atleast_2d(np.asarray(q, dtype=np.float64))

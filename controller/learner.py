@@ -132,17 +132,16 @@ class OnlineLearner:
         p = p_old
         P = theta.shape[1]
         for _ in range(cfg.steps_per_update):
-            y, J = p.jacobian(x)
-            n = J.shape[1] * J.shape[2]
-            J = J.reshape(N_JOINTS, n, P)
-            e = (y - t).reshape(N_JOINTS, n)
-            g = np.einsum("inp,in->ip", J, e)
             if cfg.method == "lm":
+                y, J = p.jacobian(x)
+                n = J.shape[1] * J.shape[2]
+                J = J.reshape(N_JOINTS, n, P)
+                g = np.einsum("inp,in->ip", J, (y - t).reshape(N_JOINTS, n))
                 A = J.transpose(0, 2, 1) @ J
                 A[:, np.arange(P), np.arange(P)] += cfg.damping * n
                 step = -cfg.learning_rate * np.linalg.solve(A, g[..., None])[..., 0]
             else:
-                step = -cfg.learning_rate * (2.0 / n) * g
+                step = -cfg.learning_rate * p.loss_grad(x, t)[1]
             theta = theta + step
             p = p.with_flat(theta)
         loss1 = ((p.forward(xw) - tw) ** 2).mean(axis=(1, 2))

@@ -96,10 +96,10 @@ class CollectConfig(_Section):
     episodes: int = Field(40, ge=1, description="number of episodes [-]")
     steps_per_episode: int = Field(250, ge=2, description="sampling steps per episode [-]")
     q_low_deg: tuple[float, float, float, float] = Field(
-        (-90.0, -30.0, -150.0, -150.0), description="lower edge of the safe joint box [deg]"
+        (-60.0, -20.0, -160.0, -140.0), description="lower edge of the safe joint box [deg]"
     )
     q_high_deg: tuple[float, float, float, float] = Field(
-        (90.0, 120.0, 30.0, 60.0), description="upper edge of the safe joint box [deg]"
+        (60.0, 130.0, 10.0, 70.0), description="upper edge of the safe joint box [deg]"
     )
     edge_margin_deg: float = Field(
         10.0, ge=0.0, description="inner margin of the box: start postures and targets stay inside it [deg]"
@@ -111,7 +111,7 @@ class CollectConfig(_Section):
         6.0, ge=0.0, description="max amplitude of the pseudo-random voltage steps [V]"
     )
     amplitude_hold_steps: float = Field(
-        12.0, ge=1.0, description="mean number of steps the step amplitude is held [steps]"
+        12.0, ge=1.0, description="mean number of steps the activity level is held [steps]"
     )
     hold_probability: float = Field(
         0.3, ge=0.0, le=1.0, description="probability that a random step keeps its last value [-]"
@@ -169,8 +169,8 @@ class OnlineConfig(_Section):
 
     enabled: bool = True
     learning_rate: float = Field(0.05, gt=0.0, description="gradient step size [-]")
-    window: int = Field(20, ge=1, description="newest samples in the sliding window [-]")
-    steps_per_update: int = Field(5, ge=0, description="gradient steps per control step [-]")
+    window: int = Field(40, ge=1, description="newest samples in the sliding window [-]")
+    steps_per_update: int = Field(3, ge=0, description="gradient steps per control step [-]")
     replay: int = Field(0, ge=0, description="offline samples mixed into each update [-]")
     guard: bool = Field(True, description="reject an update that worsens the window loss")
     method: Literal["gd", "lm"] = Field("gd", description="gradient descent or damped Gauss-Newton steps")

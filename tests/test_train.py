@@ -1,0 +1,130 @@
+"""Offline training on a small dataset from `nmpc collect` (paper workflow, cut down), and `nmpc train`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from nmpc.cli.main import app
+from nmpc.controller.model import load_model, read_model_meta
+from nmpc.controller.train import train
+
+from test_model_data import make_dataset, small_workflow
+
+torch.set_num_threads(1)
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_dataset(tmp_path_factory.mktemp("data") / "small.parquet")
+
+
+@pytest.fixture(scope="module")
+def trained(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return train(dataset, small_workflow(), tmp_path_factory.mktemp("m") / "model", seed=3, quiet=True)
+
+
+def test_training_beats_trivial_baselines(trained: Path) -> None:
+    meta = read_model_meta(trained)
+    for key in ("one_step_rmse", "5_step_rmse"):
+        r = {k: np.asarray(v) for k, v in meta["metrics"][key].items()}
+        assert r["model"].shape == (4,)
+        # at least 10x better than "q stays put" and "q moves with the last velocity", every joint
+        assert np.all(r["model"] < 0.1 * r["hold"]), (key, r)
+        assert np.all(r["model"] < 0.1 * r["velocity"]), (key, r)
+    # held-out episodes really are held out
+    assert meta["dataset"]["val_rows"] > 0 and meta["dataset"]["train_rows"] > meta["dataset"]["val_rows"]
+    assert meta["seed"] == 3 and len(meta["dataset"]["sha256"]) == 64
+
+
+def test_metrics_recomputed_from_loaded_model(trained: Path, dataset: Path) -> None:
+    """The recorded one-step RMSE equals an independent torch evaluation on the held-out episodes."""
+    from nmpc.data.dataset import read_dataset
+
+    meta = read_model_meta(trained)
+    m = load_model(trained, small_workflow())
+    tr = read_dataset(dataset).transitions()
+    val = tr.select(np.isin(tr.episode, meta["dataset"]["val_episodes"]))
+    with torch.no_grad():
+        qn, _ = m(torch.as_tensor(val.q), torch.as_tensor(val.dq), torch.as_tensor(val.V))
+    rmse = np.sqrt(((qn.numpy() - val.q_next) ** 2).mean(axis=0))
+    np.testing.assert_allclose(meta["metrics"]["one_step_rmse"]["model"], rmse, rtol=1e-9)
+
+
+@pytest.mark.parametrize("opt", ["adam", "lbfgs"])
+def test_torch_optimisers_learn(opt: str, dataset: Path, tmp_path: Path) -> None:
+    wf = small_workflow(max_epochs=8)
+    wf = wf.model_copy(update={"train": wf.train.model_copy(update={"optimizer": opt, "batch_size": 64})})
+    meta = read_model_meta(train(dataset, wf, tmp_path / opt, quiet=True))
+    r = meta["metrics"]["one_step_rmse"]
+    assert np.all(np.asarray(r["model"]) < 0.5 * np.asarray(r["hold"]))
+    assert meta["history"]["val_loss"][-1] < meta["history"]["val_loss"][0]
+
+
+def test_training_is_deterministic(dataset: Path, tmp_path: Path) -> None:
+    wf = small_workflow(max_epochs=3)
+    a = read_model_meta(train(dataset, wf, tmp_path / "a", seed=5, quiet=True))
+    b = read_model_meta(train(dataset, wf, tmp_path / "b", seed=5, quiet=True))
+    assert a["metrics"] == b["metrics"]
+
+
+def test_cli_train_writes_model_and_refuses_overwrite(dataset: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "wf.toml"
+    cfg.write_text('extends = "paper"\n[train]\nmax_epochs = 2\n', encoding="utf-8")
+    out = tmp_path / "models" / "m"
+    r = runner.invoke(app, ["train", str(dataset), "--config", str(cfg), "--out", str(out), "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert (out / "model.json").is_file() and (out / "weights.safetensors").is_file()
+    r = runner.invoke(app, ["train", str(dataset), "--config", str(cfg), "--out", str(out), "--quiet"])
+    assert r.exit_code == 2 and "exists" in r.stderr and "--force" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    r = runner.invoke(app, ["train", str(dataset), "--config", str(cfg), "--out", str(out), "--force"])
+    assert r.exit_code == 0, r.output
+    assert "5-step" in r.stdout
+
+
+def _write_table(path: Path, table: pa.Table) -> Path:
+    pq.write_table(table, path)
+    return path
+
+
+def test_cli_bad_datasets(dataset: Path, tmp_path: Path) -> None:
+    table = pq.read_table(dataset)
+    cases = {
+        "missing": (tmp_path / "nope.parquet", "not found"),
+        "empty": (_write_table(tmp_path / "empty.parquet", table.slice(0, 0)), "no rows"),
+        "columns": (_write_table(tmp_path / "cols.parquet", table.drop_columns(["dq3"])), "missing ['dq3']"),
+        "garbage": (tmp_path / "junk.parquet", "Parquet"),
+    }
+    cases["garbage"][0].write_bytes(b"not a parquet file at all")
+    for name, (path, msg) in cases.items():
+        r = runner.invoke(app, ["train", str(path), "--out", str(tmp_path / f"m_{name}"), "--quiet"])
+        assert r.exit_code == 2, (name, r.output)
+        assert r.stderr.startswith("error: ") and msg in r.stderr, (name, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / f"m_{name}").exists()
+
+
+def test_nan_rows_are_dropped_with_count(dataset: Path, tmp_path: Path) -> None:
+    table = pq.read_table(dataset)
+    q2 = table.column("q2").to_numpy().copy()
+    q2[[3, 10, 11]] = np.nan
+    bad = _write_table(tmp_path / "nan.parquet",
+                       table.set_column(table.schema.get_field_index("q2"), table.schema.field("q2"), pa.array(q2)))
+    cfg = tmp_path / "wf.toml"
+    cfg.write_text('extends = "paper"\n[train]\nmax_epochs = 1\n', encoding="utf-8")
+    out = tmp_path / "m"
+    r = runner.invoke(app, ["train", str(bad), "--config", str(cfg), "--out", str(out), "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert "dropped 3 of" in r.stderr
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["dataset"]["dropped_nonfinite_rows"] == 3
+    assert meta["dataset"]["train_rows"] + meta["dataset"]["val_rows"] == table.num_rows - 3
