@@ -36,7 +36,8 @@ def _collect(
         console.print(
             f"wrote {written}: {len(ds.frame)} samples, {wf.collect.episodes} episodes, "
             f"{info.get('samples_per_s', 0):.0f} samples/s, "
-            f"{info.get('overrides', 0)} supervisor overrides, sha256 {ds.sha256[:12]}"
+            f"{info.get('overrides', 0)} supervisor overrides, sha256 {ds.sha256[:12]}",
+            soft_wrap=True,
         )
 
 

@@ -14,7 +14,11 @@ this plant:
   so most of what it will ask the model about is *small* voltages near the
   holding voltage, in postures that put the end-effector on the rectangle at
   x = 0.5 m (elbow up, wrist pointing forward-down: q2 ≈ 70-115°,
-  q3 ≈ -155..-25°, q4 ≈ -110..10°, q1 within ±31°).
+  q3 ≈ -155..-25°, q4 ≈ -110..10°, q1 within ±31°, since q1 is the azimuth
+  of the end-effector). The default safe box (q1 ±60°, q2 -20..130°,
+  q3 -160..10°, q4 -140..70°) contains these with room for the redundant
+  degree of freedom, and no more: a wider box dilutes the samples
+  (``tests/test_collect.py`` checks the coverage against an independent IK).
 
 Design (per episode, ``steps_per_episode`` steps of one held voltage each):
 
@@ -28,12 +32,15 @@ Design (per episode, ``steps_per_episode`` steps of one held voltage each):
    pull settles on the voltage that holds it against gravity: this is where the
    near-hold samples come from.
 3. **Pseudo-random steps** on top: per joint a value in [-1, 1], redrawn each
-   step except with probability ``hold_probability``, scaled by an amplitude
-   shared by the four joints that is itself held for a geometric number of
-   steps (mean ``amplitude_hold_steps``) and redrawn as
-   ``step_amplitude_V · u²`` with ``u ~ U(0, 1)``. The square favours small
-   amplitudes (a third of the time below 10 % of the maximum) while keeping
-   large, fast moves in the data.
+   step except with probability ``hold_probability``, scaled by
+   ``step_amplitude_V`` times an *activity level* shared by the four joints.
+   The level is held for a geometric number of steps (mean
+   ``amplitude_hold_steps``) and redrawn as ``u²`` with ``u ~ U(0, 1)``; it
+   scales the target walk too. The square favours calm phases (a third of the
+   time below 10 % activity) in which all four joints move slowly on
+   near-hold voltages, as under the tracking controller, while keeping large,
+   fast moves in the data. (With the default settings about 20 % of the rows
+   have every joint slower than 5 deg/s.)
 4. **Supervisor**: inside the edge margin, a random step that points out of the
    box is dropped (the pull, whose target is inside, pushes back). Each step is
    then checked by looking ahead on the plant itself (state saved, step taken,
@@ -95,7 +102,7 @@ class ExcitationPolicy:
         self.inner_high = self.q_high - margin
         self.target = np.zeros(4)
         self._u = np.zeros(4)
-        self._amp = 0.0
+        self._level = 0.0
 
     def start_posture(self) -> np.ndarray:
         """A random start posture, uniform in the inner box [rad]."""
@@ -105,10 +112,15 @@ class ExcitationPolicy:
         """Start an episode at posture ``q0`` [rad]: the target starts there."""
         self.target = np.clip(np.asarray(q0, dtype=np.float64), self.inner_low, self.inner_high)
         self._u = self.rng.uniform(-1.0, 1.0, 4)
-        self._amp = self.cfg.step_amplitude_V * self.rng.uniform() ** 2
+        self._level = self.rng.uniform() ** 2
+
+    @property
+    def level(self) -> float:
+        """Current activity level in [0, 1]: scales the random steps and the target walk."""
+        return self._level
 
     def _walk_target(self) -> None:
-        step = self.rng.normal(0.0, np.radians(self.cfg.target_walk_deg), 4)
+        step = self.rng.normal(0.0, np.radians(self.cfg.target_walk_deg) * self._level, 4)
         x = self.target + step
         lo, hi = self.inner_low, self.inner_high
         span = hi - lo
@@ -127,16 +139,16 @@ class ExcitationPolicy:
         """
         del dq  # the proposal depends on position only; dq is kept for the interface
         q = np.asarray(q, dtype=np.float64)
-        self._walk_target()
         # draw everything every step so that the stream of draws does not depend on the state
+        level_change = self.rng.uniform() < 1.0 / self.cfg.amplitude_hold_steps
+        level_new = self.rng.uniform() ** 2
+        if level_change:
+            self._level = level_new
+        self._walk_target()
         redraw = self.rng.uniform(size=4) >= self.cfg.hold_probability
         fresh = self.rng.uniform(-1.0, 1.0, 4)
         self._u = np.where(redraw, fresh, self._u)
-        amp_change = self.rng.uniform() < 1.0 / self.cfg.amplitude_hold_steps
-        amp_new = self.cfg.step_amplitude_V * self.rng.uniform() ** 2
-        if amp_change:
-            self._amp = amp_new
-        rand = self._amp * self._u
+        rand = self.cfg.step_amplitude_V * self._level * self._u
         # inside the edge margin, drop a random step that points out of the box
         outward = ((q < self.inner_low) & (rand < 0.0)) | ((q > self.inner_high) & (rand > 0.0))
         rand = np.where(outward, 0.0, rand)
@@ -239,7 +251,6 @@ def _episode(plant: Any, workflow: Workflow, index: int, rng: np.random.Generato
             v = sup.fallback(attempt + 1, proposal, policy.pull(q[k]), v, viol)
         if attempt > 0:
             stats["overrides"] += 1
-        _free_state(plant, state)
         V[k] = v
         q[k + 1], dq[k + 1] = m.q, m.dq
     steps = np.arange(n, dtype=np.int64)
@@ -250,12 +261,6 @@ def _episode(plant: Any, workflow: Workflow, index: int, rng: np.random.Generato
         q=q[:-1], dq=dq[:-1], V=V, q_next=q[1:], dq_next=dq[1:],
         payload_mass=np.full(n, payload),
     )
-
-
-def _free_state(plant: Any, state: object) -> None:
-    free = getattr(plant, "free_state", None)
-    if free is not None:
-        free(state)
 
 
 def _plant_params(workflow: Workflow) -> dict[str, float]:

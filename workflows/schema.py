@@ -108,7 +108,7 @@ class CollectConfig(_Section):
         350.0, gt=0.0, description="supervisor speed limit [deg/s]"
     )
     step_amplitude_V: float = Field(
-        6.0, ge=0.0, description="max amplitude of the pseudo-random voltage steps [V]"
+        6.0, ge=0.0, description="amplitude of the pseudo-random voltage steps at full activity [V]"
     )
     amplitude_hold_steps: float = Field(
         12.0, ge=1.0, description="mean number of steps the activity level is held [steps]"
@@ -117,7 +117,7 @@ class CollectConfig(_Section):
         0.3, ge=0.0, le=1.0, description="probability that a random step keeps its last value [-]"
     )
     target_walk_deg: float = Field(
-        8.0, ge=0.0, description="std of the per-step random walk of joint targets [deg]"
+        8.0, ge=0.0, description="std of the per-step random walk of joint targets at full activity [deg]"
     )
     target_gain_V_per_rad: float = Field(
         3.0, ge=0.0, description="proportional gain towards the walking target [V/rad]"
