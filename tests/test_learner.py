@@ -1,0 +1,88 @@
+"""Online learner: adaptation to a 20 kg payload, divergence guard, gradient check."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nmpc.controller.learner import OnlineLearner
+from nmpc.controller.model import load_model
+from nmpc.controller.train import train
+from nmpc.data.collect import collect_transitions
+from nmpc.data.types import Transitions
+from nmpc.workflows.schema import OnlineConfig
+
+from test_model_data import make_dataset, small_workflow
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory: pytest.TempPathFactory):
+    """A model trained on payload 0 data."""
+    root = tmp_path_factory.mktemp("learner")
+    ds = make_dataset(root / "p0.parquet", payload_kg=0.0)
+    return load_model(train(ds, small_workflow(), root / "model", quiet=True))
+
+
+@pytest.fixture(scope="module")
+def stream20() -> Transitions:
+    """One excitation episode of the plant carrying 20 kg at the tip."""
+    tr, _ = collect_transitions(small_workflow(payload_kg=20.0, episodes=1, steps=150), seed=7)
+    return tr
+
+
+def _prequential(learner: OnlineLearner, tr: Transitions) -> np.ndarray:
+    """|error| [rad] of the prediction of each sample made before learning from it, (N, 4)."""
+    err = []
+    for i in range(len(tr)):
+        qn, _ = learner.predictor.step(tr.q[i], tr.dq[i], tr.V[i])
+        err.append(qn[0] - tr.q_next[i])
+        r = learner.update(tr.q[i], tr.dq[i], tr.V[i], tr.q_next[i], tr.dq_next[i])
+        assert np.isfinite(r["loss_after"]) and r["loss_after"] <= r["loss_before"] + 1e-15
+    return np.abs(np.array(err))
+
+
+def test_adapts_to_payload(pretrained, stream20: Transitions) -> None:
+    """With the default [online] settings, the one-step RMSE on the 20 kg data over updates
+    26..100 is at least 4x lower than that of the frozen model on the same samples."""
+    frozen = _prequential(OnlineLearner(pretrained, OnlineConfig(enabled=False)), stream20)
+    online = _prequential(OnlineLearner(pretrained, OnlineConfig()), stream20)
+    rms = lambda e: float(np.sqrt((e[25:100] ** 2).mean()))  # noqa: E731
+    assert rms(online) < 0.25 * rms(frozen), (rms(online), rms(frozen))
+    # and the 20 kg payload really is a change the offline model does not know
+    assert rms(frozen) > np.radians(5.0)
+
+
+def test_guard_never_emits_nan(pretrained, stream20: Transitions) -> None:
+    L = OnlineLearner(pretrained, OnlineConfig(learning_rate=50.0, steps_per_update=3))
+    for i in range(30):
+        r = L.update(stream20.q[i], stream20.dq[i], stream20.V[i], stream20.q_next[i], stream20.dq_next[i])
+        assert r["loss_after"] <= r["loss_before"]
+        assert np.isfinite(L.params.flat()).all()
+    assert L.n_rejected > 0
+    q, dq = L.predictor.rollout(stream20.q[0], stream20.dq[0], stream20.V[:5])
+    assert np.isfinite(q).all() and np.isfinite(dq).all()
+
+
+def test_replay_and_lm_and_reset(pretrained, stream20: Transitions) -> None:
+    replay, _ = collect_transitions(small_workflow(episodes=1, steps=60), seed=3)
+    for cfg in (OnlineConfig(replay=16), OnlineConfig(method="lm", learning_rate=0.5, steps_per_update=1)):
+        L = OnlineLearner(pretrained, cfg, replay=replay, seed=1)
+        err = _prequential(L, stream20.select(np.arange(60)))
+        assert np.sqrt((err[30:] ** 2).mean()) < np.sqrt((err[:5] ** 2).mean())
+        L.reset()
+        np.testing.assert_array_equal(L.params.flat(), pretrained.params().flat())
+
+
+def test_loss_gradient_matches_jacobian(pretrained, rng: np.random.Generator) -> None:
+    p = pretrained.params()
+    x, t = rng.normal(size=(4, 11, 9)), rng.normal(size=(4, 11, 1))
+    loss, g = p.loss_grad(x, t)
+    y, J = p.jacobian(x)
+    np.testing.assert_allclose(loss, ((y - t) ** 2).mean(axis=(1, 2)), rtol=1e-12)
+    g_ref = 2.0 / 11 * np.einsum("inop,ino->ip", J, y - t)
+    np.testing.assert_allclose(g, g_ref, rtol=1e-10, atol=1e-14)
