@@ -146,8 +146,8 @@ def test_page_loads_in_headless_chromium(report, tmp_path):
     check = json.loads(html_unescape(m.group(1)))
     assert check["n"] == len(FIGURES)
     assert check["bad"] == [] and check["errors"] == []
-    console_errors = [ln for ln in res.stderr.splitlines() if "CONSOLE" in ln and "ERROR" in ln]
-    assert console_errors == []
+    console = [ln for ln in res.stderr.splitlines() if ":CONSOLE" in ln]  # the page itself logs nothing
+    assert console == []
 
 
 def test_truncated_run_is_reported_with_a_warning(runs, tmp_path):
