@@ -21,7 +21,8 @@ are simple bounds handled by the solver.
 The derivatives are taken w.r.t. the solver's decision vector ``u`` through
 ``dq_du`` (Np, 4, nu) and ``ddq_du`` (Np, 4, nu); the Hessian returned is the
 generalised Gauss-Newton one (exact curvature of the outer functions, positive
-semidefinite), which the SQP uses.
+semidefinite; for the tracking norm a reweighted least-squares majoriser, see
+:meth:`NmpcCost.evaluate`), which the SQP uses.
 """
 
 from __future__ import annotations
@@ -127,11 +128,12 @@ class NmpcCost:
         n_hat = e / DP[:, None]
         w1 = self._cP * expP  # phi' = phi''
         grad = np.einsum("j,jk,jku->u", w1, n_hat, dee_du)
-        # W_j = w1 (n n^T + (I - n n^T)/D) = w1/D I + w1 (1 - 1/D) n n^T
+        # Curvature in ee: phi'(D)/D I + phi''(D) n n^T. It majorises the exact Hessian
+        # phi'' n n^T + phi'/D (I - n n^T) (the norm is a cone: its exact radial
+        # curvature ~ delta²/D³ makes Newton overshoot; the isotropic phi'/D term is the
+        # reweighted least-squares model, which steps straight to e = 0) and is PSD.
         nd = np.einsum("jk,jku->ju", n_hat, dee_du)
-        hess = np.einsum("j,jku,jkv->uv", w1 / DP, dee_du, dee_du) + np.einsum(
-            "j,ju,jv->uv", w1 * (1.0 - 1.0 / DP), nd, nd
-        )
+        hess = np.einsum("j,jku,jkv->uv", w1 / DP, dee_du, dee_du) + np.einsum("j,ju,jv->uv", w1, nd, nd)
         if M:
             # d d_{j,s,m} / d q: chain through both segment ends
             dd_dq = np.einsum("jsmk,jskq->jsmq", ga, Jp[:, :3]) + np.einsum("jsmk,jskq->jsmq", gb, Jp[:, 1:])

@@ -31,6 +31,11 @@ __all__ = [
     "clearances_jac",
     "min_clearance",
     "inverse_kinematics",
+    "NATURAL_POSTURE_DEG",
+    "START_MARGIN_M",
+    "ArmGeometry",
+    "start_posture",
+    "check_task",
 ]
 
 
@@ -253,11 +258,121 @@ def inverse_kinematics(
                 "jac": lambda q: clearances_jac(q, obstacles, arm)[1].reshape(-1, 4),
             }
         )
-    res = minimize(f, x0, jac=True, method="SLSQP", constraints=cons, options={"maxiter": 300, "ftol": 1e-12})
-    q = res.x
-    ok = np.linalg.norm(end_effector(q, arm) - tgt) <= max(tol_m, 1e-6)
-    if obstacles is not None and len(obstacles) > 0:
-        ok = ok and bool(min_clearance(q, obstacles, arm) >= min_clearance_m - 1e-6)
-    if not ok:
+    # deterministic multi-start: the given start, then the preference bent at the elbow/wrist
+    starts = [x0] + [qp + np.radians(dv) for dv in ((0, 30, -30, 0), (0, -30, 30, 0), (0, 0, 30, -30),
+                                                    (0, 0, -30, 30), (0, 45, -60, 15), (0, -45, 60, -15))]
+    best: np.ndarray | None = None
+    for start in starts:
+        res = minimize(f, start, jac=True, method="SLSQP", constraints=cons, options={"maxiter": 300, "ftol": 1e-12})
+        q = res.x
+        ok = np.linalg.norm(end_effector(q, arm) - tgt) <= max(tol_m, 1e-6)
+        if obstacles is not None and len(obstacles) > 0:
+            ok = ok and bool(min_clearance(q, obstacles, arm) >= min_clearance_m - 1e-6)
+        if ok:
+            best = q
+            break
+    if best is None:
         raise NmpcError(f"no posture found with the end-effector on {tgt.tolist()} (clearance >= {min_clearance_m} m)")
-    return q
+    return best
+
+
+NATURAL_POSTURE_DEG = (0.0, 70.0, -80.0, -60.0)
+"""Posture preference (elbow up, wrist bent down) [deg]; q1 is replaced by the target's azimuth."""
+
+START_MARGIN_M = 0.02
+"""Extra clearance above ``min_clearance`` asked of the computed start posture [m]."""
+
+
+class ArmGeometry:
+    """Arm kinematics plus the workflow's obstacles: what the loop and the checks use."""
+
+    def __init__(self, arm: Arm, obstacles: Spheres):
+        self.arm = arm
+        self.obstacles = obstacles
+
+    @classmethod
+    def from_config(cls, plant: object, link_radius: float, obstacles: Sequence[object]) -> "ArmGeometry":
+        """From ``PlantConfig`` (link lengths), the capsule radius [m] and ``[[obstacles]]``."""
+        return cls(Arm.from_config(plant, link_radius), Spheres.from_config(list(obstacles)))
+
+    def link_points(self, q: np.ndarray) -> np.ndarray:
+        """Shoulder, elbow, wrist, end-effector (..., 4, 3) [m]."""
+        return link_points(q, self.arm)
+
+    def end_effector(self, q: np.ndarray) -> np.ndarray:
+        return end_effector(q, self.arm)
+
+    def obstacle_distances(self, q: np.ndarray) -> np.ndarray:
+        """Per-obstacle clearance (min over links 2-4), shape (..., M) [m]."""
+        q = np.asarray(q, dtype=float)
+        if len(self.obstacles) == 0:
+            return np.zeros(q.shape[:-1] + (0,))
+        return clearances(q, self.obstacles, self.arm).min(axis=-2)
+
+    def min_clearance(self, q: np.ndarray) -> np.ndarray:
+        """True minimum clearance (...) [m] (+inf without obstacles)."""
+        return min_clearance(q, self.obstacles, self.arm)
+
+
+def _natural_preference(target: np.ndarray) -> np.ndarray:
+    pref = np.radians(NATURAL_POSTURE_DEG)
+    pref[0] = np.arctan2(target[1], target[0])
+    return pref
+
+
+def start_posture(wf: object) -> np.ndarray:
+    """The start posture (4,) [rad] of a workflow: end-effector on the first waypoint,
+    closest to :data:`NATURAL_POSTURE_DEG` with clearance >= min_clearance + START_MARGIN_M.
+    Raises :class:`NmpcError` when there is none."""
+    geom = ArmGeometry.from_config(wf.plant, wf.controller.link_radius, wf.obstacles)  # type: ignore[attr-defined]
+    target = np.asarray(wf.path.waypoints[0], dtype=float)  # type: ignore[attr-defined]
+    try:
+        return inverse_kinematics(
+            target, _natural_preference(target), geom.arm, geom.obstacles,
+            float(wf.controller.min_clearance) + START_MARGIN_M,  # type: ignore[attr-defined]
+        )
+    except NmpcError as err:
+        raise NmpcError(f"no collision-free start posture on the first waypoint: {err}") from None
+
+
+def check_task(wf: object, q0: np.ndarray, samples_per_m: float = 200.0) -> None:
+    """Checks before a run; :class:`NmpcError` with one line on the first failure.
+
+    * every waypoint within reach l2+l3+l4 of the shoulder;
+    * the path itself (sampled every ``1/samples_per_m`` m) keeps the end-effector capsule
+      off every obstacle (surface distance > link_radius + min_clearance);
+    * the start posture ``q0`` [rad] is finite and clears every obstacle by min_clearance.
+    """
+    from nmpc.controller.path import PolylinePath
+
+    geom = ArmGeometry.from_config(wf.plant, wf.controller.link_radius, wf.obstacles)  # type: ignore[attr-defined]
+    arm, obs = geom.arm, geom.obstacles
+    dmin = float(wf.controller.min_clearance)  # type: ignore[attr-defined]
+    for i, w in enumerate(wf.path.waypoints):  # type: ignore[attr-defined]
+        r = float(np.linalg.norm(w))
+        if r > arm.reach:
+            raise NmpcError(
+                f"path waypoint {i} {list(w)} is {r:.3f} m from the shoulder, beyond the reach "
+                f"l2+l3+l4 = {arm.reach:.3f} m"
+            )
+    path = PolylinePath.from_config(wf.path)  # type: ignore[attr-defined]
+    if len(obs):
+        pts = path.point_at(np.linspace(0.0, path.length, max(2, int(path.length * samples_per_m) + 1)))
+        gap = np.linalg.norm(pts[:, None, :] - obs.centers[None], axis=2) - obs.radii - arm.link_radius
+        j, m = np.unravel_index(int(np.argmin(gap)), gap.shape)
+        if gap[j, m] < dmin:
+            raise NmpcError(
+                f"the path passes {gap[j, m]:.3f} m from obstacle {m} at {np.round(pts[j], 3).tolist()}, "
+                f"less than min_clearance = {dmin} m (path point inside or too near an obstacle)"
+            )
+    q0 = np.asarray(q0, dtype=float)
+    if q0.shape != (4,) or not np.all(np.isfinite(q0)):
+        raise NmpcError("start posture q0 must be 4 finite joint angles")
+    if len(obs):
+        d = geom.obstacle_distances(q0)
+        m = int(np.argmin(d))
+        if d[m] < dmin:
+            raise NmpcError(
+                f"start posture {np.round(np.degrees(q0), 2).tolist()} deg collides with obstacle {m} "
+                f"(clearance {d[m]:.3f} m < min_clearance {dmin} m)"
+            )

@@ -10,7 +10,7 @@ import numpy as np
 
 from nmpc import NmpcError
 
-__all__ = ["PolylinePath"]
+__all__ = ["PolylinePath", "Path"]
 
 
 class PolylinePath:
@@ -65,6 +65,8 @@ class PolylinePath:
         """Reference point(s) at time ``t`` [s], shape (..., 3) [m]."""
         return self.point_at(np.asarray(t, dtype=float) * self.speed)
 
+    position = reference  # alias used by the closed loop
+
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Distance of point(s) (..., 3) to the path geometry, shape (...) [m]."""
         p = np.asarray(points, dtype=float)
@@ -80,3 +82,7 @@ class PolylinePath:
             raise NmpcError("sample needs n >= 2")
         end = self.length * (1.0 - 1.0 / n) if self.closed else self.length
         return self.point_at(np.linspace(0.0, end, n))
+
+
+Path = PolylinePath
+"""Alias: ``nmpc.controller.path.Path`` is the polyline path."""

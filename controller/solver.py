@@ -58,6 +58,7 @@ def solve_qp(
     lam = np.zeros(m)
     K = np.zeros((n + m, n + m))
     rhs = np.zeros(n + m)
+    at_opt = False  # x minimises the QP on the current working set (after a full step)
     for _ in range(max_iter):
         k = len(W)
         K[:n, :n] = H
@@ -70,7 +71,8 @@ def solve_qp(
         rhs[n : n + k] = 0.0
         sol = np.linalg.solve(K[: n + k, : n + k], rhs[: n + k])
         d, lw = sol[:n], sol[n : n + k]
-        if np.max(np.abs(d)) <= 1e-12 * (1.0 + np.max(np.abs(x))):
+        if at_opt or np.max(np.abs(d)) <= 1e-12 * (1.0 + np.max(np.abs(x))):
+            at_opt = False
             if k == 0 or lw.min() >= -tol:
                 lam[:] = 0.0
                 lam[W] = np.maximum(lw, 0.0) if k else lam[W]
@@ -91,6 +93,8 @@ def solve_qp(
         x += alpha * d
         if block >= 0:
             W.append(block)
+        else:
+            at_opt = True
     return x, lam, False
 
 
@@ -115,6 +119,7 @@ def solve_sqp(
     if not (np.isfinite(ev.f) and np.all(np.isfinite(ev.g)) and np.all(np.isfinite(ev.grad))):
         return SolveResult(u, ev.f, ev, "non_finite", 0, False, np.inf)
     rho = 1.0
+    lm = 1e-6  # Levenberg-Marquardt damping, relative to the largest curvature
     status, it, converged = "max_iter", 0, False
     ng = ev.g.size
     # elastic QP in x = (p, t): box rows, linearised g rows, t >= 0
@@ -128,7 +133,7 @@ def solve_sqp(
     cx = np.zeros(n + 1)
     for it in range(1, max_iter + 1):
         H = ev.hess
-        mu = 1e-9 * (1.0 + np.trace(H) / n)
+        mu = lm * (float(np.max(np.diag(H))) + 1e-12)
         Hx[:n, :n] = H + mu * np.eye(n)
         Hx[n, n] = 1e-6 * elastic_weight
         cx[:n] = ev.grad
@@ -148,9 +153,12 @@ def solve_sqp(
         rho = max(rho, 1.5 * float(lam_g.max(initial=0.0)) + 1e-3)
         v0 = _viol(ev.g)
         phi0 = ev.f + rho * v0
-        D = float(ev.grad @ p) - rho * (v0 - ng * 0.0)
-        D = min(D, -0.5 * float(p @ (Hx[:n, :n] @ p)))
-        if np.max(np.abs(p)) <= tol * (1.0 + np.max(np.abs(u))):
+        gp = float(ev.grad @ p)
+        pred_decrease = -(gp + 0.5 * float(p @ (H @ p)))  # of f, by the QP model
+        D = min(gp - rho * v0, -0.5 * float(p @ (Hx[:n, :n] @ p)))
+        if v0 <= 1e-9 and (
+            np.max(np.abs(p)) <= tol * (1.0 + np.max(np.abs(u))) or pred_decrease <= tol * (1.0 + abs(ev.f))
+        ):
             status, converged = "converged", True
             break
         alpha, accepted = 1.0, False
@@ -163,6 +171,10 @@ def solve_sqp(
                     accepted = True
                     break
             alpha *= 0.5
+        if accepted:
+            # trust-region style damping from the ratio of actual to predicted decrease
+            ratio = (ev.f - evn.f) / max(alpha * pred_decrease, 1e-300)
+            lm = min(lm * 10.0, 1e3) if (alpha < 1.0 or ratio < 0.25) else (max(lm / 3.0, 1e-9) if ratio > 0.75 else lm)
         if not accepted:
             status = "line_search"
             converged = bool(_viol(ev.g) <= 1e-9 and np.max(np.abs(p)) <= 1e-4 * (1.0 + np.max(np.abs(u))))
@@ -171,9 +183,6 @@ def solve_sqp(
         ev = evaluate(u, True)
         if not (np.isfinite(ev.f) and np.all(np.isfinite(ev.g)) and np.all(np.isfinite(ev.grad))):
             return SolveResult(u, ev.f, ev, "non_finite", it, False, np.inf)
-        if abs(phin - phi0) <= tol * (1.0 + abs(phi0)) * 1e-3 and _viol(ev.g) <= 1e-9:
-            status, converged = "converged", True
-            break
     return SolveResult(u, float(ev.f), ev, status, it, converged, float(np.max(-ev.g, initial=0.0)))
 
 
