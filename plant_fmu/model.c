@@ -44,14 +44,59 @@ void model_derive(const double *r, Derived *p)
     p->V_max = r[VR_V_max];
 }
 
+/* sin and cos of three angles at once (the hot spot of model_accel): Cody-Waite
+ * reduction by pi/2 in two parts (exact for |x| < 1e5 rad), then Taylor series on
+ * [-pi/4, pi/4] up to x^17 / x^18, whose truncation error is below 1e-19. Agrees
+ * with libm to about 1 ulp at a fraction of three sincos calls. */
+static inline void sincos3(const double x[3], double s[3], double c[3])
+{
+    const double two_over_pi = 0.63661977236758134308;
+    const double pio2_hi = 1.57079632673412561417e+00; /* first 33 bits of pi/2 */
+    const double pio2_lo = 6.07710050650619224932e-11; /* pi/2 - pio2_hi */
+    double r[3], z[3], ps[3], pc[3];
+    long k[3];
+    for (int i = 0; i < 3; i++) {
+        const double kf = nearbyint(x[i] * two_over_pi);
+        k[i] = (long)kf;
+        r[i] = (x[i] - kf * pio2_hi) - kf * pio2_lo;
+        z[i] = r[i] * r[i];
+        /* sin r = r (1 - z/3! + z^2/5! - ...), cos r = 1 - z/2! + z^2/4! - ... */
+        ps[i] = r[i] * (1.0 + z[i] * (-1.0 / 6 + z[i] * (1.0 / 120 + z[i] * (-1.0 / 5040
+                + z[i] * (1.0 / 362880 + z[i] * (-1.0 / 39916800 + z[i] * (1.0 / 6227020800.0
+                + z[i] * (-1.0 / 1307674368000.0 + z[i] * (1.0 / 355687428096000.0)))))))));
+        pc[i] = 1.0 + z[i] * (-0.5 + z[i] * (1.0 / 24 + z[i] * (-1.0 / 720 + z[i] * (1.0 / 40320
+                + z[i] * (-1.0 / 3628800 + z[i] * (1.0 / 479001600.0 + z[i] * (-1.0 / 87178291200.0
+                + z[i] * (1.0 / 20922789888000.0 + z[i] * (-1.0 / 6402373705728000.0)))))))));
+    }
+    for (int i = 0; i < 3; i++) {
+        switch (k[i] & 3) {
+        case 0: s[i] = ps[i]; c[i] = pc[i]; break;
+        case 1: s[i] = pc[i]; c[i] = -ps[i]; break;
+        case 2: s[i] = -ps[i]; c[i] = -pc[i]; break;
+        default: s[i] = -pc[i]; c[i] = ps[i]; break;
+        }
+    }
+}
+
+/* tanh(x) = sgn(x) (1 - e) / (1 + e), e = exp(-2|x|): one exp instead of libm's tanh,
+ * within 2.3e-16 of it (absolute); rounds to +-1 for |x| > 20. */
+static inline double tanh_fast(double x)
+{
+    const double ax = fabs(x), x2 = x * x;
+    if (ax > 20.0) return copysign(1.0, x);
+    if (ax < 0.01) /* Taylor series: next term 62/2835 x^9, below 3e-18 relative */
+        return x * (1.0 + x2 * (-1.0 / 3 + x2 * (2.0 / 15 + x2 * (-17.0 / 315))));
+    const double e = exp(-2.0 * ax);
+    return copysign((1.0 - e) / (1.0 + e), x);
+}
+
 /* ddq at state x = (q1..q4, dq1..dq4) and saturated voltages u. */
 void model_accel(const Derived *p, const double *x, const double *u, double *ddq)
 {
-    double s0, c0, s1, c1, s2, c2;
-    const double ph0 = x[1], ph1 = ph0 + x[2], ph2 = ph1 + x[3];
-    sincos(ph0, &s0, &c0);
-    sincos(ph1, &s1, &c1);
-    sincos(ph2, &s2, &c2);
+    const double ph[3] = {x[1], x[1] + x[2], x[1] + x[2] + x[3]};
+    double sv[3], cv[3];
+    sincos3(ph, sv, cv);
+    const double s0 = sv[0], s1 = sv[1], s2 = sv[2], c0 = cv[0], c1 = cv[1], c2 = cv[2];
     const double w0 = x[5], w1 = w0 + x[6], w2 = w1 + x[7], wz = x[4];
     const double (*A)[3] = p->A;
 
@@ -85,7 +130,7 @@ void model_accel(const Derived *p, const double *x, const double *u, double *ddq
     double tau[4];
     for (int i = 0; i < 4; i++) {
         const double dq = x[4 + i];
-        tau[i] = p->ku * u[i] - p->b * dq - p->Dd * tanh(dq * p->inv_eps);
+        tau[i] = p->ku * u[i] - p->b * dq - p->Dd * tanh_fast(dq * p->inv_eps);
     }
     const double Jdot = -2.0 * (s0 * w0 * Ac0 + s1 * w1 * Ac1 + s2 * w2 * Ac2);
     ddq[0] = (tau[0] - Jdot * wz) / (p->I1a + J);
@@ -170,6 +215,9 @@ void model_do_step(const Derived *p, ModelData *d, double h, double solver_step)
             for (int i = 0; i < 4; i++) {
                 x[i] += sdt * (x[4 + i] + 2.0 * v2[i] + 2.0 * v3[i] + v4[i]);
                 x[4 + i] += sdt * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+                /* a joint at rest decays towards 0 rad/s through subnormal numbers, which
+                 * are very slow on most CPUs; below 1e-200 rad/s the speed is 0 */
+                if (fabs(x[4 + i]) < 1e-200) x[4 + i] = 0.0;
             }
         }
         for (int i = 0; i < 4; i++) {
