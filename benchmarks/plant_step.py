@@ -11,7 +11,6 @@ import statistics
 import time
 
 import numpy as np
-
 from nmpc.plant_fmu.plant import Plant
 
 

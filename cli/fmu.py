@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
-
 from nmpc.cli._common import console, err_console, handle_errors
 
 __all__ = ["app"]
@@ -14,7 +12,7 @@ __all__ = ["app"]
 app = typer.Typer(help="Build, inspect and validate the plant FMU.", no_args_is_help=True)
 
 
-def _default_fmu(fmu: Optional[Path]) -> Path:
+def _default_fmu(fmu: Path | None) -> Path:
     if fmu is not None:
         return fmu
     from nmpc.plant_fmu.build import ensure_fmu
@@ -25,7 +23,7 @@ def _default_fmu(fmu: Optional[Path]) -> Path:
 @app.command("build")
 @handle_errors
 def _build(
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Directory for NmpcArm.fmu [default: the cache]."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Directory for NmpcArm.fmu [default: the cache]."),
     force: bool = typer.Option(False, "--force", help="Rebuild / overwrite an existing FMU."),
 ) -> None:
     """Compile the plant FMU; the last line printed is the path of the .fmu file."""
@@ -38,12 +36,11 @@ def _build(
 @app.command("info")
 @handle_errors
 def _info(
-    fmu: Optional[Path] = typer.Argument(None, help="FMU file [default: the cached build]."),
+    fmu: Path | None = typer.Argument(None, help="FMU file [default: the cached build]."),
 ) -> None:
     """List the FMU's variables: name, causality, variability, start, unit."""
-    from rich.table import Table
-
     from nmpc.plant_fmu.info import fmu_variables
+    from rich.table import Table
 
     path = _default_fmu(fmu)
     table = Table(title=str(path))
@@ -57,7 +54,7 @@ def _info(
 @app.command("validate")
 @handle_errors
 def _validate(
-    fmu: Optional[Path] = typer.Argument(None, help="FMU file [default: the cached build]."),
+    fmu: Path | None = typer.Argument(None, help="FMU file [default: the cached build]."),
 ) -> None:
     """Run fmpy's validation; exit code 1 if it reports any problem."""
     from nmpc.plant_fmu.info import validate

@@ -26,16 +26,16 @@ from xml.sax.saxutils import quoteattr
 from nmpc import NmpcError, __version__
 
 __all__ = [
-    "MODEL_IDENTIFIER",
     "FMU_NAME",
-    "Variable",
+    "MODEL_IDENTIFIER",
     "BuildError",
-    "variables",
-    "source_hash",
-    "cache_dir",
+    "Variable",
     "build_fmu",
+    "cache_dir",
     "ensure_fmu",
     "model_description_xml",
+    "source_hash",
+    "variables",
 ]
 
 MODEL_IDENTIFIER = "NmpcArm"

@@ -20,10 +20,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from nmpc import NmpcError
 
-__all__ = ["Measurement", "Plant", "PlantError", "PlantState", "PARAMETER_NAMES"]
+__all__ = ["PARAMETER_NAMES", "Measurement", "Plant", "PlantError", "PlantState"]
 
 _Q = ("q1", "q2", "q3", "q4")
 _DQ = ("dq1", "dq2", "dq3", "dq4")
@@ -59,7 +58,7 @@ class Measurement:
 class PlantState:
     """Opaque snapshot of the whole FMU state (from :meth:`Plant.get_state`)."""
 
-    __slots__ = ("_ptr", "_t", "_fin", "__weakref__")
+    __slots__ = ("__weakref__", "_fin", "_ptr", "_t")
 
     def __init__(self, ptr: ctypes.c_void_p, t: float) -> None:
         self._ptr = ptr
@@ -88,7 +87,6 @@ class Plant:
     ) -> None:
         from fmpy import read_model_description
         from fmpy.fmi2 import FMU2Slave
-
         from nmpc.data.artefact import sha256_file
 
         if fmu_path is None:

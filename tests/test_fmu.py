@@ -6,11 +6,10 @@ import zipfile
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
 from nmpc import NmpcError
 from nmpc.cli.main import app
 from nmpc.plant_fmu import build
+from typer.testing import CliRunner
 
 SPEC_NAMES = {
     "input": [f"V{i}" for i in range(1, 5)],

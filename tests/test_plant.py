@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from nmpc import NmpcError
 from nmpc.plant_fmu.plant import Plant
 

@@ -12,7 +12,7 @@ from scipy.integrate import solve_ivp
 
 pin = pytest.importorskip("pinocchio")
 
-from _pin_arm import PinArm  # noqa: E402
+from _pin_arm import PinArm
 
 _V = ["V1", "V2", "V3", "V4"]
 _OUT = ["ddq1", "ddq2", "ddq3", "ddq4", "ee_x", "ee_y", "ee_z"]
