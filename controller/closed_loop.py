@@ -22,7 +22,7 @@ import numpy as np
 from nmpc import NmpcError, __version__
 from nmpc.workflows.schema import CONTROLLERS, Workflow
 
-__all__ = ["ClosedLoopController", "make_controller", "simulate", "SimulationInfo"]
+__all__ = ["ClosedLoopController", "check_task", "make_controller", "simulate", "start_posture", "SimulationInfo"]
 
 _MODEL_FREE = ("oracle", "jacobian")
 
@@ -67,18 +67,62 @@ class ClosedLoopController:
         return time.perf_counter() - t0
 
 
-def _check_task(wf: Workflow, q0: np.ndarray) -> None:
-    from nmpc.controller import geometry
-
-    geometry.check_task(wf, q0)
+_Q_PREF_DEG = (0.0, 60.0, -90.0, -30.0)  # natural elbow-up posture used to pick an IK solution
 
 
-def _start_posture(wf: Workflow) -> np.ndarray:
-    from nmpc.controller import geometry
+def check_task(wf: Workflow, q0: np.ndarray) -> None:
+    """Refuse, before any run, a task that cannot be done: a waypoint out of reach,
+    a path through an obstacle, a start posture in collision or off the path start."""
+    from nmpc.controller import geometry as geo
+    from nmpc.controller.path import PolylinePath
+
+    arm = geo.Arm.from_config(wf.plant, wf.controller.link_radius)
+    spheres = geo.Spheres.from_config(wf.obstacles)
+    for i, w in enumerate(wf.path.waypoints):
+        dist = float(np.linalg.norm(w))
+        if dist > arm.reach:
+            raise NmpcError(
+                f"path waypoint {i} {list(w)} is {dist:.3f} m from the shoulder, beyond the "
+                f"arm's reach l2+l3+l4 = {arm.reach:.3f} m: the path is unreachable"
+            )
+    path = PolylinePath.from_config(wf.path)
+    pts = path.sample(max(64, 16 * len(wf.path.waypoints)))
+    for j, ob in enumerate(wf.obstacles):
+        d = np.linalg.norm(pts - np.asarray(ob.center), axis=-1).min() - ob.radius
+        if d < 0.0:
+            raise NmpcError(f"the path passes through obstacle {j} (centre {list(ob.center)}, radius {ob.radius} m)")
+    if len(spheres):
+        c0 = float(geo.min_clearance(q0, spheres, arm))
+        if c0 < 0.0:
+            raise NmpcError(
+                f"the start posture {np.rad2deg(q0).round(1).tolist()} deg collides with an obstacle "
+                f"(clearance {c0 * 1e3:.1f} mm)"
+            )
+    off = float(np.linalg.norm(geo.end_effector(q0, arm) - np.asarray(wf.path.waypoints[0])))
+    if off > 0.01:
+        raise NmpcError(
+            f"the start posture puts the end-effector {off * 1e3:.0f} mm from the first waypoint "
+            f"(simulate.q0_deg must reach {list(wf.path.waypoints[0])})"
+        )
+
+
+def start_posture(wf: Workflow) -> np.ndarray:
+    """``simulate.q0_deg``, or an IK solution on the first waypoint near a natural posture
+    with at least ``min_clearance`` to every obstacle [rad]."""
+    from nmpc.controller import geometry as geo
 
     if wf.simulate.q0_deg is not None:
         return np.deg2rad(np.asarray(wf.simulate.q0_deg, dtype=float))
-    return geometry.start_posture(wf)
+    arm = geo.Arm.from_config(wf.plant, wf.controller.link_radius)
+    spheres = geo.Spheres.from_config(wf.obstacles)
+    first = np.asarray(wf.path.waypoints[0], dtype=float)
+    if np.linalg.norm(first) > arm.reach:
+        check_task(wf, np.deg2rad(_Q_PREF_DEG))  # raises the reach error
+    q_pref = np.deg2rad(np.asarray(_Q_PREF_DEG))
+    q_pref[0] = math.atan2(first[1], first[0])
+    return geo.inverse_kinematics(
+        first, q_pref, arm, spheres if len(spheres) else None, wf.controller.min_clearance
+    )
 
 
 def make_controller(
@@ -86,11 +130,15 @@ def make_controller(
 ) -> tuple[ClosedLoopController, str | None]:
     """Build the controller ``kind`` for ``wf``; returns it and the model sha256 (or None)."""
     from nmpc.controller.nmpc import NMPC
-    from nmpc.controller.path import Path as RefPath
+    from nmpc.controller.path import PolylinePath
 
     if kind not in CONTROLLERS:
         raise NmpcError(f"unknown controller {kind!r} (one of {', '.join(CONTROLLERS)})")
-    path = RefPath.from_config(wf.path)
+    from nmpc.controller.geometry import Arm
+    from nmpc.data.artefact import sha256_dir
+
+    path = PolylinePath.from_config(wf.path)
+    arm = Arm.from_config(wf.plant, wf.controller.link_radius)  # the controller knows the kinematics
     if kind == "jacobian":
         from nmpc.controller.baseline import JacobianController
 
@@ -98,25 +146,43 @@ def make_controller(
     if kind == "oracle":
         from nmpc.controller.predictors import OraclePredictor
 
-        oracle = OraclePredictor(plant.fmu_path, wf.Ts, params=wf.plant.fmu_parameters())
-        nmpc = NMPC(wf.controller, path, wf.obstacles, oracle, wf.Ts)
+        oracle = OraclePredictor(
+            plant.fmu_path, wf.Ts, params=wf.plant.fmu_parameters(),
+            solver_step=wf.plant.solver_step, V_max=wf.controller.V_max,
+        )
+        nmpc = NMPC(wf.controller, path, wf.obstacles, oracle, wf.Ts, arm=arm)
         return ClosedLoopController(nmpc, plant_sync=lambda: oracle.sync(plant)), None
     if model_dir is None:
         raise NmpcError(f"controller {kind!r} needs a trained model: pass --model DIR")
     from nmpc.controller.model import load_model
 
-    model = load_model(model_dir)
-    model.check_compatible(wf)
+    model = load_model(model_dir, workflow=wf)
     learner = None
     if kind == "neuro" and wf.online.enabled:
         from nmpc.controller.learner import OnlineLearner
 
-        learner = OnlineLearner(model, wf.online, seed=seed)
+        learner = OnlineLearner(model, wf.online, replay=_replay_data(wf, model_dir), seed=seed)
         predictor = learner.predictor
     else:
-        predictor = model.fast_predictor()
-    nmpc = NMPC(wf.controller, path, wf.obstacles, predictor, wf.Ts)
-    return ClosedLoopController(nmpc, learner), model.sha256
+        predictor = model.predictor()
+    nmpc = NMPC(wf.controller, path, wf.obstacles, predictor, wf.Ts, arm=arm)
+    return ClosedLoopController(nmpc, learner), sha256_dir(model_dir)
+
+
+def _replay_data(wf: Workflow, model_dir: Path) -> Any:
+    """The offline transitions the model was trained on, when ``online.replay`` asks for them."""
+    if wf.online.replay == 0:
+        return None
+    from nmpc.controller.model import read_model_meta
+    from nmpc.controller.train import load_transitions
+
+    ds = read_model_meta(model_dir).get("dataset", {}).get("path")
+    if not ds or not Path(ds).is_file():
+        raise NmpcError(
+            f"online.replay = {wf.online.replay} needs the model's training dataset, "
+            f"which is not found (model.json names {ds!r})"
+        )
+    return load_transitions(ds)[0]
 
 
 def simulate(
@@ -139,8 +205,8 @@ def simulate(
     safe input, which is counted and logged as an event. If anything else
     fails mid-run, the log written so far stays readable (``*.partial.mcap``).
     """
-    from nmpc.controller.geometry import ArmGeometry
-    from nmpc.controller.path import Path as RefPath
+    from nmpc.controller import geometry as geo
+    from nmpc.controller.path import PolylinePath
     from nmpc.data.artefact import check_output, sha256_file
     from nmpc.data.runlog import RunWriter
     from nmpc.plant_fmu.plant import Plant
@@ -150,16 +216,18 @@ def simulate(
         raise NmpcError(f"unknown controller {controller!r} (one of {', '.join(CONTROLLERS)})")
     seed = wf.seed if seed is None else seed
     out = check_output(out, force)
-    q0 = _start_posture(wf)
-    _check_task(wf, q0)
+    q0 = start_posture(wf)
+    check_task(wf, q0)
     rng = np.random.default_rng(seed)  # noqa: F841  (controllers are deterministic; seeded for learners)
 
     Ts = wf.Ts
     n_sub = max(1, int(round(Ts * wf.simulate.log_rate_hz)))
     dt_sub = Ts / n_sub
     n_steps = int(math.floor(scen.duration_s / Ts + 1e-9))
-    geom = ArmGeometry.from_config(wf.plant, wf.controller.link_radius, wf.obstacles)
-    ref_path = RefPath.from_config(wf.path)
+    arm = geo.Arm.from_config(wf.plant, wf.controller.link_radius)
+    spheres = geo.Spheres.from_config(wf.obstacles)
+    ref_path = PolylinePath.from_config(wf.path)
+    base = np.zeros((1, 3))  # link 1 has zero length: base and shoulder coincide
     events = sorted(scen.events, key=lambda e: e.t)
 
     with Plant(params=wf.plant.fmu_parameters(), solver_step=wf.plant.solver_step) as plant:
@@ -186,11 +254,13 @@ def simulate(
             with writer as log:
 
                 def _log_plant(m: Any) -> None:
-                    links = geom.link_points(m.q)
+                    links = np.vstack([base, geo.link_points(m.q, arm)])
                     log.plant_state(m.t, m.q, m.dq, m.ee, payload, links)
-                    d_obs = geom.obstacle_distances(m.q)
-                    log.clearance(m.t, float(np.min(d_obs)) if d_obs.size else math.inf, d_obs)
-                    log.scene(m.t, links)
+                    if len(spheres):
+                        d_obs = geo.clearances(m.q, spheres, arm).min(axis=0)
+                        log.clearance(m.t, float(d_obs.min()), d_obs)
+                    else:
+                        log.clearance(m.t, math.inf, np.zeros(0))
 
                 _log_plant(meas)
                 for k in range(n_steps):
@@ -198,10 +268,11 @@ def simulate(
                     q, dq = meas.q.copy(), meas.dq.copy()
                     res = ctrl.step(t, q, dq)
                     V = np.asarray(res.V, dtype=float)
-                    if res.status != "ok":
+                    if getattr(res, "fallback", res.status != "ok"):
                         info.fallbacks += 1
-                        log.event(t, "solver_fallback", {"status": str(res.status)})
-                    ref = ref_path.position(t)
+                        log.event(t, "solver_fallback", {"status": str(res.status),
+                                                         "solver_status": str(getattr(res, "solver_status", ""))})
+                    ref = ref_path.reference(t)
                     log.reference(t, ref, float(np.linalg.norm(meas.ee - ref)), float(ref_path.distance(meas.ee)))
                     for _ in range(n_sub):
                         t_next = meas.t + dt_sub
@@ -224,7 +295,7 @@ def simulate(
                         progress(t + Ts, scen.duration_s)
                     if not np.all(np.isfinite(meas.q)):
                         raise NmpcError(f"plant state became non-finite at t = {meas.t:.3f} s")
-                ref = ref_path.position(meas.t)
+                ref = ref_path.reference(meas.t)
                 log.reference(meas.t, ref, float(np.linalg.norm(meas.ee - ref)), float(ref_path.distance(meas.ee)))
         except BaseException:
             writer.abort()

@@ -12,6 +12,12 @@ from pathlib import Path
 
 from nmpc import NmpcError
 
+def _umask_mode(base: int) -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return base & ~mask
+
+
 __all__ = ["ArtefactError", "sha256_file", "sha256_dir", "check_output", "atomic_path", "atomic_dir"]
 
 
@@ -60,6 +66,7 @@ def atomic_path(path: str | Path, force: bool = False) -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
     os.close(fd)
     tmp_p = Path(tmp)
+    os.chmod(tmp_p, _umask_mode(0o666))  # mkstemp's 0600 would make artefacts private
     try:
         yield tmp_p
         os.replace(tmp_p, p)
@@ -73,6 +80,7 @@ def atomic_dir(path: str | Path, force: bool = False) -> Iterator[Path]:
     """Like :func:`atomic_path` for a directory artefact (model, report)."""
     p = check_output(path, force)
     tmp = Path(tempfile.mkdtemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent))
+    os.chmod(tmp, _umask_mode(0o777))
     try:
         yield tmp
         if p.exists():

@@ -20,6 +20,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
+from pydantic_core import to_jsonable_python
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from nmpc import NmpcError
@@ -345,11 +346,7 @@ class Workflow(_Section):
 
 def section_hash(*parts: Any) -> str:
     """sha256 of a canonical JSON encoding of config sections / input hashes."""
-    blob = json.dumps(
-        [p.model_dump(mode="json") if isinstance(p, BaseModel) else p for p in parts],
-        sort_keys=True,
-        separators=(",", ":"),
-    )
+    blob = json.dumps(to_jsonable_python(list(parts)), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()
 
 

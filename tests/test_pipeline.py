@@ -1,0 +1,164 @@
+"""Pipeline caching, manifest and checks, with the stage functions replaced by
+recording fakes (the real stages are exercised by their own tests and by the
+smoke pipeline run in CI)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+import nmpc.controller.closed_loop as closed_loop_mod
+import nmpc.controller.train as train_mod
+import nmpc.data.collect as collect_mod
+import nmpc.data.runlog as runlog_mod
+import nmpc.plant_fmu.build as build_mod
+import nmpc.report as report_mod
+from nmpc.cli.main import app
+from nmpc.data.artefact import atomic_dir, atomic_path
+from nmpc.workflows import load_workflow
+from nmpc.workflows.pipeline import run_pipeline
+
+TOML = """
+extends = "paper"
+name = "tiny"
+[simulate]
+scenarios = ["nominal", "payload"]
+controllers = ["neuro", "oracle"]
+[checks]
+max_rms_error_m = {rms}
+"""
+
+
+class Fakes:
+    def __init__(self, tmp: Path, rms: float = 0.01) -> None:
+        self.calls: list[str] = []
+        self.rms = rms
+        self.fail_on: str | None = None
+        self.fmu = tmp / "fake.fmu"
+        self.fmu.write_bytes(b"fmu")
+
+    def install(self, mp: pytest.MonkeyPatch) -> None:
+        mp.setattr(build_mod, "ensure_fmu", lambda: self.fmu)
+        mp.setattr(collect_mod, "collect", self.collect)
+        mp.setattr(train_mod, "train", self.train)
+        mp.setattr(closed_loop_mod, "simulate", self.simulate)
+        mp.setattr(report_mod, "make_report", self.report)
+        mp.setattr(runlog_mod, "read_run", lambda p: Path(p).read_text())
+        mp.setattr(report_mod, "compute_metrics", lambda log: json.loads(log))
+
+    def collect(self, wf, out, seed=None, force=False, quiet=False):
+        self.calls.append("collect")
+        with atomic_path(out, force=force) as tmp:
+            tmp.write_text(f"data {seed}")
+        return Path(out)
+
+    def train(self, ds, wf, out, seed=None, force=False, quiet=False):
+        self.calls.append("train")
+        with atomic_dir(out, force=force) as tmp:
+            (tmp / "model.json").write_text("{}")
+        return Path(out)
+
+    def simulate(self, wf, model, scen, ctrl, out, seed=None, force=False, quiet=False):
+        self.calls.append(f"simulate:{scen}:{ctrl}")
+        with atomic_path(out, force=force) as tmp:
+            tmp.write_text(json.dumps({"rms_tracking_error_m": self.rms, "collision_count": 0,
+                                       "violation_count": 0}))
+            if self.fail_on == f"{scen}:{ctrl}":
+                raise RuntimeError("simulated crash")
+        return Path(out)
+
+    def report(self, runs, out, formats=(), force=False):
+        self.calls.append("report")
+        with atomic_dir(out, force=force) as tmp:
+            (tmp / "index.html").write_text("<html></html>")
+        return Path(out)
+
+
+@pytest.fixture
+def setup(tmp_path, monkeypatch):
+    fakes = Fakes(tmp_path)
+    fakes.install(monkeypatch)
+    wf_file = tmp_path / "tiny.toml"
+    wf_file.write_text(TOML.format(rms=0.05))
+    return fakes, wf_file, tmp_path / "out"
+
+
+def _last(out: Path) -> dict:
+    return json.loads((out / "manifest.json").read_text())["last_invocation"]
+
+
+def test_second_run_does_no_stage_work(setup):
+    fakes, wf_file, out = setup
+    wf = load_workflow(wf_file)
+    first = run_pipeline(wf, out)
+    assert set(first.ran) == {"collect", "train", "report"} | {
+        f"simulate:{s}:{c}" for s in ("nominal", "payload") for c in ("neuro", "oracle")}
+    assert _last(out)["ran"] == first.ran
+    n_calls = len(fakes.calls)
+    second = run_pipeline(wf, out)
+    assert second.ran == [] and _last(out)["ran"] == []
+    assert len(fakes.calls) == n_calls
+    manifest = json.loads((out / "manifest.json").read_text())
+    for name, art in manifest["artefacts"].items():
+        assert (out / art["path"]).exists(), name
+        assert len(art["key"]) == 16 and art["sha256"]
+
+
+def test_controller_change_reruns_only_simulate_and_report(setup):
+    fakes, wf_file, out = setup
+    run_pipeline(load_workflow(wf_file), out)
+    wf_file.write_text(TOML.format(rms=0.05) + "[controller]\nR = 0.3\n")
+    again = run_pipeline(load_workflow(wf_file), out)
+    assert "collect" not in again.ran and "train" not in again.ran
+    assert {r for r in again.ran if r.startswith("simulate:")} == {
+        f"simulate:{s}:{c}" for s in ("nominal", "payload") for c in ("neuro", "oracle")}
+    assert "report" in again.ran
+
+
+def test_online_change_reruns_only_the_learning_controller(setup):
+    fakes, wf_file, out = setup
+    run_pipeline(load_workflow(wf_file), out)
+    wf_file.write_text(TOML.format(rms=0.05) + "[online]\nwindow = 7\n")
+    again = run_pipeline(load_workflow(wf_file), out)
+    assert sorted(again.ran) == ["report", "simulate:nominal:neuro", "simulate:payload:neuro"]
+
+
+def test_interrupted_stage_leaves_nothing_marked_up_to_date(setup):
+    fakes, wf_file, out = setup
+    fakes.fail_on = "payload:neuro"
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        run_pipeline(load_workflow(wf_file), out)
+    runs = list((out / "runs").glob("payload-neuro-*.mcap"))
+    assert runs == []
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert "simulate:payload:neuro" not in manifest["artefacts"]
+    fakes.fail_on = None
+    fakes.calls.clear()
+    again = run_pipeline(load_workflow(wf_file), out)
+    assert "simulate:payload:neuro" in again.ran
+    assert "collect" not in again.ran and "simulate:nominal:neuro" not in again.ran
+
+
+def test_failed_check_exits_nonzero_and_names_it(setup):
+    fakes, wf_file, out = setup
+    wf_file.write_text(TOML.format(rms=0.001))
+    res = CliRunner().invoke(app, ["pipeline", str(wf_file), "--out", str(out), "--quiet"])
+    assert res.exit_code == 1
+    assert "max_rms_error_m" in res.output
+    wf_file.write_text(TOML.format(rms=0.05))
+    res = CliRunner().invoke(app, ["pipeline", str(wf_file), "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    payload = json.loads(res.output)
+    assert payload["passed"] and payload["ran"] == []  # checks are not an input of any artefact
+
+
+def test_only_requires_existing_upstream(setup):
+    fakes, wf_file, out = setup
+    res = CliRunner().invoke(app, ["pipeline", str(wf_file), "--out", str(out), "--only", "simulate"])
+    assert res.exit_code == 2
+    assert "does not exist yet" in res.output
+    res = CliRunner().invoke(app, ["pipeline", str(wf_file), "--out", str(out), "--only", "bogus"])
+    assert res.exit_code == 2 and "unknown stage" in res.output
