@@ -21,6 +21,8 @@ def _collect(
     seed: Optional[int] = typer.Option(None, "--seed", min=0, help="Seed [default: the workflow's seed]."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing dataset."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, no summary."),
+    workers: int = typer.Option(1, "--workers", "-j", min=1,
+                                help="Processes running episodes in parallel (same data for any value)."),
 ) -> None:
     """Run the plant under the excitation policy and write a Parquet dataset."""
     from nmpc.data.collect import collect
@@ -29,7 +31,7 @@ def _collect(
 
     wf = load_workflow(workflow)
     path = out if out is not None else Path("data") / "datasets" / f"{wf.name}.parquet"
-    written = collect(wf, path, seed=seed, force=force, quiet=quiet)
+    written = collect(wf, path, seed=seed, force=force, quiet=quiet, workers=workers)
     if not quiet:
         ds = read_dataset(written)
         info = ds.metadata.get("collect", {})

@@ -60,6 +60,7 @@ only.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -276,22 +277,47 @@ def _resolve_seed(workflow: Workflow, seed: int | None) -> int:
     return int(s)
 
 
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(fmu_path: str, workflow_json: str) -> None:
+    from nmpc.plant_fmu.plant import Plant
+    from nmpc.workflows.schema import parse_workflow
+
+    wf = parse_workflow(json.loads(workflow_json))
+    _WORKER["workflow"] = wf
+    _WORKER["plant"] = Plant(fmu_path, params=_plant_params(wf), solver_step=wf.plant.solver_step)
+
+
+def _worker_episode(index: int, child: np.random.SeedSequence) -> tuple[int, Transitions, dict[str, int]]:
+    stats = {"overrides": 0, "retries": 0, "unresolved": 0}
+    tr = _episode(_WORKER["plant"], _WORKER["workflow"], index, np.random.default_rng(child), stats)
+    return index, tr, stats
+
+
 def collect_transitions(
     workflow: Workflow,
     seed: int | None = None,
     plant: Any | None = None,
     progress: Callable[[CollectProgress], None] | None = None,
+    workers: int = 1,
 ) -> tuple[Transitions, dict[str, Any]]:
     """Run the excitation on the plant and return the rows and collection statistics.
 
     ``plant`` is a :class:`nmpc.plant_fmu.plant.Plant` (one is created from the
-    workflow when omitted and closed afterwards). Statistics: ``samples``,
-    ``overrides`` (steps whose voltage the supervisor replaced), ``retries``
-    (look-ahead steps undone), ``unresolved`` (steps taken although still
-    inadmissible), ``wall_s``, ``samples_per_s``, ``fmu_sha256``.
+    workflow when omitted and closed afterwards). ``workers`` > 1 runs episodes
+    in that many processes, each with its own plant on the same FMU; the rows
+    are the same as with one worker (every episode has its own generator).
+    Statistics: ``samples``, ``overrides`` (steps whose voltage the supervisor
+    replaced), ``retries`` (look-ahead steps undone), ``unresolved`` (steps
+    taken although still inadmissible), ``wall_s``, ``samples_per_s``,
+    ``workers``, ``fmu_sha256``.
     """
     seed = _resolve_seed(workflow, seed)
+    if not isinstance(workers, int) or workers < 1:
+        raise NmpcError(f"workers must be a positive integer, got {workers!r}")
     cfg = workflow.collect
+    workers = min(workers, cfg.episodes)
     own = plant is None
     if own:
         from nmpc.plant_fmu.plant import Plant
@@ -299,23 +325,42 @@ def collect_transitions(
         plant = Plant(params=_plant_params(workflow), solver_step=workflow.plant.solver_step)
     children = np.random.SeedSequence(seed).spawn(cfg.episodes)
     stats = {"overrides": 0, "retries": 0, "unresolved": 0}
-    parts: list[Transitions] = []
+    parts: dict[int, Transitions] = {}
     t0 = time.perf_counter()
     total = cfg.episodes * cfg.steps_per_episode
+
+    def done(index: int, tr: Transitions) -> None:
+        parts[index] = tr
+        if progress is not None:
+            progress(CollectProgress(len(parts), cfg.episodes, len(parts) * cfg.steps_per_episode,
+                                     total, time.perf_counter() - t0))
+
     try:
-        for e, child in enumerate(children):
-            parts.append(_episode(plant, workflow, e, np.random.default_rng(child), stats))
-            if progress is not None:
-                progress(CollectProgress(e + 1, cfg.episodes, (e + 1) * cfg.steps_per_episode,
-                                         total, time.perf_counter() - t0))
         fmu_sha = str(plant.fmu_sha256)
+        if workers == 1:
+            for e, child in enumerate(children):
+                done(e, _episode(plant, workflow, e, np.random.default_rng(child), stats))
+        else:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            with ProcessPoolExecutor(
+                workers, mp_context=multiprocessing.get_context("spawn"),
+                initializer=_worker_init, initargs=(str(plant.fmu_path), workflow.to_json()),
+            ) as pool:
+                futures = [pool.submit(_worker_episode, e, c) for e, c in enumerate(children)]
+                for fut in as_completed(futures):
+                    e, tr, st = fut.result()
+                    for k, v in st.items():
+                        stats[k] += v
+                    done(e, tr)
     finally:
         if own:
             plant.close()
     wall = time.perf_counter() - t0
-    tr = Transitions.concat(parts)
+    tr = Transitions.concat([parts[e] for e in range(cfg.episodes)])
     info: dict[str, Any] = dict(stats)
-    info.update(samples=len(tr), wall_s=round(wall, 3),
+    info.update(samples=len(tr), wall_s=round(wall, 3), workers=workers,
                 samples_per_s=round(len(tr) / wall, 1) if wall > 0 else None, fmu_sha256=fmu_sha)
     return tr, info
 
@@ -350,6 +395,7 @@ def collect(
     quiet: bool = False,
     progress: Callable[[CollectProgress], None] | None = None,
     plant: Any | None = None,
+    workers: int = 1,
 ) -> Path:
     """Collect excitation data with the workflow's plant and write one Parquet dataset.
 
@@ -369,6 +415,8 @@ def collect(
         Called after each episode instead of the default rich bar.
     plant
         A plant to reuse (created from the workflow and closed when omitted).
+    workers
+        Processes running episodes in parallel (the rows do not depend on it).
 
     Returns the path written. The output is checked before any simulation, so an
     existing file (without ``force``) or an unwritable directory fails at once;
@@ -383,7 +431,8 @@ def collect(
         bar, progress = _rich_progress(workflow.collect.episodes)
         bar.start()
     try:
-        tr, info = collect_transitions(workflow, seed=seed, plant=plant, progress=progress)
+        tr, info = collect_transitions(workflow, seed=seed, plant=plant, progress=progress,
+                                       workers=workers)
     finally:
         if bar is not None:
             bar.stop()

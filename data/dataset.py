@@ -252,6 +252,7 @@ def write_dataset(
                 compression_level=_COMPRESSION_LEVEL,
                 row_group_size=_ROW_GROUP,
                 use_dictionary=False,
+                use_byte_stream_split=[c for c in COLUMNS if _DTYPES[c] == "float64"],
                 write_statistics=True,
                 store_schema=True,
             )

@@ -184,3 +184,11 @@ def test_cli_writes_and_refuses_overwrite(tmp_path):
     assert "10 samples" in res.stdout
     assert read_dataset(out).metadata["seed"] == 0  # the workflow's seed
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.parquet", "wf.toml"]
+
+
+def test_workers_give_the_same_rows(tmp_path, arm, small):
+    wf, ds = small
+    out = collect(wf, tmp_path / "w.parquet", seed=11, quiet=True, plant=arm, workers=2)
+    dw = read_dataset(out)
+    assert dw.data_sha256 == ds.data_sha256
+    assert dw.metadata["collect"]["workers"] == 2
