@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
-
 from nmpc.cli._common import err_console, handle_errors
 
 __all__ = ["register"]
@@ -20,10 +18,17 @@ def _default_out(runs: list[Path]) -> Path:
 
 @handle_errors
 def _report(
-    runs: list[Path] = typer.Argument(..., help="MCAP run logs (nmpc simulate); several are overlaid."),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Report directory [default: data/reports/NAME]."),
-    formats: Optional[str] = typer.Option(
-        None, "--format", "-f", help="Comma-separated: html,png,svg,pdf [default: the workflow's report.formats]."
+    runs: list[Path] = typer.Argument(
+        ..., help="MCAP run logs (nmpc simulate); several are overlaid."
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="Report directory [default: data/reports/NAME]."
+    ),
+    formats: str | None = typer.Option(
+        None,
+        "--format",
+        "-f",
+        help="Comma-separated: html,png,svg,pdf [default: the workflow's report.formats].",
     ),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing report directory."),
 ) -> None:
@@ -37,7 +42,9 @@ def _report(
     path = make_report(logs, out or _default_out(runs), formats=fmts, force=force)
     for log in logs:
         if log.truncated:
-            err_console.print(f"[yellow]warning:[/yellow] {log.path} is incomplete ({log.status}); reported up to t = {log.t_end:g} s")
+            err_console.print(
+                f"[yellow]warning:[/yellow] {log.path} is incomplete ({log.status}); reported up to t = {log.t_end:g} s"
+            )
     typer.echo(str(path / "index.html") if (path / "index.html").exists() else str(path))
 
 

@@ -47,28 +47,27 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from nmpc import NmpcError, __version__
 from nmpc.data.artefact import ArtefactError, check_output, sha256_file
 
 __all__ = [
-    "RunLogError",
-    "RunWriter",
-    "RunLog",
-    "RunEvent",
-    "StateLog",
-    "ControlLog",
-    "ReferenceLog",
-    "ClearanceLog",
-    "ModelErrorLog",
-    "read_run",
-    "partial_path",
-    "TOPICS",
-    "SCENE_TOPIC",
-    "METADATA_NAME",
     "EVENT_PARAM_CHANGE",
     "EVENT_PAYLOAD_CHANGE",
     "EVENT_SOLVER_FALLBACK",
+    "METADATA_NAME",
+    "SCENE_TOPIC",
+    "TOPICS",
+    "ClearanceLog",
+    "ControlLog",
+    "ModelErrorLog",
+    "ReferenceLog",
+    "RunEvent",
+    "RunLog",
+    "RunLogError",
+    "RunWriter",
+    "StateLog",
+    "partial_path",
+    "read_run",
 ]
 
 METADATA_NAME = "nmpc.run"
@@ -133,7 +132,10 @@ TOPICS: dict[str, dict[str, Any]] = {
             "t": _T,
             "V": _vec(4, "motor voltages applied from t to t + Ts [V]"),
             "cost": _num("NMPC cost at the solution [-]"),
-            "solver_status": {"type": "string", "description": "solver outcome (ok, max_iter, fallback, ...)"},
+            "solver_status": {
+                "type": "string",
+                "description": "solver outcome (ok, max_iter, fallback, ...)",
+            },
             "iterations": {"type": "integer", "description": "solver iterations [-]"},
             "solve_time_s": _num("wall time of the NMPC solve [s]"),
             "learn_time_s": _num("wall time of the online model update [s]"),
@@ -168,7 +170,10 @@ TOPICS: dict[str, dict[str, Any]] = {
         "nmpc.Event",
         {
             "t": _T,
-            "kind": {"type": "string", "description": "parameter_change, payload_change, solver_fallback, ..."},
+            "kind": {
+                "type": "string",
+                "description": "parameter_change, payload_change, solver_fallback, ...",
+            },
             "detail": {"type": "object", "description": "event parameters (SI units)"},
         },
     ),
@@ -180,7 +185,7 @@ _REQUIRED = ("/plant/state", "/control", "/reference", "/clearance")
 def partial_path(path: str | Path) -> Path:
     """Where a run log lives while written or after a crash: ``NAME.mcap`` -> ``NAME.partial.mcap``."""
     p = Path(path)
-    stem = p.name[:-5] if p.name.endswith(".mcap") else p.name
+    stem = p.name.removesuffix(".mcap")
     return p.with_name(f"{stem}.partial.mcap")
 
 
@@ -260,7 +265,9 @@ class RunWriter:
             sid = self._w.register_schema(
                 name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
             )
-            self._ch[topic] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self._ch[topic] = self._w.register_channel(
+                topic=topic, message_encoding="json", schema_id=sid
+            )
             self._seq[topic] = 0
         self._init_scene()
 
@@ -270,7 +277,9 @@ class RunWriter:
             raise RunLogError(f"{self.partial}: the run log is closed")
         ns = _ns(t)
         self._w.add_message(
-            self._ch[topic], log_time=ns, publish_time=ns,
+            self._ch[topic],
+            log_time=ns,
+            publish_time=ns,
             data=json.dumps(msg, allow_nan=True, separators=(",", ":")).encode(),
             sequence=self._seq[topic],
         )
@@ -291,45 +300,86 @@ class RunWriter:
         payload [kg], links (5,3) [m] (base, joints 2-4, end effector). Also moves the
         arm in the Foxglove scene (no separate :meth:`scene` call needed)."""
         links_l = _floats(links, (5, 3), "links")
-        self._put("/plant/state", t, {
-            "t": float(t), "q": _floats(q, (4,), "q"), "dq": _floats(dq, (4,), "dq"),
-            "ee": _floats(ee, (3,), "ee"), "payload_mass": float(payload_mass), "links": links_l,
-        })
+        self._put(
+            "/plant/state",
+            t,
+            {
+                "t": float(t),
+                "q": _floats(q, (4,), "q"),
+                "dq": _floats(dq, (4,), "dq"),
+                "ee": _floats(ee, (3,), "ee"),
+                "payload_mass": float(payload_mass),
+                "links": links_l,
+            },
+        )
         self._scene_arm(t, np.asarray(links_l))
 
     def control(
-        self, t: float, V: Any, cost: float, solver_status: str, iterations: int,
-        solve_time_s: float, learn_time_s: float,
+        self,
+        t: float,
+        V: Any,
+        cost: float,
+        solver_status: str,
+        iterations: int,
+        solve_time_s: float,
+        learn_time_s: float,
     ) -> None:
         """``/control`` every Ts: V (4,) [V], cost [-], solver status, iterations, wall times [s]."""
-        self._put("/control", t, {
-            "t": float(t), "V": _floats(V, (4,), "V"), "cost": float(cost),
-            "solver_status": str(solver_status), "iterations": int(iterations),
-            "solve_time_s": float(solve_time_s), "learn_time_s": float(learn_time_s),
-        })
+        self._put(
+            "/control",
+            t,
+            {
+                "t": float(t),
+                "V": _floats(V, (4,), "V"),
+                "cost": float(cost),
+                "solver_status": str(solver_status),
+                "iterations": int(iterations),
+                "solve_time_s": float(solve_time_s),
+                "learn_time_s": float(learn_time_s),
+            },
+        )
 
-    def reference(self, t: float, ref: Any, tracking_error_m: float, path_deviation_m: float) -> None:
+    def reference(
+        self, t: float, ref: Any, tracking_error_m: float, path_deviation_m: float
+    ) -> None:
         """``/reference`` every Ts: reference point (3,) [m], tracking error and path deviation [m]."""
-        self._put("/reference", t, {
-            "t": float(t), "ref": _floats(ref, (3,), "ref"),
-            "tracking_error_m": float(tracking_error_m), "path_deviation_m": float(path_deviation_m),
-        })
+        self._put(
+            "/reference",
+            t,
+            {
+                "t": float(t),
+                "ref": _floats(ref, (3,), "ref"),
+                "tracking_error_m": float(tracking_error_m),
+                "path_deviation_m": float(path_deviation_m),
+            },
+        )
 
     def clearance(self, t: float, min_clearance_m: float, per_obstacle_m: Any) -> None:
         """``/clearance`` at the log rate: smallest and per-obstacle surface distances [m]."""
         per = np.atleast_1d(np.asarray(per_obstacle_m, dtype=np.float64))
         if per.ndim != 1:
             raise RunLogError(f"per_obstacle_m: expected a 1-D array, got shape {per.shape}")
-        self._put("/clearance", t, {
-            "t": float(t), "min_clearance_m": float(min_clearance_m), "per_obstacle_m": per.tolist(),
-        })
+        self._put(
+            "/clearance",
+            t,
+            {
+                "t": float(t),
+                "min_clearance_m": float(min_clearance_m),
+                "per_obstacle_m": per.tolist(),
+            },
+        )
 
     def model_error(self, t: float, predicted_q: Any, measured_q: Any) -> None:
         """``/model/error`` every Ts: one-step prediction of q(t) and the measured q(t) [rad]."""
-        self._put("/model/error", t, {
-            "t": float(t), "predicted_q": _floats(predicted_q, (4,), "predicted_q"),
-            "measured_q": _floats(measured_q, (4,), "measured_q"),
-        })
+        self._put(
+            "/model/error",
+            t,
+            {
+                "t": float(t),
+                "predicted_q": _floats(predicted_q, (4,), "predicted_q"),
+                "measured_q": _floats(measured_q, (4,), "measured_q"),
+            },
+        )
 
     def event(self, t: float, kind: str, detail: dict[str, Any] | None = None) -> None:
         """``/events``: ``parameter_change``/``payload_change`` (detail: the parameters set) or
@@ -346,7 +396,8 @@ class RunWriter:
         from mcap_protobuf.schema import build_file_descriptor_set
 
         sid = self._w.register_schema(
-            name=SceneUpdate.DESCRIPTOR.full_name, encoding="protobuf",
+            name=SceneUpdate.DESCRIPTOR.full_name,
+            encoding="protobuf",
             data=build_file_descriptor_set(SceneUpdate).SerializeToString(),
         )
         self._ch[SCENE_TOPIC] = self._w.register_channel(
@@ -368,8 +419,11 @@ class RunWriter:
 
         msg = SceneUpdate(entities=entities)
         self._w.add_message(
-            self._ch[SCENE_TOPIC], log_time=ns, publish_time=ns,
-            data=msg.SerializeToString(), sequence=self._seq[SCENE_TOPIC],
+            self._ch[SCENE_TOPIC],
+            log_time=ns,
+            publish_time=ns,
+            data=msg.SerializeToString(),
+            sequence=self._seq[SCENE_TOPIC],
         )
         self._seq[SCENE_TOPIC] += 1
 
@@ -401,8 +455,11 @@ class RunWriter:
         wps = path.get("waypoints") or []
         if wps:
             line = LinePrimitive(
-                type=LinePrimitive.LINE_LOOP if path.get("closed", True) else LinePrimitive.LINE_STRIP,
-                thickness=0.005, points=[Point3(x=p[0], y=p[1], z=p[2]) for p in wps],
+                type=LinePrimitive.LINE_LOOP
+                if path.get("closed", True)
+                else LinePrimitive.LINE_STRIP,
+                thickness=0.005,
+                points=[Point3(x=p[0], y=p[1], z=p[2]) for p in wps],
                 color=Color(r=0.2, g=0.4, b=0.9, a=1.0),
             )
             ents.append(self._entity(ns, "path", lines=[line]))
@@ -426,11 +483,20 @@ class RunWriter:
         ns = _ns(t)
         self._last_arm_ns = ns
         pts = [Point3(x=p[0], y=p[1], z=p[2]) for p in links.tolist()]
-        line = LinePrimitive(type=LinePrimitive.LINE_STRIP, thickness=0.05, points=pts,
-                             color=Color(r=0.3, g=0.3, b=0.3, a=1.0))
-        joints = [SpherePrimitive(pose=Pose(position=Vector3(x=p.x, y=p.y, z=p.z)),
-                                  size=Vector3(x=0.06, y=0.06, z=0.06),
-                                  color=Color(r=0.95, g=0.6, b=0.1, a=1.0)) for p in pts]
+        line = LinePrimitive(
+            type=LinePrimitive.LINE_STRIP,
+            thickness=0.05,
+            points=pts,
+            color=Color(r=0.3, g=0.3, b=0.3, a=1.0),
+        )
+        joints = [
+            SpherePrimitive(
+                pose=Pose(position=Vector3(x=p.x, y=p.y, z=p.z)),
+                size=Vector3(x=0.06, y=0.06, z=0.06),
+                color=Color(r=0.95, g=0.6, b=0.1, a=1.0),
+            )
+            for p in pts
+        ]
         self._put_scene(ns, [self._entity(ns, "arm", lines=[line], spheres=joints)])
         self._trace.append(links[-1].tolist())
 
@@ -442,9 +508,12 @@ class RunWriter:
         from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
         from foxglove_schemas_protobuf.Point3_pb2 import Point3
 
-        line = LinePrimitive(type=LinePrimitive.LINE_STRIP, thickness=0.004,
-                             points=[Point3(x=p[0], y=p[1], z=p[2]) for p in self._trace],
-                             color=Color(r=0.1, g=0.7, b=0.2, a=1.0))
+        line = LinePrimitive(
+            type=LinePrimitive.LINE_STRIP,
+            thickness=0.004,
+            points=[Point3(x=p[0], y=p[1], z=p[2]) for p in self._trace],
+            color=Color(r=0.1, g=0.7, b=0.2, a=1.0),
+        )
         self._put_scene(ns, [self._entity(ns, f"ee_trace/{self._trace_id}", lines=[line])])
         self._trace_id += 1
         self._trace = self._trace[-1:]
@@ -480,7 +549,7 @@ class RunWriter:
                 self._file.close()
         return self.partial
 
-    def __enter__(self) -> "RunWriter":
+    def __enter__(self) -> RunWriter:
         return self
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
@@ -603,7 +672,9 @@ def _arr(rows: list[dict], key: str, shape: tuple[int, ...]) -> np.ndarray:
     return np.asarray([r[key] for r in rows], dtype=np.float64).reshape(len(rows), *shape)
 
 
-def _read_records(path: Path) -> tuple[dict, dict[str, list[dict]], dict[str, dict[str, str]], bool]:
+def _read_records(
+    path: Path,
+) -> tuple[dict, dict[str, list[dict]], dict[str, dict[str, str]], bool]:
     """Stream every record; stop quietly at a truncated tail. Returns channels by id,
     messages by topic (decoded JSON), metadata by name, footer_seen."""
     from mcap.exceptions import InvalidMagic, McapError
@@ -636,7 +707,9 @@ def _read_records(path: Path) -> tuple[dict, dict[str, list[dict]], dict[str, di
                     footer = True
         except json.JSONDecodeError as err:
             raise RunLogError(f"{path}: corrupt JSON message: {err}") from None
-        except Exception:  # a truncated or damaged tail (mcap, struct, zstd errors): keep what was read
+        except (
+            Exception
+        ):  # a truncated or damaged tail (mcap, struct, zstd errors): keep what was read
             footer = False
     return channels, msgs, meta, footer
 
@@ -688,27 +761,42 @@ def read_run(path: str | Path) -> RunLog:
         metadata=metadata,
         workflow=workflow,
         state=StateLog(
-            t=_arr(s, "t", ()), q=_arr(s, "q", (4,)), dq=_arr(s, "dq", (4,)), ee=_arr(s, "ee", (3,)),
+            t=_arr(s, "t", ()),
+            q=_arr(s, "q", (4,)),
+            dq=_arr(s, "dq", (4,)),
+            ee=_arr(s, "ee", (3,)),
             payload_mass=_arr(s, "payload_mass", ()),
-            links=_arr(s, "links", (5, 3)) if all("links" in x for x in s) else np.full((len(s), 5, 3), np.nan),
+            links=_arr(s, "links", (5, 3))
+            if all("links" in x for x in s)
+            else np.full((len(s), 5, 3), np.nan),
         ),
         control=ControlLog(
-            t=_arr(c, "t", ()), V=_arr(c, "V", (4,)), cost=_arr(c, "cost", ()),
+            t=_arr(c, "t", ()),
+            V=_arr(c, "V", (4,)),
+            cost=_arr(c, "cost", ()),
             solver_status=np.asarray([x["solver_status"] for x in c], dtype=str),
             iterations=np.asarray([x["iterations"] for x in c], dtype=np.int64),
-            solve_time_s=_arr(c, "solve_time_s", ()), learn_time_s=_arr(c, "learn_time_s", ()),
+            solve_time_s=_arr(c, "solve_time_s", ()),
+            learn_time_s=_arr(c, "learn_time_s", ()),
         ),
         reference=ReferenceLog(
-            t=_arr(r, "t", ()), ref=_arr(r, "ref", (3,)),
+            t=_arr(r, "t", ()),
+            ref=_arr(r, "ref", (3,)),
             tracking_error_m=_arr(r, "tracking_error_m", ()),
             path_deviation_m=_arr(r, "path_deviation_m", ()),
         ),
-        clearance=ClearanceLog(t=_arr(cl, "t", ()), min_clearance_m=_arr(cl, "min_clearance_m", ()),
-                               per_obstacle_m=per),
-        model_error=ModelErrorLog(t=_arr(me, "t", ()), predicted_q=_arr(me, "predicted_q", (4,)),
-                                  measured_q=_arr(me, "measured_q", (4,))),
-        events=[RunEvent(t=float(e["t"]), kind=str(e["kind"]), detail=dict(e.get("detail") or {}))
-                for e in msgs["/events"]],
+        clearance=ClearanceLog(
+            t=_arr(cl, "t", ()), min_clearance_m=_arr(cl, "min_clearance_m", ()), per_obstacle_m=per
+        ),
+        model_error=ModelErrorLog(
+            t=_arr(me, "t", ()),
+            predicted_q=_arr(me, "predicted_q", (4,)),
+            measured_q=_arr(me, "measured_q", (4,)),
+        ),
+        events=[
+            RunEvent(t=float(e["t"]), kind=str(e["kind"]), detail=dict(e.get("detail") or {}))
+            for e in msgs["/events"]
+        ],
         status=status,
         error=end.get("error", ""),
         truncated=status != "complete",

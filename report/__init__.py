@@ -16,7 +16,7 @@ from nmpc.data.artefact import atomic_dir
 from nmpc.data.runlog import RunLog, read_run
 from nmpc.report.metrics import compute_metrics
 
-__all__ = ["make_report", "compute_metrics", "parse_formats", "FORMATS"]
+__all__ = ["FORMATS", "compute_metrics", "make_report", "parse_formats"]
 
 FORMATS = ("html", "png", "svg", "pdf")
 
@@ -71,10 +71,14 @@ def make_report(
         doc = {
             "package_version": __version__,
             "config": {"formats": list(fmts), "dpi": dpi},
-            "inputs": [{"path": str(r.path), "sha256": r.sha256, "metadata": r.metadata} for r in logs],
+            "inputs": [
+                {"path": str(r.path), "sha256": r.sha256, "metadata": r.metadata} for r in logs
+            ],
             "runs": [{"label": lab, "metrics": m} for lab, m in zip(labels, metrics)],
         }
-        (tmp / "metrics.json").write_text(json.dumps(doc, indent=2, sort_keys=True), encoding="utf-8")
+        (tmp / "metrics.json").write_text(
+            json.dumps(doc, indent=2, sort_keys=True), encoding="utf-8"
+        )
         if "html" in fmts:
             web = "png" if "png" in img_fmts else "svg"
             images = {name: f"{name}.{web}" for name in written}

@@ -15,9 +15,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from nmpc.data.runlog import RunLog
-from nmpc.report.metrics import nn_error, run_workflow, scenario_events, step_times
+from nmpc.report.metrics import run_workflow, scenario_events, step_times
 
 __all__ = ["FIGURES", "FigureSpec", "render_figures", "run_labels"]
 
@@ -69,7 +68,10 @@ def _new(figsize: tuple[float, float]) -> Any:
 def _event_text(detail: dict[str, Any]) -> str:
     if "payload_mass" in detail:
         return f"payload {float(detail['payload_mass']):g} kg"
-    return ", ".join(f"{k}={v:g}" if isinstance(v, (int, float)) else k for k, v in detail.items()) or "event"
+    return (
+        ", ".join(f"{k}={v:g}" if isinstance(v, (int, float)) else k for k, v in detail.items())
+        or "event"
+    )
 
 
 def _mark(ax: Any, runs: list[RunLog], text: bool = False) -> None:
@@ -82,8 +84,15 @@ def _mark(ax: Any, runs: list[RunLog], text: bool = False) -> None:
             seen.add(round(ev.t, 6))
             ax.axvline(ev.t, color="0.4", ls="--", lw=1.0, zorder=1)
             if text:
-                ax.annotate(_event_text(ev.detail), (ev.t, 1.0), xycoords=("data", "axes fraction"),
-                            xytext=(3, -10), textcoords="offset points", fontsize=7, color="0.3")
+                ax.annotate(
+                    _event_text(ev.detail),
+                    (ev.t, 1.0),
+                    xycoords=("data", "axes fraction"),
+                    xytext=(3, -10),
+                    textcoords="offset points",
+                    fontsize=7,
+                    color="0.3",
+                )
         if r.truncated:
             ax.axvline(r.t_end, color="red", ls=":", lw=1.2, zorder=1)
 
@@ -100,8 +109,15 @@ def _legend(fig_or_ax: Any, runs: list[RunLog], labels: list[str], **kw: Any) ->
 
 def _sphere(ax: Any, c: Any, r: float) -> None:
     u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 20), np.linspace(0, np.pi, 12))
-    ax.plot_surface(c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v), c[2] + r * np.cos(v),
-                    color="#d62728", alpha=0.25, linewidth=0, shade=True)
+    ax.plot_surface(
+        c[0] + r * np.cos(u) * np.sin(v),
+        c[1] + r * np.sin(u) * np.sin(v),
+        c[2] + r * np.cos(v),
+        color="#d62728",
+        alpha=0.25,
+        linewidth=0,
+        shade=True,
+    )
 
 
 def _path3d(runs: list[RunLog], labels: list[str], elev: float, azim: float) -> Any:
@@ -138,7 +154,8 @@ def _path3d(runs: list[RunLog], labels: list[str], elev: float, azim: float) -> 
     ax.set_box_aspect(span)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_zlabel("z [m]")
+    ax.zaxis.set_rotate_label(False)
+    ax.set_zlabel("z [m]", rotation=90)
     ax.view_init(elev=elev, azim=azim)
     ax.legend(loc="upper left", fontsize=7)
     ax.set_title("End-effector path, reference, obstacles and arm postures")
@@ -169,7 +186,9 @@ def _fig_tracking(runs: list[RunLog], labels: list[str]) -> Any:
     a1.set_ylabel("tracking error [mm]")
     a2.set_ylabel("path deviation [mm]")
     a2.set_xlabel("time [s]")
-    a1.set_title("Tracking error (to the moving reference) and deviation from the path (shaded: warm-up)")
+    a1.set_title(
+        "Tracking error (to the moving reference) and deviation from the path (shaded: warm-up)"
+    )
     _legend(a1, runs, labels, loc="upper right")
     return fig
 
@@ -221,8 +240,14 @@ def _fig_clearance(runs: list[RunLog], labels: list[str]) -> Any:
     ax.axhline(0.0, color="red", lw=1.0, label="contact (0)")
     mc = run_workflow(runs[0]).controller.min_clearance
     ax.axhline(1e3 * mc, color="k", ls="-.", lw=0.9)
-    ax.annotate(f"min_clearance = {1e3 * mc:g} mm", (0, 1e3 * mc), xycoords=("axes fraction", "data"),
-                xytext=(4, 3), textcoords="offset points", fontsize=7)
+    ax.annotate(
+        f"min_clearance = {1e3 * mc:g} mm",
+        (0, 1e3 * mc),
+        xycoords=("axes fraction", "data"),
+        xytext=(4, 3),
+        textcoords="offset points",
+        fontsize=7,
+    )
     _mark(ax, runs, text=True)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("min clearance [mm]")
@@ -262,8 +287,15 @@ def _fig_runtime(runs: list[RunLog], labels: list[str]) -> Any:
             lo = min(lo, float(pos[0]) if pos.size else lo)
     for a, horiz in ((a1, True), (a2, False)):
         (a.axhline if horiz else a.axvline)(1e3 * Ts, color="red", ls="--", lw=1.0)
-    a1.annotate(f"Ts = {1e3 * Ts:g} ms", (0, 1e3 * Ts), xycoords=("axes fraction", "data"),
-                xytext=(4, -10), textcoords="offset points", fontsize=7, color="red")
+    a1.annotate(
+        f"Ts = {1e3 * Ts:g} ms",
+        (0, 1e3 * Ts),
+        xycoords=("axes fraction", "data"),
+        xytext=(4, -10),
+        textcoords="offset points",
+        fontsize=7,
+        color="red",
+    )
     a1.set_yscale("log")
     a2.set_xscale("log")
     if math.isfinite(lo):
@@ -294,26 +326,54 @@ def _fig_cost(runs: list[RunLog], labels: list[str]) -> Any:
 
 #: the figures in report order
 FIGURES: tuple[FigureSpec, ...] = (
-    FigureSpec("fig1a_path3d", "Fig. 1a — end-effector path vs reference with obstacles and arm postures (cf. paper Fig. 8).", _fig_path_a),
-    FigureSpec("fig1b_path3d_side", "Fig. 1b — the same seen along the x axis, onto the path plane (cf. paper Fig. 9).", _fig_path_b),
-    FigureSpec("fig2_tracking_error", "Fig. 2 — tracking error and path deviation vs time.", _fig_tracking),
-    FigureSpec("fig3_joints", "Fig. 3 — joint positions (cf. paper Fig. 11) and joint velocities with their bounds.", _fig_joints),
+    FigureSpec(
+        "fig1a_path3d",
+        "Fig. 1a — end-effector path vs reference with obstacles and arm postures (cf. paper Fig. 8).",
+        _fig_path_a,
+    ),
+    FigureSpec(
+        "fig1b_path3d_side",
+        "Fig. 1b — the same seen along the x axis, onto the path plane (cf. paper Fig. 9).",
+        _fig_path_b,
+    ),
+    FigureSpec(
+        "fig2_tracking_error", "Fig. 2 — tracking error and path deviation vs time.", _fig_tracking
+    ),
+    FigureSpec(
+        "fig3_joints",
+        "Fig. 3 — joint positions (cf. paper Fig. 11) and joint velocities with their bounds.",
+        _fig_joints,
+    ),
     FigureSpec("fig4_voltages", "Fig. 4 — input voltages with their bounds.", _fig_voltages),
     FigureSpec("fig5_clearance", "Fig. 5 — minimum clearance to the obstacles.", _fig_clearance),
-    FigureSpec("fig6_model_error", "Fig. 6 — one-step prediction error per joint (online adaptation).", _fig_model_error),
-    FigureSpec("fig7_runtime", "Fig. 7 — NMPC runtime per step against the sampling time (cf. paper Fig. 12) and its distribution.", _fig_runtime),
+    FigureSpec(
+        "fig6_model_error",
+        "Fig. 6 — one-step prediction error per joint (online adaptation).",
+        _fig_model_error,
+    ),
+    FigureSpec(
+        "fig7_runtime",
+        "Fig. 7 — NMPC runtime per step against the sampling time (cf. paper Fig. 12) and its distribution.",
+        _fig_runtime,
+    ),
     FigureSpec("fig8_cost", "Fig. 8 — NMPC cost vs time.", _fig_cost),
 )
 
 
-def render_figures(runs: list[RunLog], out_dir: Path, formats: tuple[str, ...], dpi: int = 120) -> dict[str, list[Path]]:
+def render_figures(
+    runs: list[RunLog], out_dir: Path, formats: tuple[str, ...], dpi: int = 120
+) -> dict[str, list[Path]]:
     """Draw every figure of :data:`FIGURES` for ``runs`` into ``out_dir`` in each image
     format of ``formats`` (png, svg, pdf); returns figure name -> written files."""
     import matplotlib
 
     labels = run_labels(runs)
     written: dict[str, list[Path]] = {}
-    meta = {"png": {"Software": None}, "svg": {"Date": None}, "pdf": {"CreationDate": None, "ModDate": None}}
+    meta = {
+        "png": {"Software": None},
+        "svg": {"Date": None},
+        "pdf": {"CreationDate": None, "ModDate": None},
+    }
     with matplotlib.rc_context(_STYLE):
         for spec in FIGURES:
             fig = spec.build(runs, labels)

@@ -59,10 +59,10 @@ def _events_table(labels: list[str], metrics: list[dict[str, Any]]) -> str:
                 "<tr>"
                 f'<td class="k">{escape(lab)}</td><td>{ev["t"]:g}</td>'
                 f'<td class="k">{escape(ev["kind"])} {escape(json.dumps(ev["detail"]))}</td>'
-                f'<td>{_fmt(ev["nn_rms_before_rad"], 1e3)}</td><td>{_fmt(ev["nn_rms_after_first_rad"], 1e3)}</td>'
-                f'<td>{_fmt(ev["nn_rms_after_last_rad"], 1e3)}</td>'
-                f'<td>{_fmt(ev["tracking_rms_before_m"], 1e3)}</td><td>{_fmt(ev["tracking_rms_after_m"], 1e3)}</td>'
-                f'<td>{_fmt(ev["recovery_time_s"], 1.0)}</td></tr>'
+                f"<td>{_fmt(ev['nn_rms_before_rad'], 1e3)}</td><td>{_fmt(ev['nn_rms_after_first_rad'], 1e3)}</td>"
+                f"<td>{_fmt(ev['nn_rms_after_last_rad'], 1e3)}</td>"
+                f"<td>{_fmt(ev['tracking_rms_before_m'], 1e3)}</td><td>{_fmt(ev['tracking_rms_after_m'], 1e3)}</td>"
+                f"<td>{_fmt(ev['recovery_time_s'], 1.0)}</td></tr>"
             )
     if not rows:
         return "<p>No scenario events.</p>"
@@ -84,33 +84,55 @@ def _run_meta(run: RunLog, label: str) -> str:
         ("status", run.status + (f" ({run.error})" if run.error else "")),
         ("simulated until", f"{run.t_end:g} s"),
     ]
-    for key in ("workflow_name", "scenario", "controller", "seed", "fmu_sha256", "model_sha256",
-                "model_dir", "package_version"):
+    for key in (
+        "workflow_name",
+        "scenario",
+        "controller",
+        "seed",
+        "fmu_sha256",
+        "model_sha256",
+        "model_dir",
+        "package_version",
+    ):
         if md.get(key):
             rows.append((key, md[key]))
     for key in sorted(set(md) - {r[0] for r in rows} - {"workflow"}):
         rows.append((key, md[key]))
-    body = "".join(f'<tr><td class="k">{escape(k)}</td><td class="k"><code>{escape(v)}</code></td></tr>'
-                   for k, v in rows)
-    wf = escape(json.dumps(run.workflow, indent=2, sort_keys=True)) if run.workflow else "(not recorded)"
-    return (f"<h3>{escape(label)}</h3><table>{body}</table>"
-            f"<details><summary>resolved workflow</summary><pre>{wf}</pre></details>")
+    body = "".join(
+        f'<tr><td class="k">{escape(k)}</td><td class="k"><code>{escape(v)}</code></td></tr>'
+        for k, v in rows
+    )
+    wf = (
+        escape(json.dumps(run.workflow, indent=2, sort_keys=True))
+        if run.workflow
+        else "(not recorded)"
+    )
+    return (
+        f"<h3>{escape(label)}</h3><table>{body}</table>"
+        f"<details><summary>resolved workflow</summary><pre>{wf}</pre></details>"
+    )
 
 
 def write_html(
-    path: Path, runs: list[RunLog], labels: list[str], metrics: list[dict[str, Any]],
-    images: dict[str, str], title: str = "nmpc-arm run report",
+    path: Path,
+    runs: list[RunLog],
+    labels: list[str],
+    metrics: list[dict[str, Any]],
+    images: dict[str, str],
+    title: str = "nmpc-arm run report",
 ) -> None:
     """Write ``index.html`` to ``path``; ``images`` maps figure name -> file name next to it."""
     warns = "".join(
         f'<div class="warn"><strong>Warning:</strong> run {escape(lab)} is incomplete ({escape(r.status)}'
-        f'{": " + escape(r.error) if r.error else ""}); it is reported up to t = {r.t_end:g} s, where its log ends.</div>'
-        for r, lab in zip(runs, labels) if r.truncated
+        f"{': ' + escape(r.error) if r.error else ''}); it is reported up to t = {r.t_end:g} s, where its log ends.</div>"
+        for r, lab in zip(runs, labels)
+        if r.truncated
     )
     figs = "".join(
         f'<figure id="{spec.name}"><img src="{escape(images[spec.name])}" alt="{escape(spec.caption)}">'
         f"<figcaption>{escape(spec.caption)}</figcaption></figure>"
-        for spec in FIGURES if spec.name in images
+        for spec in FIGURES
+        if spec.name in images
     )
     meta = "".join(_run_meta(r, lab) for r, lab in zip(runs, labels))
     doc = f"""<!DOCTYPE html>

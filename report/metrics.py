@@ -6,13 +6,20 @@ import math
 from typing import Any
 
 import numpy as np
-
 from nmpc import NmpcError
 from nmpc.data.runlog import EVENT_SOLVER_FALLBACK, RunEvent, RunLog
 from nmpc.workflows.schema import Workflow, WorkflowError, parse_workflow
 
-__all__ = ["compute_metrics", "run_workflow", "scenario_events", "step_times", "nn_error",
-           "METRIC_UNITS", "V_TOL", "DQ_TOL"]
+__all__ = [
+    "DQ_TOL",
+    "METRIC_UNITS",
+    "V_TOL",
+    "compute_metrics",
+    "nn_error",
+    "run_workflow",
+    "scenario_events",
+    "step_times",
+]
 
 #: tolerance on |V| > V_max [V] and on |dq| > dq_max [rad/s] before a sample counts as a violation
 V_TOL = 1e-6
@@ -79,8 +86,9 @@ def _rms(x: np.ndarray) -> float | None:
     return _f(np.sqrt(np.mean(np.square(x)))) if x.size else None
 
 
-def _recovery(t: np.ndarray, e: np.ndarray, t_e: float, t_next: float, n_w: int,
-              threshold: float | None) -> float | None:
+def _recovery(
+    t: np.ndarray, e: np.ndarray, t_e: float, t_next: float, n_w: int, threshold: float | None
+) -> float | None:
     """Trailing-window recovery time (``docs/metrics.md``); None if not recovered."""
     if threshold is None:
         return None
@@ -88,17 +96,21 @@ def _recovery(t: np.ndarray, e: np.ndarray, t_e: float, t_next: float, n_w: int,
     if idx.size < n_w:
         return None
     seg_t, seg_e = t[idx], e[idx]
-    r = np.sqrt(np.convolve(np.square(seg_e), np.ones(n_w) / n_w, mode="valid"))  # r[j] ends at j+n_w-1
+    r = np.sqrt(
+        np.convolve(np.square(seg_e), np.ones(n_w) / n_w, mode="valid")
+    )  # r[j] ends at j+n_w-1
     above = np.flatnonzero(r > threshold)
     if above.size == 0:
         return 0.0
-    after = np.flatnonzero(r[above[0]:] <= threshold)
+    after = np.flatnonzero(r[above[0] :] <= threshold)
     if after.size == 0:
         return None
     return _f(seg_t[above[0] + after[0] + n_w - 1] - t_e)
 
 
-def compute_metrics(run: RunLog, recovery_window_s: float = 2.0, event_window_s: float = 5.0) -> dict[str, Any]:
+def compute_metrics(
+    run: RunLog, recovery_window_s: float = 2.0, event_window_s: float = 5.0
+) -> dict[str, Any]:
     """All run metrics as a JSON-able dict (SI units; ``None`` where undefined).
 
     ``recovery_window_s`` is the trailing window of the recovery time [s];
@@ -161,7 +173,8 @@ def compute_metrics(run: RunLog, recovery_window_s: float = 2.0, event_window_s:
     out["nn_rms_error_rad"] = _rms(nn)
     out["nn_rms_error_per_joint_rad"] = (
         [_f(v) for v in np.sqrt(np.mean(np.square(me.predicted_q - me.measured_q), axis=0))]
-        if nn.size else None
+        if nn.size
+        else None
     )
 
     n_w = max(1, int(round(recovery_window_s / Ts)))
@@ -176,17 +189,23 @@ def compute_metrics(run: RunLog, recovery_window_s: float = 2.0, event_window_s:
         seg_end = float(me.t[seg].max()) if seg.any() else ev.t
         e_before = ref.tracking_error_m[(ref.t >= lo) & (ref.t < ev.t)]
         rms_before = _rms(e_before)
-        ev_out.append({
-            "t": ev.t,
-            "kind": ev.kind,
-            "detail": ev.detail,
-            "nn_rms_before_rad": _rms(before),
-            "nn_rms_after_first_rad": _rms(nn[seg & (me.t < ev.t + event_window_s)]),
-            "nn_rms_after_last_rad": _rms(nn[seg & (me.t > seg_end - event_window_s)]),
-            "tracking_rms_before_m": rms_before,
-            "tracking_rms_after_m": _rms(ref.tracking_error_m[(ref.t >= ev.t) & (ref.t < t_next)]),
-            "recovery_time_s": _recovery(ref.t, ref.tracking_error_m, ev.t, t_next, n_w, rms_before),
-        })
+        ev_out.append(
+            {
+                "t": ev.t,
+                "kind": ev.kind,
+                "detail": ev.detail,
+                "nn_rms_before_rad": _rms(before),
+                "nn_rms_after_first_rad": _rms(nn[seg & (me.t < ev.t + event_window_s)]),
+                "nn_rms_after_last_rad": _rms(nn[seg & (me.t > seg_end - event_window_s)]),
+                "tracking_rms_before_m": rms_before,
+                "tracking_rms_after_m": _rms(
+                    ref.tracking_error_m[(ref.t >= ev.t) & (ref.t < t_next)]
+                ),
+                "recovery_time_s": _recovery(
+                    ref.t, ref.tracking_error_m, ev.t, t_next, n_w, rms_before
+                ),
+            }
+        )
     out["events"] = ev_out
     out["recovery_window_s"] = recovery_window_s
     out["event_window_s"] = event_window_s

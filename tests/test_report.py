@@ -13,13 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
 from nmpc.cli.main import app
 from nmpc.data.runlog import RunWriter
 from nmpc.report import make_report
 from nmpc.report.figures import FIGURES
 from nmpc.workflows.schema import builtin_workflow
+from typer.testing import CliRunner
 
 CHROMIUM = "/usr/bin/chromium"
 
@@ -28,8 +27,14 @@ def _synth_run(path: Path, controller: str, seed: int, T: float = 8.0, rate: flo
     """A short run of plausible signals (paper workflow, payload event at T/2)."""
     wf = builtin_workflow("paper")
     rng = np.random.default_rng(seed)
-    meta = {"workflow": wf.to_json(), "scenario": "payload", "controller": controller, "seed": str(seed),
-            "fmu_sha256": "0" * 64, "model_sha256": "1" * 64}
+    meta = {
+        "workflow": wf.to_json(),
+        "scenario": "payload",
+        "controller": controller,
+        "seed": str(seed),
+        "fmu_sha256": "0" * 64,
+        "model_sha256": "1" * 64,
+    }
     per_ts = int(round(wf.Ts * rate))
     with RunWriter(path, meta) as log:
         for k in range(int(T * rate) + 1):
@@ -37,13 +42,22 @@ def _synth_run(path: Path, controller: str, seed: int, T: float = 8.0, rate: flo
             q = np.array([0.3 * np.sin(0.4 * t), 0.5, -0.8 + 0.1 * np.cos(t), 0.2])
             ee = np.array([0.5, 0.3 * np.sin(0.25 * t), 0.3 + 0.2 * np.cos(0.25 * t)])
             links = np.array([[0, 0, 0], [0, 0, 0.3], [0.3, 0, 0.6], [0.45, 0, 0.5], ee])
-            log.plant_state(t, q, 0.5 * np.cos(t) * np.ones(4), ee, 20.0 if t >= T / 2 else 0.0, links)
+            log.plant_state(
+                t, q, 0.5 * np.cos(t) * np.ones(4), ee, 20.0 if t >= T / 2 else 0.0, links
+            )
             log.clearance(t, 0.05 + 0.02 * np.sin(t), [0.05 + 0.02 * np.sin(t), 0.3, 0.4, 0.5])
             if k % per_ts == 0:
                 if abs(t - T / 2) < 1e-9:
                     log.event(t, "parameter_change", {"payload_mass": 20.0})
-                log.control(t, 5 * np.sin(t + np.arange(4)), 1 + rng.random(), "ok", 3,
-                            1e-3 * (1 + rng.random()), 2e-4)
+                log.control(
+                    t,
+                    5 * np.sin(t + np.arange(4)),
+                    1 + rng.random(),
+                    "ok",
+                    3,
+                    1e-3 * (1 + rng.random()),
+                    2e-4,
+                )
                 log.reference(t, ee, 0.01 * (1 + rng.random()), 0.004 * (1 + rng.random()))
                 log.model_error(t, q + 1e-3 * rng.standard_normal(4), q)
     return path
@@ -128,25 +142,42 @@ window.addEventListener('load', function () {
 </script>"""
 
 
-@pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian chromium not installed (apt-get install chromium)")
+@pytest.mark.skipif(
+    not Path(CHROMIUM).exists(), reason="Debian chromium not installed (apt-get install chromium)"
+)
 def test_page_loads_in_headless_chromium(report, tmp_path):
     page = report / "index.html"
     probe = tmp_path / "site"
     shutil.copytree(report, probe)
     html = page.read_text()
     (probe / "index.html").write_text(html.replace("<head>", "<head>" + _CHECK, 1))
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync",
-           "--disable-dev-shm-usage", f"--user-data-dir={tmp_path / 'profile'}",
-           "--enable-logging=stderr", "--v=0", "--virtual-time-budget=5000",
-           "--dump-dom", (probe / "index.html").as_uri()]
+    cmd = [
+        CHROMIUM,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--disable-dev-shm-usage",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        "--enable-logging=stderr",
+        "--v=0",
+        "--virtual-time-budget=5000",
+        "--dump-dom",
+        (probe / "index.html").as_uri(),
+    ]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     m = re.search(r'<pre id="__check">CHECK(.*?)END</pre>', res.stdout)
     assert m, f"no check result from chromium (rc {res.returncode}): {res.stderr[-2000:]}"
     check = json.loads(html_unescape(m.group(1)))
     assert check["n"] == len(FIGURES)
     assert check["bad"] == [] and check["errors"] == []
-    console = [ln for ln in res.stderr.splitlines() if ":CONSOLE" in ln]  # the page itself logs nothing
+    console = [
+        ln for ln in res.stderr.splitlines() if ":CONSOLE" in ln
+    ]  # the page itself logs nothing
     assert console == []
 
 
@@ -206,6 +237,10 @@ def test_cli_bad_input(tmp_path, runs):
     RunWriter(empty, {"workflow": builtin_workflow("paper").to_json()}).close()
     assert "empty run" in _one_line_error([str(empty), "--out", str(tmp_path / "c")])
 
-    assert "unknown report format" in _one_line_error([str(runs[0]), "--format", "gif", "--out", str(tmp_path / "d")])
-    assert "not found" in _one_line_error([str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "e")])
+    assert "unknown report format" in _one_line_error(
+        [str(runs[0]), "--format", "gif", "--out", str(tmp_path / "d")]
+    )
+    assert "not found" in _one_line_error(
+        [str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "e")]
+    )
     assert not any((tmp_path / n).exists() for n in "abcde")

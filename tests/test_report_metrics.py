@@ -7,7 +7,6 @@ import math
 
 import numpy as np
 import pytest
-
 from nmpc.data.runlog import RunWriter, read_run
 from nmpc.report import compute_metrics
 from nmpc.workflows.schema import builtin_workflow
@@ -42,8 +41,20 @@ def _synthetic(rng: np.random.Generator) -> dict:
     mq = rng.standard_normal((m, 4))
     scale = np.where(tc < T_EV, 0.01, np.where(tc < T_EV + 5.0, 0.05, 0.005))
     pq = mq + scale[:, None] * rng.standard_normal((m, 4))
-    return dict(t=t, kc=kc, tc=tc, err=err, dev=dev, clr=clr, dq=dq, V=V, solve=solve,
-                learn=learn, mq=mq, pq=pq)
+    return dict(
+        t=t,
+        kc=kc,
+        tc=tc,
+        err=err,
+        dev=dev,
+        clr=clr,
+        dq=dq,
+        V=V,
+        solve=solve,
+        learn=learn,
+        mq=mq,
+        pq=pq,
+    )
 
 
 def _write(path, a: dict) -> None:
@@ -93,11 +104,13 @@ def _oracle(a: dict, window_s: float = 2.0, ev_window_s: float = 5.0) -> dict:
     o["collision_count"] = entries
     o["time_in_collision_s"] = inside_time
     o["clearance_below_min_count"] = sum(1 for c in clr if c < 0.02)
-    o["voltage_violation_count"] = sum(1 for row in a["V"] if any(abs(v) > V_MAX + 1e-6 for v in row))
+    o["voltage_violation_count"] = sum(
+        1 for row in a["V"] if any(abs(v) > V_MAX + 1e-6 for v in row)
+    )
     o["velocity_violation_count"] = sum(1 for row in a["dq"] if any(abs(v) > DQ_MAX for v in row))
     o["violation_count"] = o["voltage_violation_count"] + o["velocity_violation_count"]
     o["fallback_count"] = 1
-    steps = sorted(s + l for s, l in zip(a["solve"], a["learn"]))
+    steps = sorted(s + u for s, u in zip(a["solve"], a["learn"]))
     n = len(steps)
     o["runtime_median_s"] = (steps[n // 2] + steps[(n - 1) // 2]) / 2
     pos = 0.99 * (n - 1)  # linear interpolation between order statistics
@@ -107,10 +120,14 @@ def _oracle(a: dict, window_s: float = 2.0, ev_window_s: float = 5.0) -> dict:
     o["runtime_fraction_under_Ts"] = sum(1 for s in steps if s < TS) / n
     nn = [math.sqrt(sum((p - q) ** 2 for p, q in zip(pr, me))) for pr, me in zip(a["pq"], a["mq"])]
     o["nn_rms_error_rad"] = _rms(nn)
-    o["nn_rms_error_per_joint_rad"] = [_rms(a["pq"][i][j] - a["mq"][i][j] for i in range(len(nn))) for j in range(4)]
+    o["nn_rms_error_per_joint_rad"] = [
+        _rms(a["pq"][i][j] - a["mq"][i][j] for i in range(len(nn))) for j in range(4)
+    ]
     ev = {
         "nn_rms_before_rad": _rms(nn[i] for i, x in enumerate(tc) if WARMUP <= x < T_EV),
-        "nn_rms_after_first_rad": _rms(nn[i] for i, x in enumerate(tc) if T_EV <= x < T_EV + ev_window_s),
+        "nn_rms_after_first_rad": _rms(
+            nn[i] for i, x in enumerate(tc) if T_EV <= x < T_EV + ev_window_s
+        ),
         "nn_rms_after_last_rad": _rms(nn[i] for i, x in enumerate(tc) if x > tc[-1] - ev_window_s),
         "tracking_rms_before_m": _rms(err[i] for i, x in enumerate(tc) if WARMUP <= x < T_EV),
         "tracking_rms_after_m": _rms(err[i] for i, x in enumerate(tc) if x >= T_EV),

@@ -6,11 +6,15 @@ import json
 
 import numpy as np
 import pytest
-
 from nmpc import NmpcError, __version__
 from nmpc.data.artefact import ArtefactError
 from nmpc.data.runlog import (
-    METADATA_NAME, SCENE_TOPIC, TOPICS, RunWriter, partial_path, read_run,
+    METADATA_NAME,
+    SCENE_TOPIC,
+    TOPICS,
+    RunWriter,
+    partial_path,
+    read_run,
 )
 from nmpc.workflows.schema import builtin_workflow
 
@@ -20,8 +24,14 @@ TS = 0.5
 
 def _meta() -> dict:
     wf = builtin_workflow("paper")
-    return {"workflow": wf.to_json(), "scenario": "payload", "controller": "neuro", "seed": 7,
-            "fmu_sha256": "f" * 64, "model_sha256": "m" * 64}
+    return {
+        "workflow": wf.to_json(),
+        "scenario": "payload",
+        "controller": "neuro",
+        "seed": 7,
+        "fmu_sha256": "f" * 64,
+        "model_sha256": "m" * 64,
+    }
 
 
 def _arrays(rng: np.random.Generator, T: float) -> dict:
@@ -29,15 +39,26 @@ def _arrays(rng: np.random.Generator, T: float) -> dict:
     t = np.arange(n) / RATE
     kc = np.arange(0, n, int(round(TS * RATE)))
     return {
-        "t": t, "q": rng.standard_normal((n, 4)), "dq": rng.standard_normal((n, 4)),
-        "ee": rng.standard_normal((n, 3)), "pm": np.where(t >= 1.0, 20.0, 0.0),
-        "links": rng.standard_normal((n, 5, 3)), "clr": rng.standard_normal(n),
-        "per": rng.standard_normal((n, 4)), "kc": kc, "tc": t[kc],
-        "V": rng.uniform(-24, 24, (kc.size, 4)), "cost": rng.random(kc.size),
-        "it": rng.integers(1, 20, kc.size), "solve": rng.random(kc.size) * 1e-3,
-        "learn": rng.random(kc.size) * 1e-4, "ref": rng.standard_normal((kc.size, 3)),
-        "err": rng.random(kc.size), "dev": rng.random(kc.size),
-        "pq": rng.standard_normal((kc.size, 4)), "mq": rng.standard_normal((kc.size, 4)),
+        "t": t,
+        "q": rng.standard_normal((n, 4)),
+        "dq": rng.standard_normal((n, 4)),
+        "ee": rng.standard_normal((n, 3)),
+        "pm": np.where(t >= 1.0, 20.0, 0.0),
+        "links": rng.standard_normal((n, 5, 3)),
+        "clr": rng.standard_normal(n),
+        "per": rng.standard_normal((n, 4)),
+        "kc": kc,
+        "tc": t[kc],
+        "V": rng.uniform(-24, 24, (kc.size, 4)),
+        "cost": rng.random(kc.size),
+        "it": rng.integers(1, 20, kc.size),
+        "solve": rng.random(kc.size) * 1e-3,
+        "learn": rng.random(kc.size) * 1e-4,
+        "ref": rng.standard_normal((kc.size, 3)),
+        "err": rng.random(kc.size),
+        "dev": rng.random(kc.size),
+        "pq": rng.standard_normal((kc.size, 4)),
+        "mq": rng.standard_normal((kc.size, 4)),
     }
 
 
@@ -49,8 +70,15 @@ def _write(log: RunWriter, a: dict, upto: float = np.inf) -> None:
         if c < a["kc"].size and a["kc"][c] == i:
             if abs(t - 1.0) < 1e-9:
                 log.event(t, "parameter_change", {"payload_mass": 20.0})
-            log.control(t, a["V"][c], a["cost"][c], "ok" if c % 3 else "max_iter", a["it"][c],
-                        a["solve"][c], a["learn"][c])
+            log.control(
+                t,
+                a["V"][c],
+                a["cost"][c],
+                "ok" if c % 3 else "max_iter",
+                a["it"][c],
+                a["solve"][c],
+                a["learn"][c],
+            )
             log.reference(t, a["ref"][c], a["err"][c], a["dev"][c])
             log.model_error(t, a["pq"][c], a["mq"][c])
             c += 1
@@ -91,7 +119,9 @@ def test_round_trip(tmp_path, rng):
     np.testing.assert_array_equal(r.reference.path_deviation_m, a["dev"])
     np.testing.assert_array_equal(r.model_error.predicted_q, a["pq"])
     np.testing.assert_array_equal(r.model_error.measured_q, a["mq"])
-    assert [(e.t, e.kind, e.detail) for e in r.events] == [(1.0, "parameter_change", {"payload_mass": 20.0})]
+    assert [(e.t, e.kind, e.detail) for e in r.events] == [
+        (1.0, "parameter_change", {"payload_mass": 20.0})
+    ]
 
 
 def test_messages_follow_schemas_and_scene_decodes(tmp_path, rng):
@@ -135,7 +165,9 @@ def test_scene_call_at_state_time_is_not_duplicated(tmp_path, rng):
         log.control(0.0, np.zeros(4), 0.0, "ok", 1, 0.0, 0.0)
     with open(p, "rb") as f:
         counts = make_reader(f).get_summary().statistics.channel_message_counts
-    assert sum(counts.values()) == len(a["t"]) * 2 + 1 + 2  # states, arm updates, control, static+trace
+    assert (
+        sum(counts.values()) == len(a["t"]) * 2 + 1 + 2
+    )  # states, arm updates, control, static+trace
 
 
 def test_truncated_file_reads_its_prefix(tmp_path, rng):
@@ -172,10 +204,9 @@ def test_unfinished_writer_is_readable_up_to_last_flush(tmp_path, rng):
 
 def test_exception_aborts_and_keeps_partial(tmp_path, rng):
     p = tmp_path / "run.mcap"
-    with pytest.raises(RuntimeError):
-        with RunWriter(p, _meta()) as log:
-            _write(log, _arrays(rng, 2.0))
-            raise RuntimeError("solver exploded")
+    with pytest.raises(RuntimeError), RunWriter(p, _meta()) as log:
+        _write(log, _arrays(rng, 2.0))
+        raise RuntimeError("solver exploded")
     assert not p.exists()
     r = read_run(partial_path(p))
     assert r.status == "aborted" and r.truncated
