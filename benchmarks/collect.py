@@ -21,7 +21,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from nmpc.data.collect import collect_transitions
 from nmpc.data.dataset import read_dataset, write_dataset
 from nmpc.plant_fmu.plant import Plant

@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
-
 from nmpc.cli._common import console, handle_errors
 
 __all__ = ["register"]
@@ -16,9 +14,9 @@ __all__ = ["register"]
 def _collect(
     workflow: str = typer.Argument(..., metavar="WORKFLOW.toml",
                                    help="Workflow file (or a built-in name: paper, fast, smoke)."),
-    out: Optional[Path] = typer.Option(None, "--out", "-o",
+    out: Path | None = typer.Option(None, "--out", "-o",
                                        help="Dataset to write [default: data/datasets/NAME.parquet]."),
-    seed: Optional[int] = typer.Option(None, "--seed", min=0, help="Seed [default: the workflow's seed]."),
+    seed: int | None = typer.Option(None, "--seed", min=0, help="Seed [default: the workflow's seed]."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing dataset."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, no summary."),
     workers: int = typer.Option(1, "--workers", "-j", min=1,

@@ -68,13 +68,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from nmpc import NmpcError
 from nmpc.data.artefact import check_output
 from nmpc.data.types import Transitions
 from nmpc.workflows.schema import CollectConfig, Workflow
 
-__all__ = ["ExcitationPolicy", "Supervisor", "CollectProgress", "collect", "collect_transitions"]
+__all__ = ["CollectProgress", "ExcitationPolicy", "Supervisor", "collect", "collect_transitions"]
 
 _MAX_ATTEMPTS = 6  # proposal, pull only, then inward pushes of 1, 2, 4, 8 V on top of the pull
 

@@ -41,23 +41,22 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
-
 from nmpc import NmpcError, __version__
 from nmpc.data.artefact import atomic_path, sha256_file
 from nmpc.data.types import Transitions
 
 __all__ = [
-    "SCHEMA_VERSION",
     "COLUMNS",
+    "SCHEMA_VERSION",
     "UNITS",
-    "DatasetError",
     "Dataset",
+    "DatasetError",
     "arrow_schema",
-    "transitions_to_frame",
-    "frame_to_transitions",
-    "write_dataset",
-    "read_dataset",
     "data_section_sha256",
+    "frame_to_transitions",
+    "read_dataset",
+    "transitions_to_frame",
+    "write_dataset",
 ]
 
 SCHEMA_VERSION = 1

@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
-
 from nmpc import NmpcError
 
 __all__ = ["Transitions"]
@@ -70,12 +69,12 @@ class Transitions:
         return int(self.t.shape[0])
 
     @classmethod
-    def concat(cls, parts: list["Transitions"]) -> "Transitions":
+    def concat(cls, parts: list[Transitions]) -> Transitions:
         """Rows of ``parts`` one after the other."""
         if not parts:
             raise NmpcError("Transitions.concat needs at least one batch")
         return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)})
 
-    def select(self, mask: np.ndarray) -> "Transitions":
+    def select(self, mask: np.ndarray) -> Transitions:
         """The rows where boolean ``mask`` is true (or the given integer indices)."""
         return Transitions(**{f.name: getattr(self, f.name)[mask] for f in fields(self)})

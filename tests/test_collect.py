@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.optimize import least_squares
-from typer.testing import CliRunner
-
 from nmpc import __version__
 from nmpc.cli.main import app
 from nmpc.data.collect import collect
 from nmpc.data.dataset import read_dataset
 from nmpc.workflows.schema import builtin_workflow, parse_workflow
+from scipy.optimize import least_squares
+from typer.testing import CliRunner
 
 
 def _workflow(**collect_over):
@@ -130,7 +129,8 @@ def _path_postures(wf) -> np.ndarray:
         guess = np.radians([0.0, 90.0, -90.0, -40.0])
         for p in pts:
             res = least_squares(
-                lambda q: np.r_[_fk(q) - p, q[1] + q[2] + q[3] - phi], guess, xtol=1e-12, ftol=1e-12
+                lambda q, p=p, phi=phi: np.r_[_fk(q) - p, q[1] + q[2] + q[3] - phi],
+                guess, xtol=1e-12, ftol=1e-12,
             )
             assert np.linalg.norm(_fk(res.x) - p) < 1e-6 and res.x[2] < 0  # reached, elbow up
             sols.append(res.x)

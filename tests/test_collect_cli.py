@@ -8,9 +8,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
-
 from nmpc.cli.main import app
+from typer.testing import CliRunner
 
 runner = CliRunner()
 

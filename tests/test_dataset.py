@@ -8,7 +8,6 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
-
 from nmpc import NmpcError, __version__
 from nmpc.data.artefact import ArtefactError
 from nmpc.data.dataset import (

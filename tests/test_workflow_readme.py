@@ -6,9 +6,8 @@ import re
 import typing
 from pathlib import Path
 
-from pydantic import BaseModel
-
 from nmpc.workflows.schema import Workflow
+from pydantic import BaseModel
 
 README = Path(__file__).resolve().parents[1] / "workflows" / "README.md"
 
@@ -22,12 +21,12 @@ def _models_in(annotation: typing.Any) -> list[type[BaseModel]]:
 
 def _sections(text: str) -> dict[str, str]:
     """Level-2 heading -> the text under it."""
-    parts = re.split(r"^## (.+)$", text, flags=re.M)
+    parts = re.split(r"^## (.+)$", text, flags=re.MULTILINE)
     return {parts[i].strip(): parts[i + 1] for i in range(1, len(parts), 2)}
 
 
 def _documented(body: str, name: str) -> bool:
-    return re.search(rf"^\|\s*`{re.escape(name)}`\s*\|", body, flags=re.M) is not None
+    return re.search(rf"^\|\s*`{re.escape(name)}`\s*\|", body, flags=re.MULTILINE) is not None
 
 
 def _all_fields(model: type[BaseModel]) -> list[str]:
@@ -63,7 +62,7 @@ def test_documented_defaults_match_collect_section():
     from nmpc.workflows.schema import CollectConfig
 
     for name, field in CollectConfig.model_fields.items():
-        row = re.search(rf"^\|\s*`{name}`\s*\|\s*([^|]+)\|", body, flags=re.M)
+        row = re.search(rf"^\|\s*`{name}`\s*\|\s*([^|]+)\|", body, flags=re.MULTILINE)
         assert row, name
         cell = row.group(1).strip().lower()
         want = field.default
