@@ -17,7 +17,9 @@ One step at ``t = k Ts`` (the loop calls :meth:`JacobianController.step` once pe
 1. **Aim.** The end-effector should be at ``aim = ee + [p(t+Ts) - p(t)] + g (p(t) - ee)``
    after one period: feed-forward of the moving reference ``p`` plus a proportional
    correction of the position error, ``g = position_gain`` being the fraction of the
-   error removed per step (``g = 1``: aim at the reference at ``t + Ts``).
+   error removed per step (``g = 1``: aim at the reference at ``t + Ts``); the correction is
+   capped at ``max_correction_m`` so that a large error (a dropped payload) is recovered
+   without violent motion.
 2. **Pseudo-inverse.** The joint increment ``dq_task`` with ``ee(q + dq_task) = aim`` by
    a few Newton steps ``dq += J^+ (aim - ee(q + dq))``; ``J^+`` is the damped
    least-squares inverse ``J^T (J J^T + lam^2 I)^-1``, with ``lam`` growing only
@@ -70,6 +72,7 @@ class BaselineGains:
     """Tuning of :class:`JacobianController` (units in the field comments)."""
 
     position_gain: float = 1.0  # fraction of the end-effector error removed per step [-], (0, 1]
+    max_correction_m: float = 0.1  # cap on the position correction per step [m]
     newton_iters: int = 3  # Newton steps to land on the aim point [-]
     w_threshold: float = 0.02  # manipulability below which damping starts [m^3/rad^3]
     lam_max: float = 0.05  # damping at zero manipulability [m]
@@ -90,7 +93,7 @@ class BaselineGains:
             raise NmpcError("baseline forgetting must be in (0, 1]")
         if self.newton_iters < 1:
             raise NmpcError("baseline newton_iters must be >= 1")
-        for name in ("w_threshold", "lam_max", "d_act", "k_null", "null_speed_max", "kp", "ki", "mass_prior_kg"):
+        for name in ("max_correction_m", "w_threshold", "lam_max", "d_act", "k_null", "null_speed_max", "kp", "ki", "mass_prior_kg"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0.0):
                 raise NmpcError(f"baseline {name} must be finite and >= 0")
@@ -212,7 +215,11 @@ class JacobianController:
         """End-effector target one period ahead (step 1 of the module doc) [m]."""
         p_now = np.asarray(self._ref(t), dtype=float)
         p_next = np.asarray(self._ref(t + self.Ts), dtype=float)
-        return ee + (p_next - p_now) + self.gains.position_gain * (p_now - ee)
+        corr = self.gains.position_gain * (p_now - ee)
+        n = float(np.linalg.norm(corr))
+        if n > self.gains.max_correction_m:
+            corr *= self.gains.max_correction_m / n
+        return ee + (p_next - p_now) + corr
 
     def task_increment(self, q: np.ndarray, aim: np.ndarray) -> np.ndarray:
         """Joint increment (4,) [rad] that puts the end-effector on ``aim`` (step 2)."""
