@@ -84,11 +84,16 @@ class RunLogError(NmpcError):
 
 
 def _num(description: str) -> dict[str, Any]:
-    return {"type": "number", "description": description}
+    # null stands for a non-finite value (NaN, inf), which JSON cannot hold
+    return {"type": ["number", "null"], "description": description}
 
 
 def _vec(n: int | None, description: str) -> dict[str, Any]:
-    s: dict[str, Any] = {"type": "array", "items": {"type": "number"}, "description": description}
+    s: dict[str, Any] = {
+        "type": "array",
+        "items": {"type": ["number", "null"]},
+        "description": description,
+    }
     if n is not None:
         s["minItems"] = n
         s["maxItems"] = n
@@ -202,6 +207,24 @@ def _floats(x: Any, shape: tuple[int, ...], name: str) -> list:
     return a.tolist()
 
 
+def _finite(x: Any) -> Any:
+    if isinstance(x, float):
+        return x if np.isfinite(x) else None
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    return x
+
+
+def _json(msg: dict[str, Any]) -> bytes:
+    """Strict JSON (readable by any JSON parser): non-finite numbers become null."""
+    try:
+        return json.dumps(msg, allow_nan=False, separators=(",", ":")).encode()
+    except ValueError:
+        return json.dumps(_finite(msg), allow_nan=False, separators=(",", ":")).encode()
+
+
 def _meta_strings(metadata: dict[str, Any]) -> dict[str, str]:
     out: dict[str, str] = {}
     for k, v in metadata.items():
@@ -280,7 +303,7 @@ class RunWriter:
             self._ch[topic],
             log_time=ns,
             publish_time=ns,
-            data=json.dumps(msg, allow_nan=True, separators=(",", ":")).encode(),
+            data=_json(msg),
             sequence=self._seq[topic],
         )
         self._seq[topic] += 1
@@ -754,7 +777,7 @@ def read_run(path: str | Path) -> RunLog:
     n_obs = max((len(x["per_obstacle_m"]) for x in cl), default=0)
     per = np.full((len(cl), n_obs), np.nan)
     for i, x in enumerate(cl):
-        per[i, : len(x["per_obstacle_m"])] = x["per_obstacle_m"]
+        per[i, : len(x["per_obstacle_m"])] = np.asarray(x["per_obstacle_m"], dtype=np.float64)
     return RunLog(
         path=p,
         sha256=sha256_file(p),

@@ -144,7 +144,8 @@ def compute_metrics(
     out["final_path_deviation_m"] = _f(d[-1]) if d.size else None
 
     c = cl.min_clearance_m
-    out["min_clearance_m"] = _f(c.min()) if c.size else None
+    fin = c[np.isfinite(c)]  # NaN/null: no obstacle to measure
+    out["min_clearance_m"] = _f(fin.min()) if fin.size else None
     inside = c < 0.0
     entries = inside & ~np.concatenate([[False], inside[:-1]])
     out["collision_count"] = int(entries.sum())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -256,3 +257,23 @@ def test_read_errors(tmp_path):
     RunWriter(empty, _meta()).close()
     with pytest.raises(NmpcError, match="empty run"):
         read_run(empty)
+
+
+def test_non_finite_values_are_strict_json_nulls(tmp_path):
+    from mcap.reader import make_reader
+
+    p = tmp_path / "run.mcap"
+    with RunWriter(p, _meta()) as log:
+        log.plant_state(0.0, np.zeros(4), np.zeros(4), np.zeros(3), 0.0, np.zeros((5, 3)))
+        log.clearance(0.0, math.inf, [])  # no obstacles
+        log.control(0.0, np.zeros(4), math.nan, "fallback", 0, 0.0, 0.0)
+
+    def _reject(c: str) -> None:
+        raise AssertionError(f"non-standard JSON constant {c}")
+
+    with open(p, "rb") as f:
+        for _, _, m in make_reader(f).iter_messages(topics=list(TOPICS)):
+            json.loads(m.data, parse_constant=_reject)
+    r = read_run(p)
+    assert np.isnan(r.control.cost[0]) and np.isnan(r.clearance.min_clearance_m[0])
+    assert r.clearance.per_obstacle_m.shape == (1, 0)
