@@ -60,11 +60,18 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
 from nmpc import NmpcError
-from nmpc.controller.geometry import Arm, Spheres, clearances, clearances_jac, end_effector, end_effector_jac, link_points_jac
+from nmpc.controller.geometry import (
+    Arm,
+    Spheres,
+    clearances,
+    clearances_jac,
+    end_effector,
+    end_effector_jac,
+    link_points_jac,
+)
 
-__all__ = ["BaselineGains", "BaselineResult", "JacobianController", "damped_pinv", "clearance_potential"]
+__all__ = ["BaselineGains", "BaselineResult", "JacobianController", "clearance_potential", "damped_pinv"]
 
 
 @dataclass(frozen=True)
@@ -190,7 +197,7 @@ class JacobianController:
 
     def gravity_regressor(self, q: np.ndarray) -> np.ndarray:
         """``Y`` (4, 4) [V/kg]: load voltage of each joint per kg at the centres of links 2-4 and the tip."""
-        pts, J = link_points_jac(np.asarray(q, dtype=float), self.arm)
+        _, J = link_points_jac(np.asarray(q, dtype=float), self.arm)
         dz = J[:, 2, :]  # (4 points, 4 joints): d z / d q of shoulder, elbow, wrist, tip
         bodies = np.stack([0.5 * (dz[0] + dz[1]), 0.5 * (dz[1] + dz[2]), 0.5 * (dz[2] + dz[3]), dz[3]], axis=1)
         return self._Vg_per_Nm * self._g * bodies

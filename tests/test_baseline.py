@@ -6,10 +6,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from nmpc import NmpcError
 from nmpc.controller import geometry as G
-from nmpc.controller.baseline import BaselineGains, JacobianController, clearance_potential, damped_pinv
+from nmpc.controller.baseline import (
+    BaselineGains,
+    JacobianController,
+    clearance_potential,
+    damped_pinv,
+)
 from nmpc.controller.path import PolylinePath
 from nmpc.workflows.schema import builtin_workflow
 
@@ -70,7 +74,7 @@ def test_null_space_motion_leaves_the_end_effector_still_to_first_order(ctrl, q_
 def test_clearance_potential_gradient_vs_finite_differences(ctrl, q_start, rng) -> None:
     d_act = 0.3
     for q in [q_start, *(q_start + rng.normal(0, 0.1, (4, 4)))]:
-        P, grad = clearance_potential(q, ctrl.obstacles, ctrl.arm, d_act)
+        _, grad = clearance_potential(q, ctrl.obstacles, ctrl.arm, d_act)
         h = 1e-6
         fd = np.array([(clearance_potential(q + h * e, ctrl.obstacles, ctrl.arm, d_act)[0]
                         - clearance_potential(q - h * e, ctrl.obstacles, ctrl.arm, d_act)[0]) / (2 * h) for e in np.eye(4)])
