@@ -28,8 +28,9 @@ def _summary_table(metrics: dict, title: str):
     for label, key, scale, unit in rows:
         val = metrics.get(key)
         if val is None:
-            continue
-        txt = f"{val * scale:.3f} {unit}" if unit else f"{val}"
+            txt = "n/a"  # e.g. a run shorter than the warm-up excluded from error metrics
+        else:
+            txt = f"{val * scale:.3f} {unit}" if unit else f"{val}"
         table.add_row(label, txt)
     return table
 
@@ -48,6 +49,7 @@ def simulate(
     """Run one scenario in closed loop and write its MCAP log (open it in Foxglove)."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
+    from nmpc.controller.closed_loop import preflight
     from nmpc.controller.closed_loop import simulate as run
     from nmpc.data.runlog import read_run
     from nmpc.report import compute_metrics
@@ -55,6 +57,7 @@ def simulate(
 
     wf = load_workflow(workflow)
     out = out or Path("data") / "runs" / f"{wf.name}-{scenario}-{controller}.mcap"
+    preflight(wf, model, scenario, controller, out, force)  # refuse bad input before any output
     if quiet:
         path = run(wf, model, scenario, controller, out, seed=seed, force=force, quiet=True)
     else:

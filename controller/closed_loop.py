@@ -22,7 +22,7 @@ import numpy as np
 from nmpc import NmpcError, __version__
 from nmpc.workflows.schema import CONTROLLERS, Workflow
 
-__all__ = ["ClosedLoopController", "check_task", "make_controller", "simulate", "start_posture", "SimulationInfo"]
+__all__ = ["ClosedLoopController", "check_task", "preflight", "make_controller", "simulate", "start_posture", "SimulationInfo"]
 
 _MODEL_FREE = ("oracle", "jacobian")
 
@@ -185,6 +185,33 @@ def _replay_data(wf: Workflow, model_dir: Path) -> Any:
     return load_transitions(ds)[0]
 
 
+def preflight(
+    wf: Workflow, model_dir: str | Path | None, scenario: str, controller: str,
+    out: str | Path, force: bool = False,
+) -> np.ndarray:
+    """Every check that can fail before a run, in one place; returns the start posture [rad].
+
+    Unknown scenario or controller, a missing or incompatible model, an existing
+    output without ``force``, an unreachable path, a path through an obstacle, a
+    start posture in collision or off the first waypoint: one :class:`NmpcError` each.
+    """
+    from nmpc.data.artefact import check_output
+
+    wf.scenario(scenario)
+    if controller not in CONTROLLERS:
+        raise NmpcError(f"unknown controller {controller!r} (one of {', '.join(CONTROLLERS)})")
+    if controller not in _MODEL_FREE:
+        if model_dir is None:
+            raise NmpcError(f"controller {controller!r} needs a trained model: pass --model DIR")
+        from nmpc.controller.model import load_model
+
+        load_model(model_dir, workflow=wf)  # small nets: loading is the compatibility check
+    check_output(out, force)
+    q0 = start_posture(wf)
+    check_task(wf, q0)
+    return q0
+
+
 def simulate(
     wf: Workflow,
     model_dir: str | Path | None,
@@ -207,18 +234,12 @@ def simulate(
     """
     from nmpc.controller import geometry as geo
     from nmpc.controller.path import PolylinePath
-    from nmpc.data.artefact import check_output, sha256_file
     from nmpc.data.runlog import RunWriter
     from nmpc.plant_fmu.plant import Plant
 
     scen = wf.scenario(scenario)
-    if controller not in CONTROLLERS:
-        raise NmpcError(f"unknown controller {controller!r} (one of {', '.join(CONTROLLERS)})")
+    q0 = preflight(wf, model_dir, scenario, controller, out, force)
     seed = wf.seed if seed is None else seed
-    out = check_output(out, force)
-    q0 = start_posture(wf)
-    check_task(wf, q0)
-    rng = np.random.default_rng(seed)  # noqa: F841  (controllers are deterministic; seeded for learners)
 
     Ts = wf.Ts
     n_sub = max(1, int(round(Ts * wf.simulate.log_rate_hz)))
@@ -249,55 +270,55 @@ def simulate(
         info = SimulationInfo()
         payload = wf.plant.payload_mass
         next_event = 0
-        writer = RunWriter(out, metadata, force=force)
-        try:
-            with writer as log:
+        with RunWriter(out, metadata, force=force) as log:  # an exception keeps NAME.partial.mcap
 
-                def _log_plant(m: Any) -> None:
-                    links = np.vstack([base, geo.link_points(m.q, arm)])
-                    log.plant_state(m.t, m.q, m.dq, m.ee, payload, links)
-                    if len(spheres):
-                        d_obs = geo.clearances(m.q, spheres, arm).min(axis=0)
-                        log.clearance(m.t, float(d_obs.min()), d_obs)
-                    else:
-                        log.clearance(m.t, math.inf, np.zeros(0))
+            def _log_plant(m: Any) -> None:
+                links = np.vstack([base, geo.link_points(m.q, arm)])
+                log.plant_state(m.t, m.q, m.dq, m.ee, payload, links)
+                if len(spheres):
+                    d_obs = geo.clearances(m.q, spheres, arm).min(axis=0)
+                    log.clearance(m.t, float(d_obs.min()), d_obs)
+                else:
+                    log.clearance(m.t, math.inf, np.zeros(0))
 
-                _log_plant(meas)
-                for k in range(n_steps):
-                    t = k * Ts
-                    q, dq = meas.q.copy(), meas.dq.copy()
-                    res = ctrl.step(t, q, dq)
-                    V = np.asarray(res.V, dtype=float)
-                    if getattr(res, "fallback", res.status != "ok"):
-                        info.fallbacks += 1
-                        log.event(t, "solver_fallback", {"status": str(res.status),
-                                                         "solver_status": str(getattr(res, "solver_status", ""))})
-                    ref = ref_path.reference(t)
-                    log.reference(t, ref, float(np.linalg.norm(meas.ee - ref)), float(ref_path.distance(meas.ee)))
-                    for _ in range(n_sub):
-                        t_next = meas.t + dt_sub
-                        while next_event < len(events) and events[next_event].t <= meas.t + 1e-9:
-                            ev = events[next_event]
-                            plant.set_params(dict(ev.set))
-                            payload = float(ev.set.get("payload_mass", payload))
-                            log.event(meas.t, "parameter_change", dict(ev.set))
-                            next_event += 1
-                        meas = plant.step(V, t_next - meas.t)
-                        _log_plant(meas)
-                    learn_s = ctrl.observe(q, dq, V, meas.q, meas.dq)
-                    log.control(t, V, float(res.cost), str(res.status), int(res.iterations), float(res.solve_time_s), learn_s)
-                    if res.predicted_q is not None:
-                        log.model_error(t + Ts, np.asarray(res.predicted_q), meas.q)
-                    info.steps += 1
-                    info.solve_time_s.append(float(res.solve_time_s))
-                    info.learn_time_s.append(learn_s)
-                    if progress is not None:
-                        progress(t + Ts, scen.duration_s)
-                    if not np.all(np.isfinite(meas.q)):
-                        raise NmpcError(f"plant state became non-finite at t = {meas.t:.3f} s")
-                ref = ref_path.reference(meas.t)
-                log.reference(meas.t, ref, float(np.linalg.norm(meas.ee - ref)), float(ref_path.distance(meas.ee)))
-        except BaseException:
-            writer.abort()
-            raise
+            def _apply_events(t_now: float) -> None:
+                # events take effect from the first instant at or after their time
+                nonlocal next_event, payload
+                while next_event < len(events) and events[next_event].t <= t_now + 1e-9:
+                    ev = events[next_event]
+                    plant.set_params(dict(ev.set))
+                    payload = float(ev.set.get("payload_mass", payload))
+                    log.event(t_now, "parameter_change", {"scheduled_t": ev.t, **ev.set})
+                    next_event += 1
+
+            _apply_events(meas.t)
+            _log_plant(meas)
+            for k in range(n_steps):
+                t = k * Ts
+                q, dq = meas.q.copy(), meas.dq.copy()
+                res = ctrl.step(t, q, dq)
+                V = np.asarray(res.V, dtype=float)
+                if getattr(res, "fallback", res.status != "ok"):
+                    info.fallbacks += 1
+                    log.event(t, "solver_fallback", {"status": str(res.status),
+                                                     "solver_status": str(getattr(res, "solver_status", ""))})
+                ref = ref_path.reference(t)
+                log.reference(t, ref, float(np.linalg.norm(meas.ee - ref)), float(ref_path.distance(meas.ee)))
+                for i in range(n_sub):
+                    meas = plant.step(V, t + (i + 1) * dt_sub - meas.t)
+                    _apply_events(meas.t)
+                    _log_plant(meas)
+                learn_s = ctrl.observe(q, dq, V, meas.q, meas.dq)
+                log.control(t, V, float(res.cost), str(res.status), int(res.iterations), float(res.solve_time_s), learn_s)
+                if res.predicted_q is not None:
+                    log.model_error(t + Ts, np.asarray(res.predicted_q), meas.q)
+                info.steps += 1
+                info.solve_time_s.append(float(res.solve_time_s))
+                info.learn_time_s.append(learn_s)
+                if progress is not None:
+                    progress(t + Ts, scen.duration_s)
+                if not np.all(np.isfinite(meas.q)):
+                    raise NmpcError(f"plant state became non-finite at t = {meas.t:.3f} s")
+            ref = ref_path.reference(meas.t)
+            log.reference(meas.t, ref, float(np.linalg.norm(meas.ee - ref)), float(ref_path.distance(meas.ee)))
     return out

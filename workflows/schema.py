@@ -267,7 +267,7 @@ class SimulateConfig(_Section):
     q0_deg: tuple[float, float, float, float] | None = Field(
         None, description="start posture [deg]; None: inverse kinematics onto the first waypoint"
     )
-    scenarios: tuple[str, ...] = Field(("nominal", "payload"), description="run by the pipeline")
+    scenarios: tuple[str, ...] = Field(("nominal",), description="run by the pipeline")
     controllers: tuple[str, ...] = Field(("neuro", "frozen", "oracle"), description="run by the pipeline")
     warmup_s: float = Field(2.0, ge=0.0, description="excluded from error metrics [s]")
 
