@@ -1,0 +1,85 @@
+"""Median time of one Np=5 rollout with Jacobians and of one online update, vs torch autograd.
+
+Run: ``python benchmarks/predict.py``. Prints microseconds and the speed-up
+over the torch equivalent measured in the same run (random weights, paper
+architecture; timing does not depend on the weight values).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from nmpc.controller.learner import OnlineLearner
+from nmpc.controller.model import NeuralModel
+from nmpc.workflows.schema import ModelConfig, OnlineConfig
+
+torch.set_num_threads(1)
+
+
+def _median_us(fn, n: int = 2000) -> float:
+    for _ in range(50):
+        fn()
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts) * 1e6)
+
+
+def main() -> None:
+    rng = np.random.default_rng(0)
+    torch.manual_seed(0)
+    m = NeuralModel(ModelConfig(), 0.5)
+    fp = m.predictor()
+    q0, dq0, V = rng.normal(size=4), rng.normal(size=4), rng.uniform(-24, 24, (5, 4))
+    t_np = _median_us(lambda: fp.rollout_jac(q0, dq0, V))
+    x0 = torch.as_tensor(np.concatenate([q0, dq0]))
+    Vt = torch.as_tensor(V)
+
+    def f(Vv: torch.Tensor) -> torch.Tensor:
+        q, dq = m.rollout(x0[None, :4], x0[None, 4:], Vv[None])
+        return torch.cat([q[0], dq[0]], dim=1)
+
+    t_torch = _median_us(lambda: torch.autograd.functional.jacobian(f, Vt), n=300)
+    print(f"rollout_jac Np=5: numpy {t_np:.1f} us, torch autograd {t_torch:.1f} us, "
+          f"ratio {t_torch / t_np:.1f}x (target <= 50 us)")
+
+    cfg = OnlineConfig()
+    L = OnlineLearner(m, cfg)
+    data = rng.normal(size=(5000, 4, 5)) * 0.3
+    i = [0]
+
+    def upd() -> None:
+        d = data[i[0] % 5000]
+        i[0] += 1
+        L.update(d[:, 0], d[:, 1], d[:, 2] * 20, d[:, 3], d[:, 4])
+
+    t_upd = _median_us(upd, n=2000)
+    # torch equivalent: the same number of gradient steps on the same window with torch autograd
+    params = list(m.nets.parameters())
+    xw = torch.as_tensor(rng.normal(size=(cfg.window, 4, 9)))
+    tw = torch.as_tensor(rng.normal(size=(cfg.window, 4, 1)))
+
+    def upd_torch() -> None:
+        with torch.no_grad():
+            l0 = ((m.forward_norm(xw) - tw) ** 2).mean()
+        for _ in range(cfg.steps_per_update):
+            loss = ((m.forward_norm(xw) - tw) ** 2).mean()
+            grads = torch.autograd.grad(loss, params)
+            with torch.no_grad():
+                for p, g in zip(params, grads):
+                    p -= cfg.learning_rate * g
+        with torch.no_grad():
+            ((m.forward_norm(xw) - tw) ** 2).mean() < l0
+
+    t_upd_torch = _median_us(upd_torch, n=500)
+    print(f"online update (window {cfg.window}, {cfg.steps_per_update} steps): numpy {t_upd:.1f} us, "
+          f"torch autograd {t_upd_torch:.1f} us, ratio {t_upd_torch / t_upd:.1f}x (target <= 500 us)")
+
+
+if __name__ == "__main__":
+    main()
