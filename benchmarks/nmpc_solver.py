@@ -28,6 +28,7 @@ Run: ``python benchmarks/nmpc_solver.py`` (needs the ``bench`` extra: casadi);
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import os
 import platform
@@ -37,7 +38,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
 from nmpc import NmpcError
 from nmpc.controller.cost import NmpcCost
 from nmpc.controller.fastpred import FastPredictor, NetParams
@@ -46,7 +46,7 @@ from nmpc.controller.path import PolylinePath
 from nmpc.controller.solver import solve_sqp
 from nmpc.workflows.schema import Workflow, load_workflow
 
-__all__ = ["random_params", "load_params", "path_states", "casadi_nlp", "run"]
+__all__ = ["casadi_nlp", "load_params", "path_states", "random_params", "run"]
 
 HERE = Path(__file__).resolve().parent
 CONFIGS = [(Np, Nc) for Np in (5, 10, 20) for Nc in (1, 2, 5)]
@@ -59,7 +59,7 @@ def random_params(wf: Workflow, seed: int = 0) -> NetParams:
     rng = np.random.default_rng(seed)
     n_out = 2 if wf.model.predict_velocity else 1
     widths = (9, *wf.model.hidden, n_out)
-    ws = tuple(rng.normal(0.0, 1.0 / math.sqrt(i), (4, o, i)) for i, o in zip(widths[:-1], widths[1:]))
+    ws = tuple(rng.normal(0.0, 1.0 / math.sqrt(i), (4, o, i)) for i, o in itertools.pairwise(widths))
     bs = tuple(rng.normal(0.0, 0.1, (4, o)) for o in widths[1:])
     x_std = np.tile([6.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0], (4, 1))
     x_mean = np.tile([0.0, 0.0, 1.0, -1.4, -0.3, 0.0, 0.0, 0.0, 0.0], (4, 1))
@@ -193,15 +193,22 @@ def casadi_nlp(p: NetParams, wf: Workflow, cfg, arm: Arm, obs: Spheres, Np: int,
     return {"x": u, "p": par, "f": f, "g": g}, lbg, ubg
 
 
-def casadi_solvers(nlp: dict, tol: float, max_iter: int) -> dict:
-    """``{"sqp": sqpmethod + qpOASES, "ipopt": IPOPT}`` for ``nlp`` (built once)."""
+def casadi_solvers(nlp: dict, tol: float, max_iter: int, hessian: str = "limited-memory") -> dict:
+    """``{"sqp": sqpmethod + qpOASES, "ipopt": IPOPT}`` for ``nlp`` (built once).
+
+    ``hessian`` of sqpmethod: ``"limited-memory"`` (BFGS; converged on every state in our
+    trials) or ``"exact"`` (Lagrangian Hessian, convexified by regularisation; often stops at
+    max_iter on this problem). IPOPT always uses the exact Hessian."""
+    hess = {"hessian_approximation": hessian}
+    if hessian == "exact":
+        hess["convexify_strategy"] = "regularize"
     import casadi as ca
 
     quiet = {"print_time": False, "error_on_fail": False}
     sqp = ca.nlpsol("sqp", "sqpmethod", nlp, {
         **quiet, "qpsol": "qpoases", "qpsol_options": {"printLevel": "none", "error_on_fail": False},
         "print_header": False, "print_iteration": False, "print_status": False,
-        "hessian_approximation": "exact", "convexify_strategy": "eigen-clip",
+        **hess,
         "tol_pr": tol, "tol_du": tol, "max_iter": max_iter,
     })
     ipopt = ca.nlpsol("ipopt", "ipopt", nlp, {
@@ -233,7 +240,7 @@ def _pct(x: list[float], p: float) -> float:
 
 
 def run(wf: Workflow, params: NetParams, states, repeat: int, tol: float, max_iter: int,
-        configs=CONFIGS, log=print) -> list[dict]:
+        configs=CONFIGS, hessian: str = "limited-memory", log=print) -> list[dict]:
     """Solve every state for every (Np, Nc) with the three solvers; one row per configuration."""
     import casadi as ca
 
@@ -248,7 +255,7 @@ def run(wf: Workflow, params: NetParams, states, repeat: int, tol: float, max_it
         ours = Ours(pred, cost, Np, Nc)
         nlp, lbg, ubg = casadi_nlp(params, wf, cfg, arm, obs, Np, Nc)
         t_build = time.perf_counter()
-        solvers = casadi_solvers(nlp, tol, max_iter)
+        solvers = casadi_solvers(nlp, tol, max_iter, hessian)
         f_cas = ca.Function("f", [nlp["x"], nlp["p"]], [nlp["f"]])
         t_build = time.perf_counter() - t_build
         lb, ub = np.full(4 * Nc, -cfg.V_max), np.full(4 * Nc, cfg.V_max)
@@ -276,19 +283,19 @@ def run(wf: Workflow, params: NetParams, states, repeat: int, tol: float, max_it
             fails["ours"] += int(not res.converged or res.max_violation > 1e-6)
             u_prev = res.u
             sol_u = {}
-            for name, S in solvers.items():
-                for _ in range(repeat):
-                    t0 = time.perf_counter()
-                    sol = S(x0=u0, p=pvec, lbx=lb, ubx=ub, lbg=lbg, ubg=ubg)
-                    times[name].append(time.perf_counter() - t0)
-                fails[name] += int(not S.stats()["success"])
-                sol_u[name] = np.asarray(sol["x"]).ravel()
+            with _quiet_stdout():  # outside the timed calls
+                for name, S in solvers.items():
+                    for _ in range(repeat):
+                        t0 = time.perf_counter()
+                        sol = S(x0=u0, p=pvec, lbx=lb, ubx=ub, lbg=lbg, ubg=ubg)
+                        times[name].append(time.perf_counter() - t0)
+                    fails[name] += int(not S.stats()["success"])
+                    sol_u[name] = np.asarray(sol["x"]).ravel()
             transcription = max(transcription, abs(float(f_cas(res.u, pvec)) - res.f) / max(abs(res.f), 1e-12))
             for name, u in sol_u.items():
                 ev = evaluate(u, False)
                 feas = float(np.max(-ev.g, initial=0.0)) <= 1e-6 and np.all(u >= lb - 1e-9) and np.all(u <= ub + 1e-9)
-                if not feas:
-                    fails[name] += 0  # counted by the solver's own status; an infeasible point is not compared
+                if not feas:  # not compared (the solver's own status counts it as not converged)
                     continue
                 r = (res.f - ev.f) / max(abs(ev.f), 1e-12)
                 rel[name].append(abs(r))
@@ -310,9 +317,9 @@ def table(rows: list[dict]) -> str:
     """The markdown table of :func:`run`'s rows."""
     ms = 1e3
     lines = [
-        "| Np | Nc | ours median / p99 [ms] | CasADi SQP+qpOASES median / p99 [ms] | IPOPT median / p99 [ms] "
-        "| ours/SQP | ours/IPOPT | cost agrees (≤1e-6 rel.) SQP / IPOPT | max rel. cost diff SQP / IPOPT "
-        "| ours higher by >1e-6 SQP / IPOPT | not converged ours / SQP / IPOPT |",
+        ("| Np | Nc | ours median / p99 [ms] | CasADi SQP+qpOASES median / p99 [ms] | IPOPT median / p99 [ms] "
+         "| ours/SQP | ours/IPOPT | cost agrees (≤1e-6 rel.) SQP / IPOPT | max rel. cost diff SQP / IPOPT "
+         "| ours higher by >1e-6 SQP / IPOPT | not converged ours / SQP / IPOPT |"),
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
@@ -336,6 +343,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=3, help="timed solves per state and solver")
     ap.add_argument("--tol", type=float, default=None, help="tolerance of all solvers (default: the workflow's)")
     ap.add_argument("--max-iter", type=int, default=100)
+    ap.add_argument("--casadi-hessian", choices=("limited-memory", "exact"), default="limited-memory",
+                    help="Hessian of CasADi's sqpmethod")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random weights")
     ap.add_argument("--quick", action="store_true", help="Np, Nc in {5} x {1, 2} only, 6 states")
     ap.add_argument("--readme", action="store_true", help="write the table into benchmarks/README.md")
@@ -353,13 +362,14 @@ def main(argv: list[str] | None = None) -> int:
         states = path_states(wf, 6 if a.quick else a.states, arm, obs)
         tol = a.tol if a.tol is not None else wf.controller.tol
         configs = [(5, 1), (5, 2)] if a.quick else CONFIGS
-        rows = run(wf, params, states, a.repeat, tol, a.max_iter, configs)
+        rows = run(wf, params, states, a.repeat, tol, a.max_iter, configs, a.casadi_hessian)
     except NmpcError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     head = (f"Workflow `{wf.name}` (Ts = {wf.Ts} s, {len(wf.obstacles)} obstacles, hard clearance "
             f"{wf.controller.hard_clearance}), {source}; {len(states)} states along the path x {a.repeat} "
-            f"timed solves each; tolerance {tol:g}, max {a.max_iter} iterations. "
+            f"timed solves each; tolerance {tol:g}, max {a.max_iter} iterations; sqpmethod Hessian "
+            f"{a.casadi_hessian}. "
             f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, "
             f"numpy {np.__version__}, casadi {casadi.__version__}. Max relative difference between "
             f"CasADi's cost and ours at the same point: {max(r['transcription'] for r in rows):.1e}.")
