@@ -269,6 +269,7 @@ def run(wf: Workflow, params: NetParams, states, repeat: int, tol: float, max_it
         worse = {"sqp": 0, "ipopt": 0}  # ours found a higher cost than CasADi by more than 1e-6
         fails = {"ours": 0, "sqp": 0, "ipopt": 0}
         transcription = 0.0
+        errors: list[str] = []
         u_prev = np.zeros(4 * Nc)
         for t, q0, dq0 in states:
             ref = path.reference(t + wf.Ts * np.arange(1, Np + 1))
@@ -276,10 +277,20 @@ def run(wf: Workflow, params: NetParams, states, repeat: int, tol: float, max_it
             U = u_prev.reshape(Nc, 4)
             u0 = np.clip(np.concatenate([U[1:], U[-1:]]).ravel(), lb, ub)
             pvec = np.concatenate([q0, dq0, ref.ravel()])
+            res = None
             for _ in range(repeat):
                 t0 = time.perf_counter()
-                res = solve_sqp(evaluate, u0, lb, ub, max_iter=max_iter, tol=tol)
+                try:
+                    res = solve_sqp(evaluate, u0, lb, ub, max_iter=max_iter, tol=tol)
+                except Exception as err:  # the NMPC block falls back on this; here it is a failure
+                    times["ours"].append(time.perf_counter() - t0)
+                    errors.append(f"Np={Np} Nc={Nc} t={t:.2f}: {type(err).__name__}: {err}")
+                    res = None
+                    break
                 times["ours"].append(time.perf_counter() - t0)
+            if res is None:
+                fails["ours"] += 1
+                continue
             fails["ours"] += int(not res.converged or res.max_violation > 1e-6)
             u_prev = res.u
             sol_u = {}
@@ -301,7 +312,7 @@ def run(wf: Workflow, params: NetParams, states, repeat: int, tol: float, max_it
                 rel[name].append(abs(r))
                 worse[name] += int(r > 1e-6)
         row = {"Np": Np, "Nc": Nc, "build_s": t_build, "transcription": transcription, "fails": fails,
-               "worse": worse, "n": len(states)}
+               "worse": worse, "n": len(states), "errors": errors}
         for k, v in times.items():
             row[f"{k}_med"], row[f"{k}_p99"] = _pct(v, 50), _pct(v, 99)
         for k, v in rel.items():
@@ -373,7 +384,11 @@ def main(argv: list[str] | None = None) -> int:
             f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, "
             f"numpy {np.__version__}, casadi {casadi.__version__}. Max relative difference between "
             f"CasADi's cost and ours at the same point: {max(r['transcription'] for r in rows):.1e}.")
+    errs = [e for r in rows for e in r["errors"]]
     text = head + "\n\n" + table(rows)
+    if errs:
+        text += "\n\nExceptions raised by this project's solver (counted as not converged):\n\n" + "\n".join(
+            f"* {e}" for e in errs)
     print()
     print(text)
     if a.readme:
