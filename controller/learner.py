@@ -72,6 +72,10 @@ class OnlineLearner:
                             p.targets(replay.q, replay.dq, replay.q_next, replay.dq_next))
         self.n_updates = 0
         self.n_rejected = 0
+        P = p.flat().shape[1]
+        n_last = p.weights[-1].shape[1] * p.weights[-1].shape[2] + p.biases[-1].shape[1]
+        # trainable columns of NetParams.flat(): everything, or the output layer (the last block)
+        self._cols = np.arange(P) if getattr(cfg, "layers", "all") == "all" else np.arange(P - n_last, P)
 
     @property
     def params(self) -> NetParams:
@@ -132,16 +136,18 @@ class OnlineLearner:
         p = p_old
         P = theta.shape[1]
         for _ in range(cfg.steps_per_update):
+            cols = self._cols
+            step = np.zeros_like(theta)
             if cfg.method == "lm":
                 y, J = p.jacobian(x)
                 n = J.shape[1] * J.shape[2]
-                J = J.reshape(N_JOINTS, n, P)
+                J = J.reshape(N_JOINTS, n, P)[:, :, cols]
                 g = np.einsum("inp,in->ip", J, (y - t).reshape(N_JOINTS, n))
                 A = J.transpose(0, 2, 1) @ J
-                A[:, np.arange(P), np.arange(P)] += cfg.damping * n
-                step = -cfg.learning_rate * np.linalg.solve(A, g[..., None])[..., 0]
+                A[:, np.arange(cols.size), np.arange(cols.size)] += cfg.damping * n
+                step[:, cols] = -cfg.learning_rate * np.linalg.solve(A, g[..., None])[..., 0]
             else:
-                step = -cfg.learning_rate * p.loss_grad(x, t)[1]
+                step[:, cols] = -cfg.learning_rate * p.loss_grad(x, t)[1][:, cols]
             theta = theta + step
             p = p.with_flat(theta)
         loss1 = ((p.forward(xw) - tw) ** 2).mean(axis=(1, 2))

@@ -86,3 +86,15 @@ def test_loss_gradient_matches_jacobian(pretrained, rng: np.random.Generator) ->
     np.testing.assert_allclose(loss, ((y - t) ** 2).mean(axis=(1, 2)), rtol=1e-12)
     g_ref = 2.0 / 11 * np.einsum("inop,ino->ip", J, y - t)
     np.testing.assert_allclose(g, g_ref, rtol=1e-10, atol=1e-14)
+
+
+def test_output_layer_only_keeps_hidden_weights(pretrained, stream20: Transitions) -> None:
+    cfg = OnlineConfig(method="lm", learning_rate=1.0, steps_per_update=1, window=10, layers="output")
+    L = OnlineLearner(pretrained, cfg)
+    err = _prequential(L, stream20.select(np.arange(60)))
+    p0, p1 = pretrained.params(), L.params
+    for li in range(len(p0.weights) - 1):
+        np.testing.assert_array_equal(p1.weights[li], p0.weights[li])
+        np.testing.assert_array_equal(p1.biases[li], p0.biases[li])
+    assert not np.array_equal(p1.weights[-1], p0.weights[-1])
+    assert np.sqrt((err[30:] ** 2).mean()) < np.sqrt((err[:5] ** 2).mean())

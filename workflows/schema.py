@@ -176,6 +176,9 @@ class OnlineConfig(_Section):
     guard: bool = Field(True, description="reject an update that worsens the window loss")
     method: Literal["gd", "lm"] = Field("gd", description="gradient descent or damped Gauss-Newton steps")
     damping: float = Field(1e-2, gt=0.0, description="Gauss-Newton damping per sample ('lm') [-]")
+    layers: Literal["all", "output"] = Field(
+        "all", description="train every layer, or only the linear output layer of each net"
+    )
 
 
 class ControllerConfig(_Section):
