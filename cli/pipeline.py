@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from rich.markup import escape
 
 from nmpc.cli._common import console, handle_errors
 
@@ -37,7 +38,7 @@ def pipeline(
         typer.echo(json.dumps(result.to_dict(), indent=2))
     else:
         for c in result.checks:
-            console.print(("[green]" if c.passed else "[red]") + c.describe())
+            console.print(("[green]" if c.passed else "[red]") + escape(c.describe()))
         console.print(
             f"ran {len(result.ran)} stage(s), reused {len(result.reused)}, {result.wall_s:.1f} s; "
             f"manifest: {result.manifest_path}"
