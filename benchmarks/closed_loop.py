@@ -1,0 +1,74 @@
+"""Runtime of one control step (NMPC solve + online update) in the closed loop.
+
+Runs a scenario of a workflow (default: the paper's nominal scenario, neuro
+controller) through ``nmpc.controller.closed_loop.simulate`` and prints the
+per-step solve, learn and total times from the run log, against the sampling
+time Ts (the paper's bound: runtime < Ts in MATLAB).
+
+    python benchmarks/closed_loop.py [--workflow paper] [--model DIR] [--scenario nominal]
+                                     [--controller neuro] [--solver sqp|slsqp]
+
+Without ``--model`` a model is collected and trained first with the workflow's
+settings (not timed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _stats(x: np.ndarray) -> str:
+    return f"median {np.median(x) * 1e3:8.3f} ms   p99 {np.percentile(x, 99) * 1e3:8.3f} ms   max {x.max() * 1e3:8.3f} ms"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--workflow", default="paper")
+    ap.add_argument("--model", type=Path)
+    ap.add_argument("--scenario", default="nominal")
+    ap.add_argument("--controller", default="neuro")
+    ap.add_argument("--solver", choices=("sqp", "slsqp"))
+    args = ap.parse_args()
+
+    from nmpc.controller.closed_loop import simulate
+    from nmpc.data.runlog import read_run
+    from nmpc.workflows import load_workflow, parse_workflow
+
+    wf = load_workflow(args.workflow)
+    if args.solver:
+        data = wf.to_dict()
+        data["controller"]["solver"] = args.solver
+        wf = parse_workflow(data)
+    with tempfile.TemporaryDirectory() as tmp:
+        model = args.model
+        if model is None and args.controller in ("neuro", "frozen"):
+            from nmpc.controller.train import train
+            from nmpc.data.collect import collect
+
+            print(f"collecting and training a {wf.name} model (not timed) ...", flush=True)
+            ds = collect(wf, Path(tmp) / "ds.parquet", quiet=True)
+            model = train(ds, wf, Path(tmp) / "model", quiet=True)
+        t0 = time.perf_counter()
+        run = simulate(wf, model, args.scenario, args.controller, Path(tmp) / "run.mcap", quiet=True)
+        wall = time.perf_counter() - t0
+        log = read_run(run)
+    c = log.control
+    total = c.solve_time_s + c.learn_time_s
+    print(f"workflow {wf.name}, scenario {args.scenario}, controller {args.controller}, "
+          f"solver {wf.controller.solver}, Np {wf.controller.Np}, Nc {wf.controller.Nc}, Ts {wf.Ts} s, "
+          f"{c.t.size} control steps")
+    print(f"  solve         {_stats(c.solve_time_s)}")
+    print(f"  online update {_stats(c.learn_time_s)}")
+    print(f"  solve+update  {_stats(total)}")
+    print(f"  steps under Ts: {np.mean(total < wf.Ts) * 100:.1f} %   (median step / Ts = {np.median(total) / wf.Ts:.2e})")
+    sim_time = log.state.t[-1]
+    print(f"  whole run: {wall:.2f} s wall for {sim_time:.1f} s simulated ({sim_time / wall:.1f}x real time)")
+
+
+if __name__ == "__main__":
+    main()
