@@ -282,7 +282,7 @@ def run(wf: Workflow, params: NetParams, states, repeat: int, tol: float, max_it
                 t0 = time.perf_counter()
                 try:
                     res = solve_sqp(evaluate, u0, lb, ub, max_iter=max_iter, tol=tol)
-                except Exception as err:  # the NMPC block falls back on this; here it is a failure
+                except Exception as err:  # noqa: BLE001 -- the NMPC block falls back on this; here it is a failure
                     times["ours"].append(time.perf_counter() - t0)
                     errors.append(f"Np={Np} Nc={Nc} t={t:.2f}: {type(err).__name__}: {err}")
                     res = None
