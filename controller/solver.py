@@ -6,11 +6,23 @@ where ``evaluate(u, jac)`` returns a :class:`~nmpc.controller.cost.CostEval`
 (``f``, ``g`` and, with ``jac``, ``grad``, a positive-semidefinite ``hess`` and
 ``jac_g``).
 
-* :func:`solve_sqp` — the dedicated SQP: Gauss-Newton Hessian (plus a small
-  Levenberg term), an elastic QP subproblem (one shared slack keeps it always
-  feasible) solved by :func:`solve_qp`, a primal active-set method, and a
-  backtracking line search on the l1 merit function ``f + rho * sum(max(0, -g))``.
+* :func:`solve_sqp` — the dedicated SQP. Hessian model: the Gauss-Newton ``hess``
+  of the cost plus a structured symmetric-rank-one correction learnt from the
+  secant of the Lagrangian gradient (it supplies what Gauss-Newton leaves out: the
+  curvature of the predictor, the kinematics and the constraints, which matters in
+  the flat redundant direction of the arm), made positive definite by an eigenvalue
+  floor. QP subproblem: :func:`_qp_dual` (Goldfarb-Idnani dual active set); the
+  working set of the previous iteration is tried first (one KKT solve); an
+  infeasible linearisation falls back to an elastic QP (one shared slack).
+  Globalisation: Armijo backtracking (safeguarded quadratic interpolation) on the
+  l1 merit ``f + rho * sum(max(0, -g))``, with a second-order correction when a
+  full step is rejected because the constraint violation grew. Trial points are
+  evaluated without Jacobians, except a full step right after an accepted full
+  step (then it usually becomes the next iterate).
 * :func:`solve_slsqp` — the reference: scipy's SLSQP on the same functions.
+
+Convergence of :func:`solve_sqp`: feasible (violation <= 1e-9) and the QP model's
+decrease ``-(grad·p + ½ pᵀBp)`` <= ``tol * (1 + |f|)`` or ``max|p| <= tol * (1 + max|u|)``.
 """
 
 from __future__ import annotations
@@ -43,59 +55,163 @@ class SolveResult:
     max_violation: float
 
 
+# -- QP ---------------------------------------------------------------------------
+QP_OK, QP_INFEASIBLE, QP_MAX_ITER = 0, 1, 2
+
+
+def _qp_dual(T: np.ndarray, c: np.ndarray, A: np.ndarray, b: np.ndarray, max_iter: int = 200):
+    """Goldfarb-Idnani dual active-set method for ``min ½ xᵀGx + cᵀx  s.t.  A x >= b``.
+
+    ``T`` (n, n) is any matrix with ``Tᵀ G T = I`` (``x = T y`` turns the Hessian into
+    the identity). Rows are normalised in the ``y`` space; the active normals are kept
+    as an orthonormal basis ``Q`` (Gram-Schmidt with re-orthogonalisation) and the
+    inverse of their triangular factor. Returns ``x``, multipliers ``lam`` (m,) (>= 0)
+    or None, and a status: ``QP_OK``, ``QP_INFEASIBLE`` or ``QP_MAX_ITER``.
+    """
+    n, m = c.size, b.size
+    Ah = A @ T
+    nrm = np.sqrt(np.einsum("ij,ij->i", Ah, Ah))
+    nrm[nrm < 1e-300] = 1.0
+    inv = 1.0 / nrm
+    Ah *= inv[:, None]
+    bh = b * inv
+    y = -(T.T @ c)
+    Q = np.zeros((n, n))
+    Ri = np.zeros((n, n))  # inverse of the upper-triangular factor of the active normals
+    act: list[int] = []
+    ua: list[float] = []
+    k = it = 0
+    s = Ah @ y
+    s -= bh
+    while True:
+        if k:
+            s[act] = 0.0
+        p = int(np.argmin(s))
+        if s[p] >= -1e-12 * (1.0 + abs(bh[p])):
+            break
+        w = Ah[p]
+        sp, up = float(s[p]), 0.0
+        while True:
+            it += 1
+            if it > max_iter:
+                return T @ y, None, QP_MAX_ITER
+            if k:
+                Qk = Q[:, :k]
+                w1 = Qk.T @ w
+                z = w - Qk @ w1
+                c2 = Qk.T @ z
+                z -= Qk @ c2
+                w1 += c2
+                rv = Ri[:k, :k] @ w1
+                r = rv.tolist()
+            else:
+                z, r = w, []
+            zz = float(z @ z)
+            t2 = -sp / zz if zz > 1e-24 else np.inf  # full step: constraint p becomes active
+            t1, drop = np.inf, -1  # partial step: an active multiplier reaches zero
+            for j in range(k):
+                if r[j] > 1e-14:
+                    tj = ua[j] / r[j]
+                    if tj < t1:
+                        t1, drop = tj, j
+            if t1 == np.inf and t2 == np.inf:
+                return T @ y, None, QP_INFEASIBLE
+            t = t1 if t1 < t2 else t2
+            if t2 < np.inf:
+                y = y + t * z
+                sp += t * zz
+            for j in range(k):
+                ua[j] -= t * r[j]
+            up += t
+            if t2 <= t1:
+                nz = zz**0.5
+                Q[:, k] = z / nz
+                if k:
+                    Ri[:k, k] = rv * (-1.0 / nz)
+                Ri[k, k] = 1.0 / nz
+                ua.append(up)
+                act.append(p)
+                k += 1
+                break
+            act.pop(drop)
+            ua.pop(drop)
+            k -= 1
+            Q[:] = 0.0
+            Ri[:] = 0.0
+            if k:
+                Qn, Rn = np.linalg.qr(Ah[act].T)
+                Q[:, :k] = Qn
+                Ri[:k, :k] = np.linalg.inv(Rn)
+        s = Ah @ y
+        s -= bh
+    lam = np.zeros(m)
+    if k:
+        lam[act] = np.maximum(ua, 0.0) * inv[act]
+    return T @ y, lam, QP_OK
+
+
+def _qp_on_working_set(G: np.ndarray, c: np.ndarray, A: np.ndarray, b: np.ndarray, W: np.ndarray):
+    """The QP ``min ½ xᵀGx + cᵀx  s.t.  A x >= b`` solved with the rows ``W`` as equalities;
+    returned (``x``, ``lam``) only if that is its KKT point (multipliers >= 0, all rows met)."""
+    n, k = c.size, W.size
+    if k > n:
+        return None
+    K = np.zeros((n + k, n + k))
+    K[:n, :n] = G
+    Aw = A[W]
+    K[:n, n:] = -Aw.T
+    K[n:, :n] = Aw
+    rhs = np.empty(n + k)
+    rhs[:n] = -c
+    rhs[n:] = b[W]
+    try:
+        sol = np.linalg.solve(K, rhs)
+    except np.linalg.LinAlgError:
+        return None
+    x, lw = sol[:n], sol[n:]
+    if k and lw.min() < 0.0:
+        return None
+    if not np.isfinite(sol).all() or (A @ x - b).min() < -1e-10 * (1.0 + np.abs(b).max()):
+        return None
+    r = G @ x + c - Aw.T @ lw
+    if np.abs(r).max() > 1e-9 * (1.0 + np.abs(c).max()):
+        return None
+    lam = np.zeros(b.size)
+    lam[W] = lw
+    return x, lam
+
+
+def _convexify(B: np.ndarray, floor: float = 1e-8) -> tuple[np.ndarray, np.ndarray]:
+    """``(T, G)``: ``G`` is ``B`` with its eigenvalues raised to ``floor * max eig`` and
+    ``Tᵀ G T = I``."""
+    e, V = np.linalg.eigh(0.5 * (B + B.T))
+    e = np.maximum(e, floor * max(float(e[-1]), 1e-300))
+    return V * (1.0 / np.sqrt(e)), (V * e) @ V.T
+
+
 def solve_qp(
     H: np.ndarray, c: np.ndarray, A: np.ndarray, b: np.ndarray, x0: np.ndarray, max_iter: int = 200, tol: float = 1e-12
 ) -> tuple[np.ndarray, np.ndarray, bool]:
-    """Strictly convex QP ``min ½ xᵀHx + cᵀx  s.t.  A x <= b`` from a feasible ``x0``.
+    """Strictly convex QP ``min ½ xᵀHx + cᵀx  s.t.  A x <= b``.
 
-    Primal active-set method (blocking constraints enter by the ratio test, the one
-    with the most negative multiplier leaves). Returns ``x``, multipliers ``lam``
-    (m,) (>= 0, zero off the active set) and whether it finished within ``max_iter``.
+    Solved by the dual active-set method of the SQP (which needs no feasible start:
+    ``x0`` is returned when the QP is infeasible or the iteration limit is hit; ``tol``
+    is kept for compatibility). Returns ``x``, multipliers ``lam`` (m,) (>= 0, zero off
+    the active set; ``H x + c + Aᵀ lam = 0``) and whether it succeeded.
     """
-    n, m = H.shape[0], A.shape[0]
-    x = x0.astype(float).copy()
-    W: list[int] = []
-    lam = np.zeros(m)
-    K = np.zeros((n + m, n + m))
-    rhs = np.zeros(n + m)
-    at_opt = False  # x minimises the QP on the current working set (after a full step)
-    for _ in range(max_iter):
-        k = len(W)
-        K[:n, :n] = H
-        if k:
-            Aw = A[W]
-            K[:n, n : n + k] = Aw.T
-            K[n : n + k, :n] = Aw
-            K[n : n + k, n : n + k] = 0.0
-        rhs[:n] = -(H @ x + c)
-        rhs[n : n + k] = 0.0
-        sol = np.linalg.solve(K[: n + k, : n + k], rhs[: n + k])
-        d, lw = sol[:n], sol[n : n + k]
-        if at_opt or np.max(np.abs(d)) <= 1e-12 * (1.0 + np.max(np.abs(x))):
-            at_opt = False
-            if k == 0 or lw.min() >= -tol:
-                lam[:] = 0.0
-                lam[W] = np.maximum(lw, 0.0) if k else lam[W]
-                return x, lam, True
-            W.pop(int(np.argmin(lw)))
-            continue
-        Ad = A @ d
-        slack = b - A @ x
-        cand = Ad > 1e-14
-        if W:
-            cand[W] = False
-        alpha, block = 1.0, -1
-        if np.any(cand):
-            ratios = np.where(cand, np.maximum(slack, 0.0) / np.where(cand, Ad, 1.0), np.inf)
-            i = int(np.argmin(ratios))
-            if ratios[i] < 1.0:
-                alpha, block = float(ratios[i]), i
-        x += alpha * d
-        if block >= 0:
-            W.append(block)
-        else:
-            at_opt = True
-    return x, lam, False
+    T, _ = _convexify(np.asarray(H, dtype=float), 0.0)
+    x, lam, st = _qp_dual(T, np.asarray(c, dtype=float), -np.asarray(A, dtype=float), -np.asarray(b, dtype=float),
+                          max_iter)
+    if st != QP_OK:
+        return np.asarray(x0, dtype=float).copy(), np.zeros(len(b)), False
+    return x, lam, True
+
+
+# -- SQP --------------------------------------------------------------------------
+def _finite(ev: CostEval, jac: bool) -> bool:
+    ok = bool(np.isfinite(ev.f) and np.isfinite(ev.g).all())
+    return ok and (not jac or bool(np.isfinite(ev.grad).all() and np.isfinite(ev.jac_g).all()
+                                   and np.isfinite(ev.hess).all()))
 
 
 def _viol(g: np.ndarray) -> float:
@@ -111,79 +227,128 @@ def solve_sqp(
     tol: float = 1e-8,
     elastic_weight: float = 1e3,
 ) -> SolveResult:
-    """Dedicated SQP from ``u0`` (clipped to the bounds). ``tol`` bounds the change of
-    the merit function and the step (relative to 1 + |u|) at convergence."""
+    """Dedicated SQP from ``u0`` (clipped to the bounds); ``tol``: see the module docstring.
+    The returned ``ev`` is the evaluation (with derivatives) at ``u``, the last point
+    evaluated."""
+    lb = np.asarray(lb, dtype=float)
+    ub = np.asarray(ub, dtype=float)
     u = np.clip(np.asarray(u0, dtype=float), lb, ub)
     n = u.size
     ev = evaluate(u, True)
-    if not (np.isfinite(ev.f) and np.all(np.isfinite(ev.g)) and np.all(np.isfinite(ev.grad))):
-        return SolveResult(u, ev.f, ev, "non_finite", 0, False, np.inf)
-    rho = 1.0
-    lm = 1e-6  # Levenberg-Marquardt damping, relative to the largest curvature
-    status, it, converged = "max_iter", 0, False
+    if not _finite(ev, True):
+        return SolveResult(u, float(ev.f), ev, "non_finite", 0, False, np.inf)
     ng = ev.g.size
-    # elastic QP in x = (p, t): box rows, linearised g rows, t >= 0
-    A = np.zeros((2 * n + ng + 1, n + 1))
-    A[:n, :n] = np.eye(n)
-    A[n : 2 * n, :n] = -np.eye(n)
-    A[2 * n : 2 * n + ng, n] = -1.0
-    A[-1, n] = -1.0
-    b = np.zeros(2 * n + ng + 1)
-    Hx = np.zeros((n + 1, n + 1))
-    cx = np.zeros(n + 1)
+    m = ng + 2 * n
+    # QP rows, A p >= b: linearised g, p >= lb - u, -p >= u - ub
+    A = np.zeros((m, n))
+    A[ng : ng + n] = np.eye(n)
+    A[ng + n :] = -np.eye(n)
+    b = np.empty(m)
+    S = np.zeros((n, n))  # secant correction to the Gauss-Newton Hessian
+    rho = 0.0
+    scale_g = 1.0 + float(np.abs(ev.g).max(initial=0.0))
+    W = np.flatnonzero(ev.g <= 1e-6 * scale_g)  # guess of the working set: nearly active rows
+    full_ok = False
+    status, converged, it = "max_iter", False, 0
     for it in range(1, max_iter + 1):
-        H = ev.hess
-        mu = lm * (float(np.max(np.diag(H))) + 1e-12)
-        Hx[:n, :n] = H + mu * np.eye(n)
-        Hx[n, n] = 1e-6 * elastic_weight
-        cx[:n] = ev.grad
-        cx[n] = elastic_weight
-        A[2 * n : 2 * n + ng, :n] = -ev.jac_g
-        b[:n] = ub - u
-        b[n : 2 * n] = u - lb
-        b[2 * n : 2 * n + ng] = ev.g
-        x0 = np.zeros(n + 1)
-        x0[n] = max(0.0, float(np.max(-ev.g))) if ng else 0.0
-        x, lam, ok = solve_qp(Hx, cx, A, b, x0)
-        p = x[:n]
-        if not np.all(np.isfinite(x)):
-            status = "qp_failed"
-            break
-        lam_g = lam[2 * n : 2 * n + ng]
-        rho = max(rho, 1.5 * float(lam_g.max(initial=0.0)) + 1e-3)
-        v0 = _viol(ev.g)
-        phi0 = ev.f + rho * v0
-        gp = float(ev.grad @ p)
-        pred_decrease = -(gp + 0.5 * float(p @ (H @ p)))  # of f, by the QP model
-        D = min(gp - rho * v0, -0.5 * float(p @ (Hx[:n, :n] @ p)))
-        if v0 <= 1e-9 and (
-            np.max(np.abs(p)) <= tol * (1.0 + np.max(np.abs(u))) or pred_decrease <= tol * (1.0 + abs(ev.f))
-        ):
+        g, J, grad = ev.g, ev.jac_g, ev.grad
+        T, G = _convexify(ev.hess + S)
+        A[:ng] = J
+        b[:ng] = -g
+        b[ng : ng + n] = lb - u
+        b[ng + n :] = u - ub
+        sol = _qp_on_working_set(G, grad, A, b, W)
+        if sol is not None:
+            p, lam = sol
+        else:
+            p, lam, st = _qp_dual(T, grad, A, b)
+            if st != QP_OK:
+                p, lam, st = _elastic_qp(T, grad, A, b, ng, elastic_weight)
+                if st != QP_OK:
+                    status = "qp_failed"
+                    break
+        W = np.flatnonzero(lam > 0.0)
+        lam_g = lam[:ng]
+        v0 = _viol(g)
+        gp = float(grad @ p)
+        pGp = float(p @ (G @ p))
+        model = -(gp + 0.5 * pGp)
+        pmax = float(np.max(np.abs(p), initial=0.0))
+        if v0 <= 1e-9 and (pmax <= tol * (1.0 + float(np.max(np.abs(u)))) or model <= tol * (1.0 + abs(ev.f))):
             status, converged = "converged", True
             break
-        alpha, accepted = 1.0, False
-        for _ in range(12):
+        rho = max(rho, 1.1 * float(lam_g.max(initial=0.0)) + 1e-6)
+        Jp = J @ p
+        vlin = _viol(g + Jp)
+        phi0 = ev.f + rho * v0
+        D = min(gp + rho * (vlin - v0), -0.5 * pGp)  # directional derivative of the merit (bound)
+        un = np.clip(u + p, lb, ub)
+        evn = evaluate(un, full_ok)
+        phin = evn.f + rho * _viol(evn.g) if _finite(evn, False) else np.inf
+        accepted = phin <= phi0 + 1e-4 * D
+        if not accepted and np.isfinite(phin) and ng:
+            # second-order correction: shift the linearised constraints by their error at u + p
+            b2 = b.copy()
+            b2[:ng] = -(evn.g - Jp)
+            sol2 = _qp_on_working_set(G, grad, A, b2, W)
+            p2, st2 = (sol2[0], QP_OK) if sol2 is not None else _qp_dual(T, grad, A, b2)[::2]
+            if st2 == QP_OK:
+                un2 = np.clip(u + p2, lb, ub)
+                ev2 = evaluate(un2, False)
+                if _finite(ev2, False) and ev2.f + rho * _viol(ev2.g) <= phi0 + 1e-4 * D:
+                    accepted, un, evn = True, un2, ev2
+        full_ok = bool(accepted)
+        alpha = 1.0
+        while not accepted and alpha > 1e-6:
+            if np.isfinite(phin):
+                den = 2.0 * (phin - phi0 - alpha * D)
+                a_new = -D * alpha * alpha / den if den > 0.0 else 0.5 * alpha
+                alpha = min(max(a_new, 0.25 * alpha), 0.5 * alpha)
+            else:
+                alpha *= 0.25
             un = np.clip(u + alpha * p, lb, ub)
             evn = evaluate(un, False)
-            if np.isfinite(evn.f) and np.all(np.isfinite(evn.g)):
-                phin = evn.f + rho * _viol(evn.g)
-                if phin <= phi0 + 1e-4 * alpha * D:
-                    accepted = True
-                    break
-            alpha *= 0.5
-        if accepted:
-            # trust-region style damping from the ratio of actual to predicted decrease
-            ratio = (ev.f - evn.f) / max(alpha * pred_decrease, 1e-300)
-            lm = min(lm * 10.0, 1e3) if (alpha < 1.0 or ratio < 0.25) else (max(lm / 3.0, 1e-9) if ratio > 0.75 else lm)
+            phin = evn.f + rho * _viol(evn.g) if _finite(evn, False) else np.inf
+            accepted = phin <= phi0 + 1e-4 * alpha * D
         if not accepted:
             status = "line_search"
-            converged = bool(_viol(ev.g) <= 1e-9 and np.max(np.abs(p)) <= 1e-4 * (1.0 + np.max(np.abs(u))))
+            converged = bool(v0 <= 1e-9 and model <= 1e3 * tol * (1.0 + abs(ev.f)))
             break
-        u = un
-        ev = evaluate(u, True)
-        if not (np.isfinite(ev.f) and np.all(np.isfinite(ev.g)) and np.all(np.isfinite(ev.grad))):
-            return SolveResult(u, ev.f, ev, "non_finite", it, False, np.inf)
+        if evn.grad is None:
+            evn = evaluate(un, True)
+        if not _finite(evn, True):
+            return SolveResult(un, float(evn.f), evn, "non_finite", it, False, np.inf)
+        # structured SR1 update of the correction: B s = y on the Lagrangian's gradient
+        s = un - u
+        y = (evn.grad - grad) - (evn.jac_g - J).T @ lam_g
+        r = y - evn.hess @ s - S @ s
+        den = float(r @ s)
+        if abs(den) > 1e-8 * float(np.linalg.norm(r) * np.linalg.norm(s)) and den != 0.0:
+            S += np.outer(r, r) / den
+        u, ev = un, evn
     return SolveResult(u, float(ev.f), ev, status, it, converged, float(np.max(-ev.g, initial=0.0)))
+
+
+def _elastic_qp(T: np.ndarray, c: np.ndarray, A: np.ndarray, b: np.ndarray, ng: int, weight: float):
+    """The QP with one shared slack ``t >= 0`` on the ``ng`` linearised rows, cost
+    ``+ weight * t + ½ 1e-6 weight t²`` (always feasible): step and multipliers of the rows."""
+    n, m = c.size, b.size
+    Ae = np.zeros((m + 1, n + 1))
+    Ae[:m, :n] = A
+    Ae[:ng, n] = 1.0
+    Ae[m, n] = 1.0
+    be = np.zeros(m + 1)
+    be[:m] = b
+    Te = np.zeros((n + 1, n + 1))
+    Te[:n, :n] = T
+    Te[n, n] = 1.0 / np.sqrt(1e-6 * weight)
+    ce = np.zeros(n + 1)
+    ce[:n] = c
+    ce[n] = weight
+    x, lam, st = _qp_dual(Te, ce, Ae, be)
+    if st != QP_OK:
+        return None, None, st
+    return x[:n], lam[:m], st
 
 
 def solve_slsqp(

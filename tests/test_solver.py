@@ -1,13 +1,13 @@
-"""The dedicated SQP reaches the same optimum as scipy's SLSQP; the QP solver
-against scipy on random convex QPs."""
+"""The dedicated SQP reaches the same optimum as scipy's SLSQP (KKT checked); a convex
+quadratic with a known optimum; the QP solver against scipy on random convex QPs."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.optimize import minimize
+from scipy.optimize import LinearConstraint, minimize
 
-from nmpc.controller.cost import NmpcCost
+from nmpc.controller.cost import CostEval, NmpcCost
 from nmpc.controller.geometry import Arm, Spheres, inverse_kinematics
 from nmpc.controller.nmpc import NMPC
 from nmpc.controller.path import PolylinePath
@@ -89,18 +89,38 @@ def _problem(pred, cfg, q0, dq0, t0=0.0):
     return evaluate, ctrl.lb, ctrl.ub
 
 
+def _kkt_residual(evaluate, res, lb, ub) -> float:
+    """Stationarity residual at ``res.u`` with least-squares multipliers of the active rows."""
+    ev = evaluate(res.u, True)
+    n = res.u.size
+    act = np.flatnonzero(ev.g <= 1e-7)
+    rows = [ev.jac_g[act]]
+    at_lb, at_ub = np.flatnonzero(res.u <= lb + 1e-9), np.flatnonzero(res.u >= ub - 1e-9)
+    rows += [np.eye(n)[at_lb], -np.eye(n)[at_ub]]
+    N = np.concatenate(rows)
+    if N.shape[0] == 0:
+        return float(np.abs(ev.grad).max())
+    lam = np.linalg.lstsq(N.T, ev.grad, rcond=None)[0]
+    assert np.all(lam >= -1e-6)
+    return float(np.abs(ev.grad - N.T @ lam).max())
+
+
 def _check_same_optimum(evaluate, lb, ub, u0):
+    """Both solvers from ``u0``; each one's optimum is reproduced (or improved) by the
+    other. The random problems are multimodal: from the same start the two methods may
+    end in different local minima, so the value from the common start is not compared."""
     a = solve_sqp(evaluate, u0, lb, ub, max_iter=100, tol=1e-12)
     b = solve_slsqp(evaluate, u0, lb, ub, max_iter=300, tol=1e-14)
-    assert a.max_violation <= 1e-6 and b.max_violation <= 1e-6
+    assert a.max_violation <= 1e-8 and b.max_violation <= 1e-6
+    assert _kkt_residual(evaluate, a, lb, ub) <= 2e-5
     scale = abs(b.f) + 1e-3
-    assert a.f <= b.f + 1e-6 * scale  # SQP is at least as good ...
-    assert abs(a.f - b.f) <= 1e-5 * scale  # ... and the same optimum value
-    return a, b
+    a2 = solve_sqp(evaluate, b.u, lb, ub, max_iter=100, tol=1e-12)  # SQP reaches SLSQP's optimum ...
+    assert a2.f <= b.f + 1e-6 * scale and a2.max_violation <= 1e-8
+    b2 = solve_slsqp(evaluate, a.u, lb, ub, max_iter=300, tol=1e-14)  # ... and SLSQP cannot improve SQP's
+    assert b2.f >= a.f - 1e-6 * (abs(a.f) + 1e-3)
+    return a, b2
 
 
-@pytest.mark.xfail(reason="known gap: the Gauss-Newton SQP can stall (max_iter) short of SLSQP's optimum "
-                   "on strongly nonconvex random problems", strict=False)
 @pytest.mark.parametrize("Nc", [1, 2])
 def test_sqp_matches_slsqp_linear_toy(Nc: int, rng: np.random.Generator) -> None:
     wf = builtin_workflow("paper")
@@ -111,11 +131,10 @@ def test_sqp_matches_slsqp_linear_toy(Nc: int, rng: np.random.Generator) -> None
         q0 = q_start + rng.normal(0, 0.05, 4)
         evaluate, lb, ub = _problem(pred, cfg, q0, rng.normal(0, 0.1, 4), t0=rng.uniform(0, 3))
         a, b = _check_same_optimum(evaluate, lb, ub, rng.uniform(-1, 1, 4 * Nc))
-        assert np.allclose(a.u, b.u, atol=5e-2)
+        if abs(a.f - b.f) <= 1e-9 * (abs(a.f) + 1e-3):
+            assert np.allclose(a.u, b.u, atol=5e-2)
 
 
-@pytest.mark.xfail(reason="known gap: the Gauss-Newton SQP can stall (max_iter) short of SLSQP's optimum "
-                   "on strongly nonconvex random problems", strict=False)
 def test_sqp_matches_slsqp_random_mlp(rng: np.random.Generator) -> None:
     wf = builtin_workflow("paper")
     q_start = np.radians(wf.simulate.q0_deg)
@@ -124,6 +143,53 @@ def test_sqp_matches_slsqp_random_mlp(rng: np.random.Generator) -> None:
         pred = _MLP(0.5, rng)
         evaluate, lb, ub = _problem(pred, cfg, q_start + rng.normal(0, 0.05, 4), np.zeros(4), t0=rng.uniform(0, 3))
         _check_same_optimum(evaluate, lb, ub, np.zeros(4))
+
+
+class _QuadEval:
+    """``f = ½ uᵀPu + qᵀu`` with linear ``g = C u + d`` in the ``CostEval`` interface."""
+
+    def __init__(self, P, q, C, d):
+        self.P, self.q, self.C, self.d = P, q, C, d
+
+    def __call__(self, u, jac):
+        ev = CostEval(f=float(0.5 * u @ self.P @ u + self.q @ u), g=self.C @ u + self.d, D_P=np.zeros(1), D_O=np.zeros(1))
+        if jac:
+            ev.grad, ev.hess, ev.jac_g = self.P @ u + self.q, self.P.copy(), self.C.copy()
+        return ev
+
+
+def test_sqp_convex_quadratic_known_optimum(rng: np.random.Generator) -> None:
+    for n, m in [(4, 30), (8, 60)]:
+        for _ in range(5):
+            L = rng.normal(size=(n, n))
+            P = L @ L.T + 0.1 * np.eye(n)
+            q = rng.normal(size=n) * 20
+            C = rng.normal(size=(m, n))
+            d = rng.uniform(0.5, 3.0, m)  # u = 0 strictly feasible
+            lb, ub = np.full(n, -2.0), np.full(n, 2.0)
+            f = _QuadEval(P, q, C, d)
+            ref = minimize(lambda u: 0.5 * u @ P @ u + q @ u, np.zeros(n), jac=lambda u: P @ u + q, hess=lambda u: P,
+                           method="trust-constr", bounds=list(zip(lb, ub)),
+                           constraints=[LinearConstraint(C, -d, np.inf)], options={"gtol": 1e-12, "xtol": 1e-14,
+                                                                                   "maxiter": 5000})
+            res = solve_sqp(f, rng.uniform(-1, 1, n), lb, ub, max_iter=20, tol=1e-12)
+            assert res.converged and res.iterations <= 4  # exact Hessian: one QP step, then the check
+            assert res.max_violation <= 1e-8
+            assert res.f <= ref.fun + 1e-7 * (1 + abs(ref.fun))
+            assert np.allclose(res.u, ref.x, atol=1e-3)  # the interior-point reference is the looser one
+            assert _kkt_residual(f, res, lb, ub) <= 1e-8
+
+
+def test_qp_dual_detects_infeasible_and_elastic_sqp_recovers() -> None:
+    H, c = np.eye(2), np.zeros(2)
+    A = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    x, lam, ok = solve_qp(H, c, A, np.array([-1.0, 0.0]), np.zeros(2))  # x1 <= -1 and x1 >= 0
+    assert not ok
+    # min ½|u|² + u2 s.t. u1 >= 1, from an infeasible start
+    f = _QuadEval(np.eye(2), np.array([0.0, 1.0]), np.array([[1.0, 0.0]]), np.array([-1.0]))
+    res = solve_sqp(f, np.array([-3.0, 0.0]), np.full(2, -5.0), np.full(2, 5.0), tol=1e-12)
+    assert res.converged and res.max_violation <= 1e-8
+    assert np.allclose(res.u, [1.0, -1.0], atol=1e-8)
 
 
 def test_mlp_jacobian_is_right(rng: np.random.Generator) -> None:
