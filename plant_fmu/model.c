@@ -138,18 +138,18 @@ void model_accel(const Derived *p, const double *x, const double *u, double *ddq
     const double b0 = tau[1] - (h0 + h1 + h2);
     const double b1 = tau[2] - (h1 + h2);
     const double b2 = tau[3] - h2;
-    /* Cholesky of the 3x3 SPD matrix */
-    const double L00 = sqrt(m00);
-    const double L10 = m01 / L00, L20 = m02 / L00;
-    const double L11 = sqrt(m11 - L10 * L10);
-    const double L21 = (m12 - L20 * L10) / L11;
-    const double L22 = sqrt(m22 - L20 * L20 - L21 * L21);
-    const double y0 = b0 / L00;
-    const double y1 = (b1 - L10 * y0) / L11;
-    const double y2 = (b2 - L20 * y0 - L21 * y1) / L22;
-    ddq[3] = y2 / L22;
-    ddq[2] = (y1 - L21 * ddq[3]) / L11;
-    ddq[1] = (y0 - L10 * ddq[2] - L20 * ddq[3]) / L00;
+    /* 3x3 SPD solve by the adjugate: one division and no square roots keep the
+     * dependency chain short (the Cholesky factorisation needed three of each) */
+    const double adj00 = m11 * m22 - m12 * m12;
+    const double adj01 = m02 * m12 - m01 * m22;
+    const double adj02 = m01 * m12 - m02 * m11;
+    const double adj11 = m00 * m22 - m02 * m02;
+    const double adj12 = m01 * m02 - m00 * m12;
+    const double adj22 = m00 * m11 - m01 * m01;
+    const double inv_det = 1.0 / (m00 * adj00 + m01 * adj01 + m02 * adj02);
+    ddq[1] = (adj00 * b0 + adj01 * b1 + adj02 * b2) * inv_det;
+    ddq[2] = (adj01 * b0 + adj11 * b1 + adj12 * b2) * inv_det;
+    ddq[3] = (adj02 * b0 + adj12 * b1 + adj22 * b2) * inv_det;
 }
 
 static void saturate(const Derived *p, const double *V, double *u)
