@@ -18,7 +18,7 @@ def _umask_mode(base: int) -> int:
     return base & ~mask
 
 
-__all__ = ["ArtefactError", "sha256_file", "sha256_dir", "check_output", "atomic_path", "atomic_dir"]
+__all__ = ["ArtefactError", "sha256_file", "sha256_dir", "check_output", "ensure_dir", "atomic_path", "atomic_dir"]
 
 
 class ArtefactError(NmpcError):
@@ -48,14 +48,20 @@ def check_output(path: str | Path, force: bool) -> Path:
     p = Path(path)
     if p.exists() and not force:
         raise ArtefactError(f"{p} exists; pass --force to overwrite it")
-    parent = p.parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ArtefactError(f"cannot create output directory {parent}: {err.strerror}") from None
-    if not os.access(parent, os.W_OK):
-        raise ArtefactError(f"output directory {parent} is not writable")
+    ensure_dir(p.parent)
     return p
+
+
+def ensure_dir(path: str | Path) -> Path:
+    """Create the output directory ``path`` if needed and check that it is writable."""
+    d = Path(path)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ArtefactError(f"cannot create output directory {d}: {err.strerror}") from None
+    if not os.access(d, os.W_OK):
+        raise ArtefactError(f"output directory {d} is not writable")
+    return d
 
 
 @contextlib.contextmanager

@@ -17,7 +17,6 @@ Layout under ``--out``::
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -25,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from nmpc import NmpcError, __version__
-from nmpc.data.artefact import atomic_path, sha256_dir, sha256_file
+from nmpc.data.artefact import atomic_path, ensure_dir, sha256_dir, sha256_file
 from nmpc.workflows.schema import CONTROLLERS, Workflow, section_hash
 
 __all__ = [
@@ -234,13 +233,7 @@ def run_pipeline(
     for ctrl in wf.simulate.controllers:
         if ctrl not in CONTROLLERS:
             raise NmpcError(f"unknown controller {ctrl!r}")
-    out_dir = Path(out)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise NmpcError(f"cannot create output directory {out_dir}: {err.strerror}") from None
-    if not os.access(out_dir, os.W_OK):
-        raise NmpcError(f"output directory {out_dir} is not writable")
+    out_dir = ensure_dir(out)
     seed = wf.seed if seed is None else seed
     fmu = ensure_fmu()
     fmu_sha = sha256_file(fmu)
