@@ -16,6 +16,22 @@ Step rules (``[online] method``):
 Divergence guard (``[online] guard``): per net, an update whose window loss is
 worse than before (or not finite) is halved up to twice and otherwise rejected,
 so the weights never become NaN and never make the window fit worse.
+``guard_tolerance`` lets an update pass whose window loss grows by at most that
+fraction (steps on a window mixed with replay trade a little window fit for the
+replayed data).
+
+Change detection (``[online] change_factor``): before training, the one-step
+error of the newest sample (largest over the joints, in degrees) is compared
+with the recent level (the largest per-joint RMS error of the other window
+samples). A sample whose error exceeds both ``change_factor`` times that level
+and ``change_min_deg`` marks a change of the plant (a payload step: tens of
+degrees against a nominal level of about 0.1 deg). The window then forgets the
+samples from before the change (it restarts from the newest one) and, for the
+next ``change_boost_updates`` updates, the step rule is the one of
+``change_method``/``change_layers`` (by default Gauss-Newton steps on the
+output layer, a least-squares refit of the last layer to the post-change
+samples). Replay is suspended during the boost, as the offline samples
+describe the plant before the change.
 """
 
 from __future__ import annotations
@@ -72,10 +88,14 @@ class OnlineLearner:
                             p.targets(replay.q, replay.dq, replay.q_next, replay.dq_next))
         self.n_updates = 0
         self.n_rejected = 0
+        self.n_changes = 0
+        self._boost = 0
         P = p.flat().shape[1]
         n_last = p.weights[-1].shape[1] * p.weights[-1].shape[2] + p.biases[-1].shape[1]
         # trainable columns of NetParams.flat(): everything, or the output layer (the last block)
-        self._cols = np.arange(P) if getattr(cfg, "layers", "all") == "all" else np.arange(P - n_last, P)
+        self._cols_all = np.arange(P)
+        self._cols_out = np.arange(P - n_last, P)
+        self._cols_bias = np.arange(P - p.biases[-1].shape[1], P)
 
     @property
     def params(self) -> NetParams:
@@ -87,7 +107,8 @@ class OnlineLearner:
         self._p = self._p0
         self.predictor.set_params(self._p0)
         self._n = self._pos = 0
-        self.n_updates = self.n_rejected = 0
+        self.n_updates = self.n_rejected = self.n_changes = 0
+        self._boost = 0
 
     def window_loss(self) -> np.ndarray:
         """Mean squared normalised one-step error per net (4,) on the window."""
@@ -121,13 +142,26 @@ class OnlineLearner:
         self._add(q, dq, V, q_next, dq_next)
         xw, tw = self._window()
         p_old = self._p
-        loss0 = ((p_old.forward(xw) - tw) ** 2).mean(axis=(1, 2))
+        r = p_old.forward(xw) - tw
         cfg = self.cfg
+        change = self._detect_change(r)
+        if change:
+            r = r[:, [self._pos_newest]]
+            self._restart_window()
+            xw, tw = self._window()
+        loss0 = (r ** 2).mean(axis=(1, 2))
         if not cfg.enabled or cfg.steps_per_update == 0:
             lb = float(loss0.mean())
-            return {"accepted": False, "loss_before": lb, "loss_after": lb, "time_s": time.perf_counter() - t0}
+            return {"accepted": False, "loss_before": lb, "loss_after": lb, "change": change,
+                    "time_s": time.perf_counter() - t0}
+        boost = self._boost > 0
+        if boost:
+            self._boost -= 1
+        method = cfg.change_method if boost else cfg.method
+        cols = self._columns(cfg.change_layers if boost else cfg.layers)
+        lr = cfg.change_learning_rate if boost else cfg.learning_rate
         x, t = xw, tw
-        if self._replay is not None:
+        if self._replay is not None and not boost:
             idx = self._rng.integers(0, self._replay[0].shape[1], size=cfg.replay)
             x = np.concatenate([xw, self._replay[0][:, idx]], axis=1)
             t = np.concatenate([tw, self._replay[1][:, idx]], axis=1)
@@ -136,30 +170,30 @@ class OnlineLearner:
         p = p_old
         P = theta.shape[1]
         for _ in range(cfg.steps_per_update):
-            cols = self._cols
             step = np.zeros_like(theta)
-            if cfg.method == "lm":
+            if method == "lm":
                 y, J = p.jacobian(x)
                 n = J.shape[1] * J.shape[2]
                 J = J.reshape(N_JOINTS, n, P)[:, :, cols]
                 g = np.einsum("inp,in->ip", J, (y - t).reshape(N_JOINTS, n))
                 A = J.transpose(0, 2, 1) @ J
                 A[:, np.arange(cols.size), np.arange(cols.size)] += cfg.damping * n
-                step[:, cols] = -cfg.learning_rate * np.linalg.solve(A, g[..., None])[..., 0]
+                step[:, cols] = -lr * np.linalg.solve(A, g[..., None])[..., 0]
             else:
-                step[:, cols] = -cfg.learning_rate * p.loss_grad(x, t)[1][:, cols]
+                step[:, cols] = -lr * p.loss_grad(x, t)[1][:, cols]
             theta = theta + step
             p = p.with_flat(theta)
         loss1 = ((p.forward(xw) - tw) ** 2).mean(axis=(1, 2))
         if cfg.guard:
-            bad = ~np.isfinite(loss1) | (loss1 > loss0)
+            limit = loss0 * (1.0 + cfg.guard_tolerance)
+            bad = ~np.isfinite(loss1) | (loss1 > limit)
             for _ in range(2):
                 if not bad.any():
                     break
                 theta = np.where(bad[:, None], 0.5 * (theta + theta0), theta)
                 p = p_old.with_flat(theta)
                 loss1 = ((p.forward(xw) - tw) ** 2).mean(axis=(1, 2))
-                bad = ~np.isfinite(loss1) | (loss1 > loss0)
+                bad = ~np.isfinite(loss1) | (loss1 > limit)
             if bad.any():
                 theta = np.where(bad[:, None], theta0, theta)
                 loss1 = np.where(bad, loss0, loss1)
@@ -176,4 +210,39 @@ class OnlineLearner:
             self._p = p
             self.predictor.set_params(p)
         return {"accepted": accepted, "loss_before": float(loss0.mean()),
-                "loss_after": float(loss1.mean()), "time_s": time.perf_counter() - t0}
+                "loss_after": float(loss1.mean()), "change": change, "time_s": time.perf_counter() - t0}
+
+    def _columns(self, layers: str) -> np.ndarray:
+        """Trainable columns of :meth:`NetParams.flat` for an ``[online] layers`` value."""
+        return {"all": self._cols_all, "output": self._cols_out, "bias": self._cols_bias}[layers]
+
+    @property
+    def _pos_newest(self) -> int:
+        return (self._pos - 1) % self.cfg.window
+
+    def _detect_change(self, r: np.ndarray) -> bool:
+        """Whether the newest sample's one-step error jumps far above the window's level.
+
+        ``r``: normalised residuals (4, n, n_out) of the window before the update.
+        """
+        cfg = self.cfg
+        if cfg.change_factor <= 0.0 or self._n < 2 or self._boost > 0:
+            return False
+        err = np.abs(r[:, :, 0]) * self._p.y_std[:, :1]          # (4, n) |q(k+1) error| [rad]
+        i = self._pos_newest
+        e_new = float(err[:, i].max())
+        others = np.delete(err, i, axis=1)
+        level = float(np.sqrt((others ** 2).mean(axis=1)).max())
+        if e_new > max(cfg.change_factor * level, np.radians(cfg.change_min_deg)):
+            self.n_changes += 1
+            self._boost = cfg.change_boost_updates
+            return True
+        return False
+
+    def _restart_window(self) -> None:
+        """Forget every window sample except the newest."""
+        i = self._pos_newest
+        self._x[:, 0] = self._x[:, i]
+        self._t[:, 0] = self._t[:, i]
+        self._n = 1
+        self._pos = 1 % self.cfg.window

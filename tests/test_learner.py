@@ -98,3 +98,43 @@ def test_output_layer_only_keeps_hidden_weights(pretrained, stream20: Transition
         np.testing.assert_array_equal(p1.biases[li], p0.biases[li])
     assert not np.array_equal(p1.weights[-1], p0.weights[-1])
     assert np.sqrt((err[30:] ** 2).mean()) < np.sqrt((err[:5] ** 2).mean())
+
+
+def _stream(tr: Transitions, learner: OnlineLearner) -> list[dict]:
+    return [learner.update(tr.q[i], tr.dq[i], tr.V[i], tr.q_next[i], tr.dq_next[i]) for i in range(len(tr))]
+
+
+def test_change_detection_triggers_on_payload_step_only(pretrained, stream20: Transitions) -> None:
+    """Payload-0 samples then 20 kg samples: the detector fires once, on the first 20 kg
+    sample, restarts the window there and never fires on the payload-0 part."""
+    nominal, _ = collect_transitions(small_workflow(episodes=1, steps=60), seed=5)
+    L = OnlineLearner(pretrained, OnlineConfig())
+    res = _stream(nominal, L)
+    assert not any(r["change"] for r in res) and L.n_changes == 0
+    res = _stream(stream20.select(np.arange(20)), L)
+    assert res[0]["change"] and L.n_changes == 1
+    assert not any(r["change"] for r in res[1:])
+    assert L._n == 20  # the window holds only post-change samples
+    assert np.isfinite(L.params.flat()).all()
+    # the boost (Gauss-Newton on the output layer) fits the post-change window better
+    assert res[-1]["loss_after"] < 0.5 * res[1]["loss_before"]
+
+
+def test_change_detection_off_and_guard_tolerance(pretrained, stream20: Transitions) -> None:
+    L = OnlineLearner(pretrained, OnlineConfig(change_factor=0.0))
+    assert not any(r["change"] for r in _stream(stream20.select(np.arange(10)), L))
+    L = OnlineLearner(pretrained, OnlineConfig(guard_tolerance=0.5, learning_rate=50.0))
+    for r in _stream(stream20.select(np.arange(10)), L):
+        assert r["loss_after"] <= 1.5 * r["loss_before"] + 1e-15
+    assert np.isfinite(L.params.flat()).all()
+
+
+def test_bias_layer_only_changes_output_bias(pretrained, stream20: Transitions) -> None:
+    cfg = OnlineConfig(method="lm", learning_rate=1.0, steps_per_update=1, window=2, layers="bias",
+                       change_factor=0.0)
+    L = OnlineLearner(pretrained, cfg)
+    err = _prequential(L, stream20.select(np.arange(40)))
+    p0, p1 = pretrained.params(), L.params
+    np.testing.assert_array_equal(p1.flat()[:, :-p0.biases[-1].shape[1]], p0.flat()[:, :-p0.biases[-1].shape[1]])
+    assert not np.array_equal(p1.biases[-1], p0.biases[-1])
+    assert np.sqrt((err[10:] ** 2).mean()) < np.sqrt((err[:1] ** 2).mean())

@@ -176,9 +176,20 @@ class OnlineConfig(_Section):
     guard: bool = Field(True, description="reject an update that worsens the window loss")
     method: Literal["gd", "lm"] = Field("gd", description="gradient descent or damped Gauss-Newton steps")
     damping: float = Field(1e-2, gt=0.0, description="Gauss-Newton damping per sample ('lm') [-]")
-    layers: Literal["all", "output"] = Field(
-        "all", description="train every layer, or only the linear output layer of each net"
+    layers: Literal["all", "output", "bias"] = Field(
+        "all", description="train every layer, only the linear output layer, or only its bias"
     )
+    guard_tolerance: float = Field(
+        0.0, ge=0.0, description="relative growth of the window loss the guard still accepts [-]"
+    )
+    change_factor: float = Field(
+        10.0, ge=0.0, description="change detected when the newest one-step error exceeds this times the window's level (0: off) [-]"
+    )
+    change_min_deg: float = Field(2.0, ge=0.0, description="smallest one-step error that counts as a change [deg]")
+    change_boost_updates: int = Field(10, ge=0, description="updates with the change step rule after a change [-]")
+    change_method: Literal["gd", "lm"] = Field("lm", description="step rule during the boost after a change")
+    change_layers: Literal["all", "output", "bias"] = Field("output", description="layers trained during the boost")
+    change_learning_rate: float = Field(1.0, gt=0.0, description="step size during the boost [-]")
 
 
 class ControllerConfig(_Section):
