@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nmpc import NmpcError
-from nmpc.controller.geometry import Arm, Spheres, link_points, link_points_jac, segment_sphere_distance
+from nmpc.controller.geometry import Arm, Spheres
 
 __all__ = ["CostEval", "NmpcCost"]
 
@@ -77,6 +77,11 @@ class NmpcCost:
         self._dmin = float(c.min_clearance)  # type: ignore[attr-defined]
         if not (self._kappa > 0):
             raise NmpcError("softmin_sharpness must be positive")
+        self._L = arm.lengths
+        L2 = self._L**2
+        self._inv_L2 = np.divide(1.0, L2, out=np.zeros(3), where=L2 > 1e-24)
+        self._centers = obstacles.centers
+        self._rr = obstacles.radii + arm.link_radius
 
     def n_constraints(self, Np: int) -> int:
         """Number of entries of ``g`` for horizon ``Np``."""
@@ -95,18 +100,36 @@ class NmpcCost:
         jac = dq_du is not None
         arm, obs = self.arm, self.obstacles
         M = len(obs)
-        if jac:
-            pts, Jp = link_points_jac(q, arm)
-        else:
-            pts = link_points(q, arm)
-        e = pts[:, 3, :] - ref  # (Np, 3)
-        n2 = np.einsum("jk,jk->j", e, e)
+        Np = q.shape[0]
+        # forward kinematics in the arm's vertical plane: radial R and height Z of the
+        # shoulder, elbow, wrist and tip (Np, 4), then rotated by q1
+        c1, s1 = np.cos(q[:, 0]), np.sin(q[:, 0])
+        phi = np.cumsum(q[:, 1:], axis=1)
+        R = np.zeros((Np, 4))
+        Z = np.zeros((Np, 4))
+        np.cumsum(self._L * np.cos(phi), axis=1, out=R[:, 1:])
+        np.cumsum(self._L * np.sin(phi), axis=1, out=Z[:, 1:])
+        pts = np.empty((Np, 4, 3))
+        pts[:, :, 0] = c1[:, None] * R
+        pts[:, :, 1] = s1[:, None] * R
+        pts[:, :, 2] = Z
+        e = pts[:, 3] - ref  # (Np, 3)
+        n2 = (e * e).sum(axis=1)
         DP = np.sqrt(n2 + self._delta2)
         expP = np.exp(DP)
         f = float(self._cP * (expP - self._eP0).sum())
         if M:
-            d, ga, gb = segment_sphere_distance(pts[:, :3], pts[:, 1:], obs.centers, obs.radii, arm.link_radius)
-            dflat = d.reshape(d.shape[0], -1)  # (Np, 3M)
+            a = pts[:, :3]  # segment starts (Np, 3, 3)
+            ab = pts[:, 1:] - a
+            ac = self._centers - a[:, :, None, :]  # (Np, 3, M, 3)
+            t = (ac @ ab[..., None])[..., 0]  # (Np, 3, M); |ab| is the link length
+            t *= self._inv_L2[:, None]
+            np.maximum(t, 0.0, out=t)
+            np.minimum(t, 1.0, out=t)
+            v = ac - t[..., None] * ab[:, :, None, :]  # closest point -> centre
+            dist = np.sqrt((v * v).sum(axis=3))
+            d = dist - self._rr  # (Np, 3, M)
+            dflat = d.reshape(Np, -1)  # (Np, 3M)
             dmin = dflat.min(axis=1)
             z = np.exp(-self._kappa * (dflat - dmin[:, None]))
             zs = z.sum(axis=1)
@@ -114,37 +137,64 @@ class NmpcCost:
             expO = np.exp(-DO)
             f += float(self._cR * (expO - self._eO0).sum())
         else:
-            dmin = np.full(q.shape[0], np.inf)
-            f -= float(self._cR * self._eO0 * q.shape[0])
-        vel = np.concatenate([(self._dq_max - dq).ravel(), (self._dq_max + dq).ravel()])
-        g = np.concatenate([vel, (d.ravel() - self._dmin)]) if self._hard else vel
+            dmin = np.full(Np, np.inf)
+            f -= float(self._cR * self._eO0 * Np)
+        ng = self.n_constraints(Np)
+        g = np.empty(ng)
+        nv = 4 * Np
+        np.subtract(self._dq_max, dq.reshape(-1), out=g[:nv])
+        np.add(self._dq_max, dq.reshape(-1), out=g[nv : 2 * nv])
+        if self._hard:
+            np.subtract(d.reshape(-1), self._dmin, out=g[2 * nv :])
         out = CostEval(f=f, g=g, D_P=np.sqrt(n2), D_O=dmin)
         if not jac:
             return out
         nu = dq_du.shape[-1]
-        # tracking: d f / d ee and its exact Hessian in ee
-        Jee = Jp[:, 3]  # (Np, 3, 4)
-        dee_du = np.einsum("jkq,jqu->jku", Jee, dq_du)  # (Np, 3, nu)
+        # d(R, Z)/du of points 1..3 through the planar Jacobian: d R_k / d q_i = -(Z_k - Z_{i-1}),
+        # d Z_k / d q_i = R_k - R_{i-1} for joints i = 2..k+1 (cumulative sums over the joints)
+        Qu = dq_du[:, 1:]  # (Np, 3, nu)
+        CQ = np.cumsum(Qu, axis=1)
+        CZQ = np.cumsum(Z[:, :3, None] * Qu, axis=1)
+        CRQ = np.cumsum(R[:, :3, None] * Qu, axis=1)
+        dR = CZQ - Z[:, 1:, None] * CQ
+        dZ = R[:, 1:, None] * CQ - CRQ
+        Rq1 = R[:, 1:, None] * dq_du[:, None, 0]  # (Np, 3, nu): d/dq1 part times dq1/du
+        Pu = np.zeros((Np, 4, 3, nu))  # d point / d u
+        c1e, s1e = c1[:, None, None], s1[:, None, None]
+        Pu[:, 1:, 0] = c1e * dR - s1e * Rq1
+        Pu[:, 1:, 1] = s1e * dR + c1e * Rq1
+        Pu[:, 1:, 2] = dZ
+        dee_du = Pu[:, 3]  # (Np, 3, nu)
+        # tracking: d f / d ee and its curvature in ee
         n_hat = e / DP[:, None]
         w1 = self._cP * expP  # phi' = phi''
-        grad = np.einsum("j,jk,jku->u", w1, n_hat, dee_du)
+        nd = (n_hat[:, None, :] @ dee_du)[:, 0]  # (Np, nu)
+        grad = w1 @ nd
         # Curvature in ee: phi'(D)/D I + phi''(D) n n^T. It majorises the exact Hessian
         # phi'' n n^T + phi'/D (I - n n^T) (the norm is a cone: its exact radial
         # curvature ~ delta²/D³ makes Newton overshoot; the isotropic phi'/D term is the
         # reweighted least-squares model, which steps straight to e = 0) and is PSD.
-        nd = np.einsum("jk,jku->ju", n_hat, dee_du)
-        hess = np.einsum("j,jku,jkv->uv", w1 / DP, dee_du, dee_du) + np.einsum("j,ju,jv->uv", w1, nd, nd)
+        Aw = (dee_du * np.sqrt(w1 / DP)[:, None, None]).reshape(-1, nu)
+        Bw = nd * np.sqrt(w1)[:, None]
+        hess = Aw.T @ Aw + Bw.T @ Bw
         if M:
-            # d d_{j,s,m} / d q: chain through both segment ends
-            dd_dq = np.einsum("jsmk,jskq->jsmq", ga, Jp[:, :3]) + np.einsum("jsmk,jskq->jsmq", gb, Jp[:, 1:])
-            dd_du = np.einsum("jsmq,jqu->jsmu", dd_dq, dq_du).reshape(q.shape[0], -1, nu)  # (Np, 3M, nu)
+            # d d_{j,s,m} / d u = -n · d(closest point)/du, closest point = a + t (b - a) (t fixed:
+            # it is optimal or clamped)
+            nrm = v / np.maximum(dist, 1e-12)[..., None]  # (Np, 3, M, 3)
+            Pa = Pu[:, :3]  # (Np, 3, 3, nu)
+            dd_du = -(nrm @ Pa + (t[..., None] * nrm) @ (Pu[:, 1:] - Pa))  # (Np, 3, M, nu)
+            dd_du = dd_du.reshape(Np, -1, nu)  # (Np, 3M, nu)
             wsm = z / zs[:, None]
-            dDO = np.einsum("jp,jpu->ju", wsm, dd_du)  # (Np, nu)
+            dDO = (wsm[:, None, :] @ dd_du)[:, 0]  # (Np, nu)
             w2 = self._cR * expO
-            grad -= np.einsum("j,ju->u", w2, dDO)
-            hess += np.einsum("j,ju,jv->uv", w2, dDO, dDO)
-        G = np.concatenate([-ddq_du.reshape(-1, nu), ddq_du.reshape(-1, nu)])
+            grad -= w2 @ dDO
+            Cw = dDO * np.sqrt(w2)[:, None]
+            hess += Cw.T @ Cw
+        G = np.empty((ng, nu))
+        Dq = ddq_du.reshape(-1, nu)
+        np.negative(Dq, out=G[:nv])
+        G[nv : 2 * nv] = Dq
         if self._hard:
-            G = np.concatenate([G, dd_du.reshape(-1, nu)])
+            G[2 * nv :] = dd_du.reshape(-1, nu)
         out.grad, out.hess, out.jac_g = grad, hess, G
         return out
