@@ -109,7 +109,8 @@ def _check_same_optimum(evaluate, lb, ub, u0):
     """Both solvers from ``u0``; each one's optimum is reproduced (or improved) by the
     other. The random problems are multimodal: from the same start the two methods may
     end in different local minima, so the value from the common start is not compared."""
-    a = solve_sqp(evaluate, u0, lb, ub, max_iter=100, tol=1e-12)
+    # tol = 1e-12 on a flat cost: the SQP may need ~110 iterations (linear tail)
+    a = solve_sqp(evaluate, u0, lb, ub, max_iter=200, tol=1e-12)
     b = solve_slsqp(evaluate, u0, lb, ub, max_iter=300, tol=1e-14)
     assert a.max_violation <= 1e-8 and b.max_violation <= 1e-6
     assert _kkt_residual(evaluate, a, lb, ub) <= 2e-5
