@@ -82,10 +82,17 @@ class NmpcCost:
         self._inv_L2 = np.divide(1.0, L2, out=np.zeros(3), where=L2 > 1e-24)
         self._centers = obstacles.centers
         self._rr = obstacles.radii + arm.link_radius
+        # optional joint-position bounds (paper eq. 9's state bounds): the region where
+        # the prediction model is valid; rows q_max - q >= 0 and q - q_min >= 0
+        qmin, qmax = getattr(cfg, "q_min_deg", None), getattr(cfg, "q_max_deg", None)
+        self._q_lim = None
+        if qmin is not None and qmax is not None:
+            self._q_lim = (np.radians(np.asarray(qmin, dtype=float)), np.radians(np.asarray(qmax, dtype=float)))
 
     def n_constraints(self, Np: int) -> int:
         """Number of entries of ``g`` for horizon ``Np``."""
-        return 8 * Np + (Np * 3 * len(self.obstacles) if self._hard else 0)
+        n_q = 8 * Np if self._q_lim is not None else 0
+        return 8 * Np + (Np * 3 * len(self.obstacles) if self._hard else 0) + n_q
 
     def evaluate(
         self,
@@ -144,8 +151,13 @@ class NmpcCost:
         nv = 4 * Np
         np.subtract(self._dq_max, dq.reshape(-1), out=g[:nv])
         np.add(self._dq_max, dq.reshape(-1), out=g[nv : 2 * nv])
+        n_c = Np * 3 * M if self._hard else 0
         if self._hard:
-            np.subtract(d.reshape(-1), self._dmin, out=g[2 * nv :])
+            np.subtract(d.reshape(-1), self._dmin, out=g[2 * nv : 2 * nv + n_c])
+        if self._q_lim is not None:
+            o = 2 * nv + n_c
+            g[o : o + nv] = (self._q_lim[1] - q).reshape(-1)
+            g[o + nv : o + 2 * nv] = (q - self._q_lim[0]).reshape(-1)
         out = CostEval(f=f, g=g, D_P=np.sqrt(n2), D_O=dmin)
         if not jac:
             return out
@@ -195,6 +207,11 @@ class NmpcCost:
         np.negative(Dq, out=G[:nv])
         G[nv : 2 * nv] = Dq
         if self._hard:
-            G[2 * nv :] = dd_du.reshape(-1, nu)
+            G[2 * nv : 2 * nv + n_c] = dd_du.reshape(-1, nu)
+        if self._q_lim is not None:
+            o = 2 * nv + n_c
+            Qall = dq_du.reshape(-1, nu)
+            np.negative(Qall, out=G[o : o + nv])
+            G[o + nv : o + 2 * nv] = Qall
         out.grad, out.hess, out.jac_g = grad, hess, G
         return out

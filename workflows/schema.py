@@ -211,6 +211,12 @@ class ControllerConfig(_Section):
     hard_clearance: bool = Field(True, description="enforce D_O >= min_clearance")
     min_clearance: float = Field(0.02, ge=0.0, description="hard clearance bound [m]")
     V_max: float = Field(24.0, gt=0.0, description="input bound eq. 12 [V]")
+    q_min_deg: tuple[float, float, float, float] | None = Field(
+        None, description="lower joint-position bound on the predictions (eq. 9) [deg]; None: unbounded"
+    )
+    q_max_deg: tuple[float, float, float, float] | None = Field(
+        None, description="upper joint-position bound on the predictions (eq. 9) [deg]; None: unbounded"
+    )
     dq_max_deg_s: float = Field(400.0, gt=0.0, description="velocity bound eq. 13 [deg/s]")
     solver: Literal["sqp", "slsqp"] = Field("sqp", description="dedicated SQP or scipy SLSQP")
     max_iter: int = Field(50, ge=1)
@@ -224,6 +230,10 @@ class ControllerConfig(_Section):
             raise ValueError("DP_max must exceed DP_min")
         if self.DO_max <= self.DO_min:
             raise ValueError("DO_max must exceed DO_min")
+        if (self.q_min_deg is None) != (self.q_max_deg is None):
+            raise ValueError("q_min_deg and q_max_deg must be given together")
+        if self.q_min_deg is not None and any(lo >= hi for lo, hi in zip(self.q_min_deg, self.q_max_deg)):
+            raise ValueError("q_min_deg must be below q_max_deg for every joint")
         return self
 
 
