@@ -6,15 +6,18 @@ per-step solve, learn and total times from the run log, against the sampling
 time Ts (the paper's bound: runtime < Ts in MATLAB).
 
     python benchmarks/closed_loop.py [--workflow paper] [--model DIR] [--scenario nominal]
-                                     [--controller neuro] [--solver sqp|slsqp]
+                                     [--controller neuro] [--solver sqp|slsqp] [--no-kernels]
 
 Without ``--model`` a model is collected and trained first with the workflow's
-settings (not timed).
+settings (not timed). The compiled rollout + cost kernels (numba) are loaded, or
+compiled on the first run, before the loop; that time is printed separately.
+``--no-kernels`` uses the numpy path (sets ``NMPC_NO_NUMBA=1``).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -26,6 +29,27 @@ def _stats(x: np.ndarray) -> str:
     return f"median {np.median(x) * 1e3:8.3f} ms   p99 {np.percentile(x, 99) * 1e3:8.3f} ms   max {x.max() * 1e3:8.3f} ms"
 
 
+def _load_kernels(wf: object) -> str:
+    """Import numba and load (or compile) the kernels once, outside the timed loop."""
+    from nmpc.controller import fastpred
+    from nmpc.controller.cost import NmpcCost
+    from nmpc.controller.geometry import Arm, Spheres
+
+    t0 = time.perf_counter()
+    if fastpred._kernels() is None:
+        return "off (numpy path)"
+    p = fastpred.NetParams(
+        weights=(np.zeros((4, 10, 9)), np.zeros((4, 1, 10))), biases=(np.zeros((4, 10)), np.zeros((4, 1))),
+        x_mean=np.zeros((4, 9)), x_std=np.ones((4, 9)), y_mean=np.zeros((4, 1)), y_std=np.ones((4, 1)),
+        Ts=wf.Ts,  # type: ignore[attr-defined]
+    )
+    cfg = wf.controller  # type: ignore[attr-defined]
+    fused = NmpcCost(cfg, Arm(), Spheres.from_config(list(wf.obstacles))).fused(  # type: ignore[attr-defined]
+        fastpred.FastPredictor(p), cfg.Nc)
+    fused(np.zeros(4), np.zeros(4), np.zeros((cfg.Np, 3)), np.zeros(4 * cfg.Nc), True)
+    return f"numba, loaded/compiled in {time.perf_counter() - t0:.2f} s (not timed below)"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--workflow", default="paper")
@@ -33,7 +57,10 @@ def main() -> None:
     ap.add_argument("--scenario", default="nominal")
     ap.add_argument("--controller", default="neuro")
     ap.add_argument("--solver", choices=("sqp", "slsqp"))
+    ap.add_argument("--no-kernels", action="store_true", help="numpy path instead of the compiled kernels")
     args = ap.parse_args()
+    if args.no_kernels:
+        os.environ["NMPC_NO_NUMBA"] = "1"
 
     from nmpc.controller.closed_loop import simulate
     from nmpc.data.runlog import read_run
@@ -53,6 +80,7 @@ def main() -> None:
             print(f"collecting and training a {wf.name} model (not timed) ...", flush=True)
             ds = collect(wf, Path(tmp) / "ds.parquet", quiet=True)
             model = train(ds, wf, Path(tmp) / "model", quiet=True)
+        print(f"kernels: {_load_kernels(wf)}", flush=True)
         t0 = time.perf_counter()
         run = simulate(wf, model, args.scenario, args.controller, Path(tmp) / "run.mcap", quiet=True)
         wall = time.perf_counter() - t0
@@ -62,7 +90,7 @@ def main() -> None:
     print(f"workflow {wf.name}, scenario {args.scenario}, controller {args.controller}, "
           f"solver {wf.controller.solver}, Np {wf.controller.Np}, Nc {wf.controller.Nc}, Ts {wf.Ts} s, "
           f"{c.t.size} control steps")
-    print(f"  solve         {_stats(c.solve_time_s)}")
+    print(f"  solve         {_stats(c.solve_time_s)}   iterations mean {np.mean(c.iterations):.1f}")
     print(f"  online update {_stats(c.learn_time_s)}")
     print(f"  solve+update  {_stats(total)}")
     print(f"  steps under Ts: {np.mean(total < wf.Ts) * 100:.1f} %   (median step / Ts = {np.median(total) / wf.Ts:.2e})")

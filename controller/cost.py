@@ -23,6 +23,10 @@ The derivatives are taken w.r.t. the solver's decision vector ``u`` through
 generalised Gauss-Newton one (exact curvature of the outer functions, positive
 semidefinite; for the tracking norm a reweighted least-squares majoriser, see
 :meth:`NmpcCost.evaluate`), which the SQP uses.
+
+:meth:`NmpcCost.fused` returns the compiled equivalent of a predictor rollout
+followed by :meth:`NmpcCost.evaluate` (:mod:`nmpc.controller._kernels`) for
+one-hidden-layer :class:`~nmpc.controller.fastpred.FastPredictor` nets.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nmpc import NmpcError
+from nmpc.controller import fastpred
 from nmpc.controller.geometry import Arm, Spheres
 
 __all__ = ["CostEval", "NmpcCost"]
@@ -88,6 +93,64 @@ class NmpcCost:
         self._q_lim = None
         if qmin is not None and qmax is not None:
             self._q_lim = (np.radians(np.asarray(qmin, dtype=float)), np.radians(np.asarray(qmax, dtype=float)))
+
+        self._fused_ws: dict[tuple[int, ...], tuple] = {}  # scratch of fused() per shape
+
+    def fused(self, predictor: object, Nc: int):
+        """A compiled ``evaluate(q0, dq0, ref, u, jac) -> (CostEval, q, dq)`` for ``predictor``,
+        or None (not a one-hidden-layer :class:`~nmpc.controller.fastpred.FastPredictor`, or
+        numba unavailable).
+
+        It equals ``predictor.rollout(_jac)`` on the inputs ``V(k+j) = u[min(j, Nc-1)]``
+        followed by :meth:`evaluate` with the Jacobians mapped to ``u`` (4 Nc,), to rounding.
+        The predictor's current weights are read at every call. ``q0``, ``dq0`` (4,) [rad,
+        rad/s], ``ref`` (Np, 3) [m]; the returned arrays are new at every call.
+        """
+        kp = getattr(predictor, "_kernel_params", None)
+        if kp is None or not isinstance(predictor, fastpred.FastPredictor):
+            return None
+        k = fastpred._kernels()
+        if k is None:
+            return None
+        Nc = int(Nc)
+        Ts = float(predictor.Ts)
+        consts = self._fused_ws.get(("consts", Ts))
+        if consts is None:
+            cst = np.array([Ts, self._cP, self._eP0, self._cR, self._eO0, self._delta2, self._kappa, self._dq_max,
+                            self._dmin, float(self._hard), float(self._q_lim is not None)])
+            q_lo, q_hi = self._q_lim if self._q_lim is not None else (np.zeros(4), np.zeros(4))
+            geo = np.concatenate([self._L, self._inv_L2, q_lo, q_hi, self._centers.reshape(-1), self._rr])
+            consts = self._fused_ws[("consts", Ts)] = (cst, np.ascontiguousarray(geo, dtype=np.float64))
+        cst, geo = consts
+        M = len(self.obstacles)
+        cache = self._fused_ws
+        ng_of = self.n_constraints
+        empty = np.empty
+        contig = np.ascontiguousarray
+
+        def evaluate(q0: np.ndarray, dq0: np.ndarray, ref: np.ndarray, u: np.ndarray, jac: bool):
+            waT, wa, wo, bo, A, B, mode, _ = predictor._kernel_params  # type: ignore[attr-defined]
+            Np = ref.shape[0]
+            key = (Np, Nc, wa.shape[0], wo.shape[0])
+            ws = cache.get(key)
+            if ws is None:
+                nu, ng = 4 * Nc, ng_of(Np)
+                ws = (ng, empty(nu), empty((nu, nu)), empty((ng, nu)), empty(k.work_size(Np, Nc, M, *key[2:])))
+                cache[key] = ws
+            ng, grad, hess, G, work = ws
+            q, dq, g, DP, DO = empty((Np, 4)), empty((Np, 4)), empty(ng), empty(Np), empty(Np)
+            if jac:
+                nu = 4 * Nc
+                grad, hess, G = empty(nu), empty((nu, nu)), empty((ng, nu))
+            f = k.evaluate(contig(q0, dtype=np.float64), contig(dq0, dtype=np.float64), contig(u, dtype=np.float64),
+                           contig(ref, dtype=np.float64), waT, wa, wo, bo, A, B, mode, Nc, cst, geo, jac, q, dq, g, DP,
+                           DO, grad, hess, G, work)
+            out = CostEval(f=f, g=g, D_P=DP, D_O=DO)
+            if jac:
+                out.grad, out.hess, out.jac_g = grad, hess, G
+            return out, q, dq
+
+        return evaluate
 
     def n_constraints(self, Np: int) -> int:
         """Number of entries of ``g`` for horizon ``Np``."""

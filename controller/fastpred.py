@@ -19,13 +19,34 @@ Input layout of net ``i`` (0-based joint index): ``[V_i, q1..q4, dq1..dq4]``
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, replace
+from types import ModuleType
 
 import numpy as np
 
 from nmpc import NmpcError
 
 __all__ = ["N_JOINTS", "N_INPUTS", "INPUT_LAYOUT", "NetParams", "FastPredictor"]
+
+_KERNELS: ModuleType | None | bool = False  # False: not looked up yet
+
+
+def _kernels() -> ModuleType | None:
+    """The compiled kernels (:mod:`nmpc.controller._kernels`), imported on first use; None
+    when numba is not installed or ``NMPC_NO_NUMBA`` is set (non-empty, not ``0``)."""
+    global _KERNELS
+    if _KERNELS is False:
+        flag = os.environ.get("NMPC_NO_NUMBA", "")
+        if flag and flag != "0":
+            _KERNELS = None
+        else:
+            try:
+                from nmpc.controller import _kernels as k
+            except ImportError:
+                k = None
+            _KERNELS = k
+    return _KERNELS  # type: ignore[return-value]
 
 N_JOINTS = 4
 N_INPUTS = 9
@@ -206,6 +227,11 @@ class FastPredictor:
     or ``d = dq`` when they also predict velocity. The first layer of all four
     nets acts on ``u = [s, V, 1]`` as one (4 H, 13) matrix.
 
+    With one hidden layer (the default architecture) and numba installed,
+    :meth:`rollout` and :meth:`rollout_jac` run a compiled kernel
+    (:mod:`nmpc.controller._kernels`, same results to rounding); other
+    architectures use the numpy code.
+
     Parameters
     ----------
     params : NetParams
@@ -267,6 +293,16 @@ class FastPredictor:
             B = np.vstack([I4, I4])
         self._A, self._B = A, B
         self._simple = (not vel) and p.increment
+        # compact arguments of the compiled kernels (one hidden layer only): output row r
+        # reads the hidden block of joint r % 4
+        self._kernel_params = None
+        if len(p.weights) == 2:
+            wo_c = np.ascontiguousarray(np.concatenate([wo[:, o] for o in range(no)], axis=0))
+            mode = np.array([int(self._simple), int(vel)], dtype=np.int64)
+            self._kernel_params = (np.ascontiguousarray(wa.T), np.ascontiguousarray(wa), wo_c,
+                                   np.ascontiguousarray(bo_v),
+                                   np.ascontiguousarray(A, dtype=np.float64),
+                                   np.ascontiguousarray(B, dtype=np.float64), mode, float(p.Ts))
 
     def _check(self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         V = np.asarray(V, dtype=np.float64)
@@ -299,6 +335,26 @@ class FastPredictor:
     def rollout(self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Predicted q (Np, 4) [rad] and dq (Np, 4) [rad/s] at k+1..k+Np for inputs V (Np, 4) [V]."""
         s, V = self._check(q0, dq0, V)
+        k = _kernels() if self._kernel_params is not None else None
+        if k is not None:
+            return self._rollout_kernel(k, q0, dq0, V, False)
+        return self._rollout_numpy(s, V)
+
+    def _rollout_kernel(self, k: ModuleType, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray, jac: bool):
+        waT, wa, wo, bo, A, B, mode, Ts = self._kernel_params  # type: ignore[misc]
+        npred = V.shape[0]
+        q, dq = np.empty((npred, 4)), np.empty((npred, 4))
+        shape = (npred, 4, 4 * npred) if jac else (1, 4, 4 * npred)
+        dq_du, ddq_du = np.empty(shape), np.empty(shape)
+        work = np.empty(k.work_size(npred, npred, 0, wa.shape[0], wo.shape[0]))
+        k.rollout(np.ascontiguousarray(q0, dtype=np.float64).reshape(4),
+                  np.ascontiguousarray(dq0, dtype=np.float64).reshape(4), np.ascontiguousarray(V).reshape(-1),
+                  waT, wa, wo, bo, A, B, mode, npred, Ts, npred, jac, q, dq, dq_du, ddq_du, work)
+        if not jac:
+            return q, dq
+        return q, dq, dq_du.reshape(npred, 4, npred, 4), ddq_du.reshape(npred, 4, npred, 4)
+
+    def _rollout_numpy(self, s: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         npred = V.shape[0]
         S = np.empty((npred, 8))
         u = np.empty(13)
@@ -334,6 +390,13 @@ class FastPredictor:
         w.r.t. the initial state ``x0 = [q0, dq0]``.
         """
         s, V = self._check(q0, dq0, V)
+        if not with_state and self._kernel_params is not None:
+            k = _kernels()
+            if k is not None:
+                return self._rollout_kernel(k, q0, dq0, V, True)
+        return self._rollout_jac_numpy(s, V, with_state)
+
+    def _rollout_jac_numpy(self, s: np.ndarray, V: np.ndarray, with_state: bool = False):
         npred = V.shape[0]
         ncol = 4 * npred + 8
         # T: rows 0:8 d s / d [V_flat, s0]; rows 8:12 d V_j / d [V_flat, s0]

@@ -82,6 +82,11 @@ class NMPC:
     arm : Arm, optional
         Kinematics (link lengths) known to the controller; default the SPEC lengths
         with ``cfg.link_radius``.
+
+    With a one-hidden-layer :class:`~nmpc.controller.fastpred.FastPredictor` (and numba
+    installed), each solver evaluation is one compiled call (:meth:`NmpcCost.fused
+    <nmpc.controller.cost.NmpcCost.fused>`, loaded or compiled when the controller is
+    built); set ``use_kernels = False`` for the numpy path (same results to rounding).
     """
 
     def __init__(
@@ -109,7 +114,15 @@ class NMPC:
         self.ub = np.full(4 * self.Nc, vmax)
         self._hold = np.minimum(np.arange(self.Np), self.Nc - 1)
         self.predictor = predictor
+        self.use_kernels = True
+        self._warm_kernels()
         self.reset()
+
+    def _warm_kernels(self) -> None:
+        """Load (or, the first time, compile) the compiled path now, not in the first step."""
+        fused = self.cost.fused(self._predictor, self.Nc)
+        if fused is not None:
+            fused(np.zeros(4), np.zeros(4), np.zeros((self.Np, 3)), np.zeros(4 * self.Nc), True)
 
     @property
     def predictor(self) -> Predictor:
@@ -159,8 +172,13 @@ class NMPC:
         ref = np.asarray(self._ref(t + self.Ts * np.arange(1, self.Np + 1)), dtype=float)
         pred = self._predictor
         last: dict[str, np.ndarray] = {}
+        fused = self.cost.fused(pred, self.Nc) if self.use_kernels else None
 
         def evaluate(u: np.ndarray, jac: bool):
+            if fused is not None:  # compiled rollout + cost, same results
+                ev, qp, dqp = fused(q, dq, ref, u, jac)
+                last["u"], last["q"], last["dq"] = u, qp, dqp
+                return ev
             V = self.expand(u)
             if jac:
                 qp, dqp, dQ, dD = pred.rollout_jac(q, dq, V)

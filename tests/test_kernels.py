@@ -1,0 +1,162 @@
+"""The compiled rollout + cost kernels against the numpy code they replace: random
+weights, states and inputs, several horizons, with and without obstacles, hard
+clearance and joint-position bounds, and every network variant (increment or
+absolute targets, with or without a velocity output)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nmpc.controller import fastpred
+from nmpc.controller.cost import NmpcCost
+from nmpc.controller.fastpred import FastPredictor, NetParams
+from nmpc.controller.geometry import Arm, Spheres
+from nmpc.controller.nmpc import NMPC
+from nmpc.controller.path import PolylinePath
+from nmpc.workflows.schema import ControllerConfig
+
+pytestmark = pytest.mark.skipif(fastpred._kernels() is None, reason="numba not installed or switched off")
+
+OBS = Spheres(np.array([[0.35, -0.1, 0.6], [0.5, 0.2, 0.2], [0.1, 0.3, 0.5]]), np.array([0.08, 0.06, 0.07]))
+NO_OBS = Spheres(np.zeros((0, 3)), np.zeros(0))
+HORIZONS = [(1, 1), (5, 1), (5, 2), (5, 5), (10, 3)]
+
+
+def _params(rng: np.random.Generator, hidden=(10,), increment=True, velocity=False, Ts=0.5) -> NetParams:
+    no = 2 if velocity else 1
+    sizes = (9, *hidden, no)
+    ws = tuple(rng.normal(0, 0.5, (4, o, i)) for i, o in zip(sizes[:-1], sizes[1:]))
+    bs = tuple(rng.normal(0, 0.1, (4, o)) for o in sizes[1:])
+    return NetParams(
+        weights=ws, biases=bs, x_mean=rng.normal(0, 0.1, (4, 9)), x_std=rng.uniform(0.5, 10.0, (4, 9)),
+        y_mean=rng.normal(0, 0.01, (4, no)), y_std=rng.uniform(0.01, 0.1, (4, no)), Ts=Ts,
+        increment=increment, predict_velocity=velocity,
+    )
+
+
+def _close(a: np.ndarray, b: np.ndarray, rel: float = 1e-12) -> bool:
+    """Norm-wise relative agreement (the arrays' largest entry sets the scale)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    assert a.shape == b.shape
+    scale = max(float(np.max(np.abs(b), initial=0.0)), 1e-300)
+    return bool(np.max(np.abs(a - b), initial=0.0) <= rel * scale)
+
+
+def _state(rng: np.random.Generator):
+    q0 = np.radians([-10.0, 50.0, -70.0, -40.0]) + rng.normal(0, 0.2, 4)
+    return q0, rng.normal(0, 0.3, 4)
+
+
+@pytest.mark.parametrize("increment,velocity", [(True, False), (False, False), (True, True), (False, True)])
+@pytest.mark.parametrize("Np", [1, 5, 10])
+def test_rollout_kernel_equals_numpy(rng: np.random.Generator, increment: bool, velocity: bool, Np: int) -> None:
+    for _ in range(3):
+        pred = FastPredictor(_params(rng, increment=increment, velocity=velocity))
+        q0, dq0 = _state(rng)
+        V = rng.uniform(-24, 24, (Np, 4))
+        s, Vc = pred._check(q0, dq0, V)
+        ref_q, ref_dq = pred._rollout_numpy(s, Vc)
+        ref_j = pred._rollout_jac_numpy(s, Vc)
+        q, dq = pred.rollout(q0, dq0, V)
+        jq, jdq, jQ, jD = pred.rollout_jac(q0, dq0, V)
+        for a, b in [(q, ref_q), (dq, ref_dq), (jq, ref_j[0]), (jdq, ref_j[1]), (jQ, ref_j[2]), (jD, ref_j[3])]:
+            assert _close(a, b)
+
+
+def test_deeper_nets_keep_the_numpy_path(rng: np.random.Generator) -> None:
+    pred = FastPredictor(_params(rng, hidden=(6, 5)))
+    assert pred._kernel_params is None
+    cfg = ControllerConfig(Np=5, Nc=1)
+    assert NmpcCost(cfg, Arm(), OBS).fused(pred, 1) is None
+
+
+def _numpy_eval(pred: FastPredictor, cost: NmpcCost, q0, dq0, ref, u, Nc: int, jac: bool):
+    """The numpy path: rollout on the held inputs, Jacobians mapped to u, then the cost."""
+    Np = ref.shape[0]
+    hold = np.minimum(np.arange(Np), Nc - 1)
+    s, V = pred._check(q0, dq0, u.reshape(Nc, 4)[hold])
+    if not jac:
+        q, dq = pred._rollout_numpy(s, V)
+        return cost.evaluate(q, dq, ref), q, dq
+    q, dq, dQ, dD = pred._rollout_jac_numpy(s, V)
+    M = np.zeros((Np, 4, Nc * 4))
+    for l in range(Np):
+        M[l, :, hold[l] * 4 : hold[l] * 4 + 4] = np.eye(4)
+    dq_du = np.einsum("jilm,lmu->jiu", dQ, M)
+    ddq_du = np.einsum("jilm,lmu->jiu", dD, M)
+    return cost.evaluate(q, dq, ref, dq_du, ddq_du), q, dq
+
+
+CASES = [
+    {"obs": OBS, "hard_clearance": True, "qlim": True},
+    {"obs": OBS, "hard_clearance": True, "qlim": False},
+    {"obs": OBS, "hard_clearance": False, "qlim": True},
+    {"obs": NO_OBS, "hard_clearance": True, "qlim": False},
+    {"obs": NO_OBS, "hard_clearance": False, "qlim": True},
+]
+
+
+@pytest.mark.parametrize("case", range(len(CASES)))
+@pytest.mark.parametrize("Np,Nc", HORIZONS)
+def test_fused_evaluate_equals_numpy(rng: np.random.Generator, case: int, Np: int, Nc: int) -> None:
+    c = CASES[case]
+    kw = {"q_min_deg": [-60.0, -20.0, -160.0, -140.0], "q_max_deg": [60.0, 130.0, 10.0, 70.0]} if c["qlim"] else {}
+    cfg = ControllerConfig(Np=Np, Nc=Nc, Q=1.0, R=0.3, hard_clearance=c["hard_clearance"], **kw)
+    cost = NmpcCost(cfg, Arm(), c["obs"])
+    for variant in [(True, False), (False, False), (True, True)]:
+        pred = FastPredictor(_params(rng, increment=variant[0], velocity=variant[1]))
+        fused = cost.fused(pred, Nc)
+        assert fused is not None
+        for _ in range(3):
+            q0, dq0 = _state(rng)
+            ref = np.array([0.5, -0.3, 0.5]) + rng.normal(0, 0.1, (Np, 3))
+            u = rng.uniform(-24, 24, 4 * Nc)
+            for jac in (False, True):
+                ev, q, dq = fused(q0, dq0, ref, u, jac)
+                ev0, q_0, dq_0 = _numpy_eval(pred, cost, q0, dq0, ref, u, Nc, jac)
+                assert abs(ev.f - ev0.f) <= 1e-12 * abs(ev0.f)
+                for a, b in [(q, q_0), (dq, dq_0), (ev.g, ev0.g), (ev.D_P, ev0.D_P)]:
+                    assert _close(a, b)
+                assert np.array_equal(np.isinf(ev.D_O), np.isinf(ev0.D_O))
+                fin = np.isfinite(ev0.D_O)
+                assert _close(ev.D_O[fin], ev0.D_O[fin])
+                if jac:
+                    for a, b in [(ev.grad, ev0.grad), (ev.hess, ev0.hess), (ev.jac_g, ev0.jac_g)]:
+                        assert _close(a, b)
+                else:
+                    assert ev.grad is None and ev.hess is None and ev.jac_g is None
+
+
+def test_fused_outputs_are_new_arrays_and_follow_new_weights(rng: np.random.Generator) -> None:
+    cfg = ControllerConfig(Np=5, Nc=2)
+    cost = NmpcCost(cfg, Arm(), OBS)
+    pred = FastPredictor(_params(rng))
+    fused = cost.fused(pred, 2)
+    q0, dq0 = _state(rng)
+    ref = np.tile([0.5, 0.0, 0.4], (5, 1))
+    a, _, _ = fused(q0, dq0, ref, np.zeros(8), True)
+    b, _, _ = fused(q0, dq0, ref, np.ones(8), True)
+    assert a.grad is not b.grad and a.hess is not b.hess and a.jac_g is not b.jac_g and a.g is not b.g
+    assert not np.array_equal(a.grad, b.grad)
+    pred.set_params(_params(rng))  # the online learner swaps weights in place
+    c, _, _ = fused(q0, dq0, ref, np.ones(8), True)
+    c0, _, _ = _numpy_eval(pred, cost, q0, dq0, ref, np.ones(8), 2, True)
+    assert _close(c.grad, c0.grad) and abs(c.f - c0.f) <= 1e-12 * abs(c0.f)
+
+
+@pytest.mark.parametrize("solver", ["slsqp", "sqp"])
+def test_nmpc_steps_match_the_numpy_path(rng: np.random.Generator, solver: str) -> None:
+    Ts = 0.5
+    cfg = ControllerConfig(Np=5, Nc=1, Q=1.0, R=0.02, hard_clearance=True, min_clearance=0.02, solver=solver,
+                           q_min_deg=[-60.0, -20.0, -160.0, -140.0], q_max_deg=[60.0, 130.0, 10.0, 70.0])
+    path = PolylinePath([(0.5, -0.3, 0.5), (0.5, 0.3, 0.5)], closed=False, lap_time_s=25.0)
+    p = _params(rng)
+    fast, ref = NMPC(cfg, path, OBS, FastPredictor(p), Ts), NMPC(cfg, path, OBS, FastPredictor(p), Ts)
+    ref.use_kernels = False
+    for k in range(5):
+        q, dq = _state(rng)
+        a, b = fast.step(k * Ts, q, dq), ref.step(k * Ts, q, dq)
+        assert a.iterations == b.iterations and a.solver_status == b.solver_status
+        assert np.allclose(a.V, b.V, rtol=0, atol=1e-9)
+        assert abs(a.cost - b.cost) <= 1e-9 * abs(b.cost)
