@@ -150,7 +150,11 @@ def make_controller(
             plant.fmu_path, wf.Ts, params=wf.plant.fmu_parameters(),
             solver_step=wf.plant.solver_step, V_max=wf.controller.V_max,
         )
-        nmpc = NMPC(wf.controller, path, wf.obstacles, oracle, wf.Ts, arm=arm)
+        # the joint bounds mark where a learned model is valid; the true plant is valid
+        # everywhere, and bounding its exact (held-voltage) predictions makes the problem
+        # infeasible after the payload change
+        cfg = wf.controller.model_copy(update={"q_min_deg": None, "q_max_deg": None})
+        nmpc = NMPC(cfg, path, wf.obstacles, oracle, wf.Ts, arm=arm)
         return ClosedLoopController(nmpc, plant_sync=lambda: oracle.sync(plant)), None
     if model_dir is None:
         raise NmpcError(f"controller {kind!r} needs a trained model: pass --model DIR")
