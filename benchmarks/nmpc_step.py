@@ -3,13 +3,18 @@ with a random-weight MLP predictor (FastPredictor, paper architecture 9-10-1), f
 Np in {5, 10} x Nc in {1, 2} (paper workflow otherwise). Prints, per solver, the
 median/p99 solve time [ms] and mean iterations, then the SLSQP/SQP time ratios and the
 cost agreement (states where SQP's cost is within 1e-6 relative of SLSQP's, lower, higher).
+First, the time of one evaluation (rollout + cost + constraints with all derivatives,
+Np=5, Nc=1) on the compiled path and on the numpy path, and the kernels' load time.
 
-    python benchmarks/nmpc_step.py [--steps 60]
+    python benchmarks/nmpc_step.py [--steps 60] [--no-kernels]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import time
+import timeit
 
 import numpy as np
 
@@ -29,13 +34,43 @@ def _random_predictor(Ts: float, rng: np.random.Generator) -> FastPredictor:
     return FastPredictor(p)
 
 
+def _evaluation_times(wf: object, path: PolylinePath, q: np.ndarray) -> None:
+    pred = _random_predictor(wf.Ts, np.random.default_rng(0))  # type: ignore[attr-defined]
+    t0 = time.perf_counter()
+    ctrl = NMPC(wf.controller, path, wf.obstacles, pred, wf.Ts)  # type: ignore[attr-defined]
+    load_s = time.perf_counter() - t0
+    ref = np.asarray(path.reference(wf.Ts * np.arange(1, ctrl.Np + 1)))  # type: ignore[attr-defined]
+    dq, u = np.zeros(4), np.ones(4 * ctrl.Nc)
+    fused = ctrl.cost.fused(pred, ctrl.Nc)
+
+    def numpy_path() -> None:
+        qp, dqp, dQ, dD = pred.rollout_jac(q, dq, ctrl.expand(u))
+        ctrl.cost.evaluate(qp, dqp, ref, ctrl._map_jac(dQ), ctrl._map_jac(dD))
+
+    def best_us(fn, n: int) -> float:
+        return min(timeit.repeat(fn, number=n, repeat=5)) / n * 1e6
+
+    if fused is None:
+        print(f"evaluation (Np={ctrl.Np}, Nc={ctrl.Nc}, with derivatives): numpy {best_us(numpy_path, 300):.1f} us "
+              f"(compiled path off)")
+        return
+    print(f"kernels loaded/compiled in {load_s:.2f} s (with the controller; not in the times below)")
+    print(f"evaluation (Np={ctrl.Np}, Nc={ctrl.Nc}, with derivatives): compiled "
+          f"{best_us(lambda: fused(q, dq, ref, u, True), 3000):.1f} us, numpy {best_us(numpy_path, 300):.1f} us; "
+          f"without derivatives compiled {best_us(lambda: fused(q, dq, ref, u, False), 3000):.1f} us")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--no-kernels", action="store_true", help="numpy path instead of the compiled kernels")
     args = ap.parse_args()
+    if args.no_kernels:
+        os.environ["NMPC_NO_NUMBA"] = "1"
     wf = builtin_workflow("paper")
     path = PolylinePath.from_config(wf.path)
     q = np.radians(wf.simulate.q0_deg)
+    _evaluation_times(wf, path, q)
     for Np, Nc in [(5, 1), (5, 2), (10, 1), (10, 2)]:
         rng = np.random.default_rng(0)
         pred = _random_predictor(wf.Ts, rng)
