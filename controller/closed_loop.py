@@ -255,7 +255,12 @@ def simulate(
     base = np.zeros((1, 3))  # link 1 has zero length: base and shoulder coincide
     events = sorted(scen.events, key=lambda e: e.t)
 
-    with Plant(params=wf.plant.fmu_parameters(), solver_step=wf.plant.solver_step) as plant:
+    from threadpoolctl import threadpool_limits
+
+    # the loop's linear algebra is on 4-40 element arrays: BLAS threads only add
+    # synchronisation (SLSQP ran 10-40x slower with them on a loaded 2-core machine)
+    with threadpool_limits(limits=1, user_api="blas"), \
+            Plant(params=wf.plant.fmu_parameters(), solver_step=wf.plant.solver_step) as plant:
         meas = plant.reset(q0, np.zeros(4))
         ctrl, model_sha = make_controller(controller, wf, Path(model_dir) if model_dir else None, plant, seed)
         ctrl.reset(meas.q, meas.dq)
