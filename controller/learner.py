@@ -171,7 +171,14 @@ class OnlineLearner:
         P = theta.shape[1]
         for _ in range(cfg.steps_per_update):
             step = np.zeros_like(theta)
-            if method == "lm":
+            if method == "lm" and cols is self._cols_bias:
+                # the output biases enter linearly with unit Jacobian: the damped
+                # Gauss-Newton step is the mean residual of each output, shrunk
+                y = p.forward(x)  # (4, N, n_out)
+                n = y.shape[1] * y.shape[2]
+                g = (y - t).sum(axis=1)  # (4, n_out)
+                step[:, cols] = -lr * g / (y.shape[1] + cfg.damping * n)
+            elif method == "lm":
                 y, J = p.jacobian(x)
                 n = J.shape[1] * J.shape[2]
                 J = J.reshape(N_JOINTS, n, P)[:, :, cols]

@@ -138,3 +138,15 @@ def test_bias_layer_only_changes_output_bias(pretrained, stream20: Transitions) 
     np.testing.assert_array_equal(p1.flat()[:, :-p0.biases[-1].shape[1]], p0.flat()[:, :-p0.biases[-1].shape[1]])
     assert not np.array_equal(p1.biases[-1], p0.biases[-1])
     assert np.sqrt((err[10:] ** 2).mean()) < np.sqrt((err[:1] ** 2).mean())
+
+
+def test_bias_step_equals_the_general_gauss_newton_step(pretrained, stream20: Transitions) -> None:
+    cfg = OnlineConfig(method="lm", layers="bias", window=3, learning_rate=0.7, steps_per_update=2,
+                       damping=1e-3, change_factor=0.0, guard=False)
+    fast, general = OnlineLearner(pretrained, cfg), OnlineLearner(pretrained, cfg)
+    general._cols_bias = general._cols_bias.copy()  # not the same object: takes the general path
+    for i in range(6):
+        args = (stream20.q[i], stream20.dq[i], stream20.V[i], stream20.q_next[i], stream20.dq_next[i])
+        fast.update(*args)
+        general.update(*args)
+    np.testing.assert_allclose(fast.params.flat(), general.params.flat(), rtol=1e-12, atol=1e-14)
