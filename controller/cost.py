@@ -168,7 +168,7 @@ class NmpcCost:
         """Cost and constraints at predicted ``q``, ``dq`` (Np, 4), references ``ref`` (Np, 3) [m];
         with ``dq_du``/``ddq_du`` (Np, 4, nu) also their derivatives w.r.t. ``u``."""
         jac = dq_du is not None
-        arm, obs = self.arm, self.obstacles
+        obs = self.obstacles
         M = len(obs)
         Np = q.shape[0]
         # forward kinematics in the arm's vertical plane: radial R and height Z of the

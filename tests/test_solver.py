@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 from scipy.optimize import LinearConstraint, minimize
 
-from nmpc.controller.cost import CostEval, NmpcCost
-from nmpc.controller.geometry import Arm, Spheres, inverse_kinematics
+from nmpc.controller.cost import CostEval
 from nmpc.controller.nmpc import NMPC
 from nmpc.controller.path import PolylinePath
 from nmpc.controller.predictors import LinearToyPredictor
