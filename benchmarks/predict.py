@@ -80,6 +80,20 @@ def main() -> None:
     print(f"online update (window {cfg.window}, {cfg.steps_per_update} steps): numpy {t_upd:.1f} us, "
           f"torch autograd {t_upd_torch:.1f} us, ratio {t_upd_torch / t_upd:.1f}x (target <= 500 us)")
 
+    from nmpc.workflows import builtin_workflow
+
+    paper = builtin_workflow("paper").online
+    Lp = OnlineLearner(m, paper)
+
+    def upd_paper() -> None:
+        d = data[i[0] % 5000]
+        i[0] += 1
+        Lp.update(d[:, 0], d[:, 1], d[:, 2] * 20, d[:, 3], d[:, 4])
+
+    t_paper = _median_us(upd_paper, n=2000)
+    print(f"online update, paper.toml [online] (method {paper.method}, layers {paper.layers}, "
+          f"window {paper.window}): {t_paper:.1f} us ({t_paper / t_upd:.2f} of the default; target <= 500 us)")
+
 
 if __name__ == "__main__":
     main()
