@@ -44,19 +44,22 @@ void model_derive(const double *r, Derived *p)
     p->V_max = r[VR_V_max];
 }
 
-/* sin and cos of three angles at once (the hot spot of model_accel): Cody-Waite
- * reduction by pi/2 in two parts (exact for |x| < 1e5 rad), then Taylor series on
- * [-pi/4, pi/4] up to x^17 / x^18, whose truncation error is below 1e-19. Agrees
- * with libm to about 1 ulp at a fraction of three sincos calls. */
+/* sin and cos of three angles at once: Cody-Waite reduction by pi/2 in two parts
+ * (exact for |x| < 1e5 rad), then Taylor series on [-pi/4, pi/4] up to x^17 / x^18,
+ * whose truncation error is below 1e-19. Agrees with libm to about 1 ulp at a
+ * fraction of three sincos calls. Adding and subtracting 1.5 * 2^52 rounds to the
+ * nearest integer (|x| < 2^51) without the libm call nearbyint would be here
+ * (-O3 without -msse4.1 cannot inline it, and the call spills every register). */
 static inline void sincos3(const double x[3], double s[3], double c[3])
 {
     const double two_over_pi = 0.63661977236758134308;
     const double pio2_hi = 1.57079632673412561417e+00; /* first 33 bits of pi/2 */
     const double pio2_lo = 6.07710050650619224932e-11; /* pi/2 - pio2_hi */
+    const double round_shift = 6755399441055744.0;     /* 1.5 * 2^52 */
     double r[3], z[3], ps[3], pc[3];
     long k[3];
     for (int i = 0; i < 3; i++) {
-        const double kf = nearbyint(x[i] * two_over_pi);
+        const double kf = (x[i] * two_over_pi + round_shift) - round_shift;
         k[i] = (long)kf;
         r[i] = (x[i] - kf * pio2_hi) - kf * pio2_lo;
         z[i] = r[i] * r[i];
@@ -78,6 +81,31 @@ static inline void sincos3(const double x[3], double s[3], double c[3])
     }
 }
 
+/* Largest angle increment that rotate3 takes; beyond it the full evaluation. */
+#define ROT_MAX 0.05
+
+/* sin and cos of ph + d from those of ph (s0, c0), for the RK4 stages, whose link
+ * angles differ from the sub-step's start by at most dt times the link speed.
+ * sin d and cos d - 1 by their series: for |d| <= ROT_MAX the first omitted terms,
+ * d^9/9! and d^10/10!, are below 6e-18, so the result is as accurate as sincos3.
+ * Falls back to sincos3 when any |d| > ROT_MAX (long solver_step, fast motion). */
+static inline void rotate3(const double ph[3], const double s0[3], const double c0[3],
+                           const double d[3], double s[3], double c[3])
+{
+    if (!(fabs(d[0]) <= ROT_MAX && fabs(d[1]) <= ROT_MAX && fabs(d[2]) <= ROT_MAX)) {
+        const double x[3] = {ph[0] + d[0], ph[1] + d[1], ph[2] + d[2]};
+        sincos3(x, s, c);
+        return;
+    }
+    for (int i = 0; i < 3; i++) {
+        const double z = d[i] * d[i];
+        const double sd = d[i] * (1.0 + z * (-1.0 / 6 + z * (1.0 / 120 + z * (-1.0 / 5040))));
+        const double cm = z * (-0.5 + z * (1.0 / 24 + z * (-1.0 / 720 + z * (1.0 / 40320))));
+        s[i] = s0[i] + (c0[i] * sd + s0[i] * cm);
+        c[i] = c0[i] + (c0[i] * cm - s0[i] * sd);
+    }
+}
+
 /* tanh(x) = sgn(x) (1 - e) / (1 + e), e = exp(-2|x|): one exp instead of libm's tanh,
  * within 2.3e-16 of it (absolute); rounds to +-1 for |x| > 20. */
 static inline double tanh_fast(double x)
@@ -90,12 +118,11 @@ static inline double tanh_fast(double x)
     return copysign((1.0 - e) / (1.0 + e), x);
 }
 
-/* ddq at state x = (q1..q4, dq1..dq4) and saturated voltages u. */
-void model_accel(const Derived *p, const double *x, const double *u, double *ddq)
+/* ddq at speeds dq = x[4..7] and saturated voltages u, given sin and cos of the
+ * absolute link angles (q2, q2 + q3, q2 + q3 + q4); the angles x[0..3] are unused. */
+static inline void accel_trig(const Derived *p, const double sv[3], const double cv[3],
+                              const double *x, const double *u, double *ddq)
 {
-    const double ph[3] = {x[1], x[1] + x[2], x[1] + x[2] + x[3]};
-    double sv[3], cv[3];
-    sincos3(ph, sv, cv);
     const double s0 = sv[0], s1 = sv[1], s2 = sv[2], c0 = cv[0], c1 = cv[1], c2 = cv[2];
     const double w0 = x[5], w1 = w0 + x[6], w2 = w1 + x[7], wz = x[4];
     const double (*A)[3] = p->A;
@@ -152,6 +179,15 @@ void model_accel(const Derived *p, const double *x, const double *u, double *ddq
     ddq[3] = (adj02 * b0 + adj12 * b1 + adj22 * b2) * inv_det;
 }
 
+/* ddq at state x = (q1..q4, dq1..dq4) and saturated voltages u. */
+void model_accel(const Derived *p, const double *x, const double *u, double *ddq)
+{
+    const double ph[3] = {x[1], x[1] + x[2], x[1] + x[2] + x[3]};
+    double sv[3], cv[3];
+    sincos3(ph, sv, cv);
+    accel_trig(p, sv, cv, x, u, ddq);
+}
+
 static void saturate(const Derived *p, const double *V, double *u)
 {
     for (int i = 0; i < 4; i++) {
@@ -176,7 +212,9 @@ void model_outputs(const Derived *p, ModelData *d)
     r[VR_ee_z] = p->l[0] * sin(ph0) + p->l[1] * sin(ph1) + p->l[2] * sin(ph2);
 }
 
-/* Advance the state by h seconds with n equal RK4 sub-steps of at most solver_step. */
+/* Advance the state by h seconds with n equal RK4 sub-steps of at most solver_step.
+ * Only the first stage of a sub-step evaluates sin/cos in full; the other three
+ * rotate them by the stage's angle increments (rotate3). */
 void model_do_step(const Derived *p, ModelData *d, double h, double solver_step)
 {
     double *r = d->r;
@@ -191,27 +229,35 @@ void model_do_step(const Derived *p, ModelData *d, double h, double solver_step)
             x[4 + i] = r[VR_dq1 + i];
         }
         for (long s = 0; s < n; s++) {
-            /* k for q is the velocity, for dq the acceleration */
-            model_accel(p, x, u, k1);
-            for (int i = 0; i < 4; i++) {
-                xt[i] = x[i] + hdt * x[4 + i];
-                xt[4 + i] = x[4 + i] + hdt * k1[i];
-            }
+            /* k for q is the velocity, for dq the acceleration; the stages need the
+             * stage speeds and the sin/cos of the stage's link angles only */
+            const double ph[3] = {x[1], x[1] + x[2], x[1] + x[2] + x[3]};
+            double s1[3], c1[3], st[3], ct[3], dph[3];
+            sincos3(ph, s1, c1);
+            accel_trig(p, s1, c1, x, u, k1);
+
             double v2[4], v3[4], v4[4];
-            for (int i = 0; i < 4; i++) v2[i] = xt[4 + i];
-            model_accel(p, xt, u, k2);
-            for (int i = 0; i < 4; i++) {
-                xt[i] = x[i] + hdt * v2[i];
-                xt[4 + i] = x[4 + i] + hdt * k2[i];
-            }
-            for (int i = 0; i < 4; i++) v3[i] = xt[4 + i];
-            model_accel(p, xt, u, k3);
-            for (int i = 0; i < 4; i++) {
-                xt[i] = x[i] + dt * v3[i];
-                xt[4 + i] = x[4 + i] + dt * k3[i];
-            }
-            for (int i = 0; i < 4; i++) v4[i] = xt[4 + i];
-            model_accel(p, xt, u, k4);
+            for (int i = 0; i < 4; i++) v2[i] = xt[4 + i] = x[4 + i] + hdt * k1[i];
+            dph[0] = hdt * x[5];
+            dph[1] = hdt * (x[5] + x[6]);
+            dph[2] = hdt * (x[5] + x[6] + x[7]);
+            rotate3(ph, s1, c1, dph, st, ct);
+            accel_trig(p, st, ct, xt, u, k2);
+
+            for (int i = 0; i < 4; i++) v3[i] = xt[4 + i] = x[4 + i] + hdt * k2[i];
+            dph[0] = hdt * v2[1];
+            dph[1] = hdt * (v2[1] + v2[2]);
+            dph[2] = hdt * (v2[1] + v2[2] + v2[3]);
+            rotate3(ph, s1, c1, dph, st, ct);
+            accel_trig(p, st, ct, xt, u, k3);
+
+            for (int i = 0; i < 4; i++) v4[i] = xt[4 + i] = x[4 + i] + dt * k3[i];
+            dph[0] = dt * v3[1];
+            dph[1] = dt * (v3[1] + v3[2]);
+            dph[2] = dt * (v3[1] + v3[2] + v3[3]);
+            rotate3(ph, s1, c1, dph, st, ct);
+            accel_trig(p, st, ct, xt, u, k4);
+
             for (int i = 0; i < 4; i++) {
                 x[i] += sdt * (x[4 + i] + 2.0 * v2[i] + 2.0 * v3[i] + v4[i]);
                 x[4 + i] += sdt * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
