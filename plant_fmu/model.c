@@ -42,6 +42,10 @@ void model_derive(const double *r, Derived *p)
     p->Dd = r[VR_Dd];
     p->inv_eps = 1.0 / r[VR_friction_eps];
     p->V_max = r[VR_V_max];
+    p->m22 = p->A[2][2] + p->Ja;
+    p->m11 = p->A[1][1] + p->m22;
+    p->m01 = p->A[1][1] + p->A[2][2];
+    p->m00 = p->A[0][0] + p->m11;
 }
 
 /* sin and cos of three angles at once: Cody-Waite reduction by pi/2 in two parts
@@ -84,14 +88,16 @@ static inline void sincos3(const double x[3], double s[3], double c[3])
 /* Largest angle increment that rotate3 takes; beyond it the full evaluation. */
 #define ROT_MAX 0.05
 
-/* sin and cos of ph + d from those of ph (s0, c0), for the RK4 stages, whose link
- * angles differ from the sub-step's start by at most dt times the link speed.
- * sin d and cos d - 1 by their series: for |d| <= ROT_MAX the first omitted terms,
- * d^9/9! and d^10/10!, are below 6e-18, so the result is as accurate as sincos3.
- * Falls back to sincos3 when any |d| > ROT_MAX (long solver_step, fast motion). */
+/* sin s and cos c of the stage's link angles ph + d, d = t (w0, w0 + w1, w0 + w1 + w2)
+ * with w = dq[1..3], from those at the sub-step's start (s0, c0): an RK4 stage is at
+ * most dt times the link speeds away. sin d and cos d - 1 by their series: for
+ * |d| <= ROT_MAX the first omitted terms, d^9/9! and d^10/10!, are below 6e-18, so
+ * this is as accurate as sincos3. Beyond ROT_MAX (long solver_step, fast motion)
+ * it falls back to sincos3. */
 static inline void rotate3(const double ph[3], const double s0[3], const double c0[3],
-                           const double d[3], double s[3], double c[3])
+                           const double dq[4], double t, double s[3], double c[3])
 {
+    const double d[3] = {t * dq[1], t * (dq[1] + dq[2]), t * (dq[1] + dq[2] + dq[3])};
     if (!(fabs(d[0]) <= ROT_MAX && fabs(d[1]) <= ROT_MAX && fabs(d[2]) <= ROT_MAX)) {
         const double x[3] = {ph[0] + d[0], ph[1] + d[1], ph[2] + d[2]};
         sincos3(x, s, c);
@@ -118,53 +124,52 @@ static inline double tanh_fast(double x)
     return copysign((1.0 - e) / (1.0 + e), x);
 }
 
-/* ddq at speeds dq = x[4..7] and saturated voltages u, given sin and cos of the
- * absolute link angles (q2, q2 + q3, q2 + q3 + q4); the angles x[0..3] are unused. */
-static inline void accel_trig(const Derived *p, const double sv[3], const double cv[3],
-                              const double *x, const double *u, double *ddq)
+/* ddq at speeds dq and motor torques tau_u = ku * u, given sin s and cos c of the
+ * absolute link angles (q2, q2 + q3, q2 + q3 + q4). */
+static inline void accel_trig(const Derived *p, const double s[3], const double c[3],
+                              const double dq[4], const double tau_u[4], double ddq[4])
 {
-    const double s0 = sv[0], s1 = sv[1], s2 = sv[2], c0 = cv[0], c1 = cv[1], c2 = cv[2];
-    const double w0 = x[5], w1 = w0 + x[6], w2 = w1 + x[7], wz = x[4];
     const double (*A)[3] = p->A;
+    const double wz = dq[0], w0 = dq[1], w1 = w0 + dq[2], w2 = w1 + dq[3];
+    const double wz2 = wz * wz, w02 = w0 * w0, w12 = w1 * w1, w22 = w2 * w2;
 
-    const double c01 = c0 * c1 + s0 * s1, s01 = s0 * c1 - c0 * s1;
-    const double c02 = c0 * c2 + s0 * s2, s02 = s0 * c2 - c0 * s2;
-    const double c12 = c1 * c2 + s1 * s2, s12 = s1 * c2 - c1 * s2;
+    /* cos and sin of the angles between the links, ph_a - ph_b */
+    const double c01 = c[0] * c[1] + s[0] * s[1], s01 = s[0] * c[1] - c[0] * s[1];
+    const double c02 = c[0] * c[2] + s[0] * s[2], s02 = s[0] * c[2] - c[0] * s[2];
+    const double c12 = c[1] * c[2] + s[1] * s[2], s12 = s[1] * c[2] - c[1] * s[2];
 
-    const double Ac0 = A[0][0] * c0 + A[0][1] * c1 + A[0][2] * c2;
-    const double Ac1 = A[0][1] * c0 + A[1][1] * c1 + A[1][2] * c2;
-    const double Ac2 = A[0][2] * c0 + A[1][2] * c1 + A[2][2] * c2;
-    const double J = c0 * Ac0 + c1 * Ac1 + c2 * Ac2; /* sum of m rho^2 about z0 */
-    const double wz2 = wz * wz;
+    /* J = c^T A c, the links' inertia about z0; sA_a = s_a (A c)_a = -dJ/dph_a / 2 */
+    const double Ac0 = A[0][0] * c[0] + A[0][1] * c[1] + A[0][2] * c[2];
+    const double Ac1 = A[0][1] * c[0] + A[1][1] * c[1] + A[1][2] * c[2];
+    const double Ac2 = A[0][2] * c[0] + A[1][2] * c[1] + A[2][2] * c[2];
+    const double J = c[0] * Ac0 + c[1] * Ac1 + c[2] * Ac2;
+    const double sA0 = s[0] * Ac0, sA1 = s[1] * Ac1, sA2 = s[2] * Ac2;
+
+    /* generalized forces on the absolute link angles (Coriolis, centrifugal, gravity),
+     * summed from the outermost link in: joint j+2 carries links j..2 */
     const double a01 = A[0][1] * s01, a02 = A[0][2] * s02, a12 = A[1][2] * s12;
+    const double h2 = -a02 * w02 - a12 * w12 + wz2 * sA2 + p->gF[2] * c[2];
+    const double h12 = h2 + (-a01 * w02 + a12 * w22 + wz2 * sA1 + p->gF[1] * c[1]);
+    const double h012 = h12 + (a01 * w12 + a02 * w22 + wz2 * sA0 + p->gF[0] * c[0]);
 
-    /* generalized forces on the absolute link angles (Coriolis, centrifugal, gravity) */
-    const double h0 = a01 * w1 * w1 + a02 * w2 * w2 + wz2 * s0 * Ac0 + p->gF[0] * c0;
-    const double h1 = -a01 * w0 * w0 + a12 * w2 * w2 + wz2 * s1 * Ac1 + p->gF[1] * c1;
-    const double h2 = -a02 * w0 * w0 - a12 * w1 * w1 + wz2 * s2 * Ac2 + p->gF[2] * c2;
-
-    /* joint-space inertia of joints 2-4: L^T K L with K_ab = A_ab cos(ph_a - ph_b) */
-    const double K00 = A[0][0], K11 = A[1][1], K22 = A[2][2];
+    /* joint-space inertia of joints 2-4: L^T K L + Ja I with K_ab = A_ab cos(ph_a - ph_b);
+     * the angle-independent parts are the constants p->m22, p->m11, p->m01, p->m00 */
     const double K01 = A[0][1] * c01, K02 = A[0][2] * c02, K12 = A[1][2] * c12;
-    const double R22 = K22, R12 = K12 + K22, R02 = K02 + K12 + K22;
-    const double m22 = R22 + p->Ja;
-    const double m12 = R12;
-    const double m02 = R02;
-    const double m11 = K11 + 2 * K12 + K22 + p->Ja;
-    const double m01 = K01 + K02 + K11 + 2 * K12 + K22;
-    const double m00 = K00 + 2 * (K01 + K02 + K12) + K11 + K22 + p->Ja;
+    const double m22 = p->m22;
+    const double m12 = K12 + A[2][2];
+    const double m02 = K02 + m12;
+    const double m11 = p->m11 + 2.0 * K12;
+    const double m01 = p->m01 + (K01 + K02 + 2.0 * K12);
+    const double m00 = p->m00 + 2.0 * (K01 + K02 + K12);
 
     double tau[4];
     for (int i = 0; i < 4; i++) {
-        const double dq = x[4 + i];
-        tau[i] = p->ku * u[i] - p->b * dq - p->Dd * tanh_fast(dq * p->inv_eps);
+        tau[i] = tau_u[i] - p->b * dq[i] - p->Dd * tanh_fast(dq[i] * p->inv_eps);
     }
-    const double Jdot = -2.0 * (s0 * w0 * Ac0 + s1 * w1 * Ac1 + s2 * w2 * Ac2);
-    ddq[0] = (tau[0] - Jdot * wz) / (p->I1a + J);
+    /* joint 1: d/dt((I1a + J) wz) = tau, with dJ/dt = -2 (sA . w) */
+    ddq[0] = (tau[0] + 2.0 * wz * (sA0 * w0 + sA1 * w1 + sA2 * w2)) / (p->I1a + J);
 
-    const double b0 = tau[1] - (h0 + h1 + h2);
-    const double b1 = tau[2] - (h1 + h2);
-    const double b2 = tau[3] - h2;
+    const double b0 = tau[1] - h012, b1 = tau[2] - h12, b2 = tau[3] - h2;
     /* 3x3 SPD solve by the adjugate: one division and no square roots keep the
      * dependency chain short (the Cholesky factorisation needed three of each) */
     const double adj00 = m11 * m22 - m12 * m12;
@@ -183,9 +188,10 @@ static inline void accel_trig(const Derived *p, const double sv[3], const double
 void model_accel(const Derived *p, const double *x, const double *u, double *ddq)
 {
     const double ph[3] = {x[1], x[1] + x[2], x[1] + x[2] + x[3]};
-    double sv[3], cv[3];
-    sincos3(ph, sv, cv);
-    accel_trig(p, sv, cv, x, u, ddq);
+    double s[3], c[3], tau_u[4];
+    for (int i = 0; i < 4; i++) tau_u[i] = p->ku * u[i];
+    sincos3(ph, s, c);
+    accel_trig(p, s, c, &x[4], tau_u, ddq);
 }
 
 static void saturate(const Derived *p, const double *V, double *u)
@@ -214,11 +220,12 @@ void model_outputs(const Derived *p, ModelData *d)
 
 /* Advance the state by h seconds with n equal RK4 sub-steps of at most solver_step.
  * Only the first stage of a sub-step evaluates sin/cos in full; the other three
- * rotate them by the stage's angle increments (rotate3). */
+ * rotate them by the stage's angle increments (rotate3). The stages need the
+ * stage speeds only: the stage angles enter through their sin/cos. */
 void model_do_step(const Derived *p, ModelData *d, double h, double solver_step)
 {
     double *r = d->r;
-    double u[4], x[8], xt[8], k1[4], k2[4], k3[4], k4[4];
+    double u[4], tau_u[4], x[8], k1[4], k2[4], k3[4], k4[4], v2[4], v3[4], v4[4];
     if (h > 0.0) {
         long n = (long)ceil(h / solver_step - 1e-9);
         if (n < 1) n = 1;
@@ -227,36 +234,26 @@ void model_do_step(const Derived *p, ModelData *d, double h, double solver_step)
         for (int i = 0; i < 4; i++) {
             x[i] = r[VR_q1 + i];
             x[4 + i] = r[VR_dq1 + i];
+            tau_u[i] = p->ku * u[i]; /* the inputs are held over the step */
         }
-        for (long s = 0; s < n; s++) {
-            /* k for q is the velocity, for dq the acceleration; the stages need the
-             * stage speeds and the sin/cos of the stage's link angles only */
+        for (long k = 0; k < n; k++) {
+            /* k for q is the velocity, for dq the acceleration */
             const double ph[3] = {x[1], x[1] + x[2], x[1] + x[2] + x[3]};
-            double s1[3], c1[3], st[3], ct[3], dph[3];
+            double s1[3], c1[3], st[3], ct[3];
             sincos3(ph, s1, c1);
-            accel_trig(p, s1, c1, x, u, k1);
+            accel_trig(p, s1, c1, &x[4], tau_u, k1);
 
-            double v2[4], v3[4], v4[4];
-            for (int i = 0; i < 4; i++) v2[i] = xt[4 + i] = x[4 + i] + hdt * k1[i];
-            dph[0] = hdt * x[5];
-            dph[1] = hdt * (x[5] + x[6]);
-            dph[2] = hdt * (x[5] + x[6] + x[7]);
-            rotate3(ph, s1, c1, dph, st, ct);
-            accel_trig(p, st, ct, xt, u, k2);
+            for (int i = 0; i < 4; i++) v2[i] = x[4 + i] + hdt * k1[i];
+            rotate3(ph, s1, c1, &x[4], hdt, st, ct);
+            accel_trig(p, st, ct, v2, tau_u, k2);
 
-            for (int i = 0; i < 4; i++) v3[i] = xt[4 + i] = x[4 + i] + hdt * k2[i];
-            dph[0] = hdt * v2[1];
-            dph[1] = hdt * (v2[1] + v2[2]);
-            dph[2] = hdt * (v2[1] + v2[2] + v2[3]);
-            rotate3(ph, s1, c1, dph, st, ct);
-            accel_trig(p, st, ct, xt, u, k3);
+            for (int i = 0; i < 4; i++) v3[i] = x[4 + i] + hdt * k2[i];
+            rotate3(ph, s1, c1, v2, hdt, st, ct);
+            accel_trig(p, st, ct, v3, tau_u, k3);
 
-            for (int i = 0; i < 4; i++) v4[i] = xt[4 + i] = x[4 + i] + dt * k3[i];
-            dph[0] = dt * v3[1];
-            dph[1] = dt * (v3[1] + v3[2]);
-            dph[2] = dt * (v3[1] + v3[2] + v3[3]);
-            rotate3(ph, s1, c1, dph, st, ct);
-            accel_trig(p, st, ct, xt, u, k4);
+            for (int i = 0; i < 4; i++) v4[i] = x[4 + i] + dt * k3[i];
+            rotate3(ph, s1, c1, v3, dt, st, ct);
+            accel_trig(p, st, ct, v4, tau_u, k4);
 
             for (int i = 0; i < 4; i++) {
                 x[i] += sdt * (x[4 + i] + 2.0 * v2[i] + 2.0 * v3[i] + v4[i]);

@@ -84,6 +84,11 @@ typedef struct {
     double Dd;        /* [N m] */
     double inv_eps;   /* 1/friction_eps [s/rad] */
     double V_max;     /* [V] */
+    /* angle-independent parts of the joint 2-4 inertia (model_accel) [kg m^2] */
+    double m22;       /* A22 + Ja */
+    double m11;       /* A11 + A22 + Ja */
+    double m01;       /* A11 + A22 */
+    double m00;       /* A00 + A11 + A22 + Ja */
 } Derived;
 
 void model_derive(const double *r, Derived *p);
