@@ -11,6 +11,14 @@
 #include <stddef.h>
 #include "model.h"
 
+/* model_do_step's four stages must be inlined for the compiler to interleave them;
+ * its heuristics otherwise give up on the size of the sub-step loop. */
+#if defined(__GNUC__) || defined(__clang__)
+#define ALWAYS_INLINE static inline __attribute__((always_inline))
+#else
+#define ALWAYS_INLINE static inline
+#endif
+
 void model_derive(const double *r, Derived *p)
 {
     const double l[3] = {r[VR_l2], r[VR_l3], r[VR_l4]};
@@ -41,6 +49,7 @@ void model_derive(const double *r, Derived *p)
     p->ku = r[VR_KT] / (r[VR_Ra] * rr);
     p->Dd = r[VR_Dd];
     p->inv_eps = 1.0 / r[VR_friction_eps];
+    p->dq_sat = 20.0 * r[VR_friction_eps];
     p->V_max = r[VR_V_max];
     p->m22 = p->A[2][2] + p->Ja;
     p->m11 = p->A[1][1] + p->m22;
@@ -54,7 +63,7 @@ void model_derive(const double *r, Derived *p)
  * fraction of three sincos calls. Adding and subtracting 1.5 * 2^52 rounds to the
  * nearest integer (|x| < 2^51) without the libm call nearbyint would be here
  * (-O3 without -msse4.1 cannot inline it, and the call spills every register). */
-static inline void sincos3(const double x[3], double s[3], double c[3])
+ALWAYS_INLINE void sincos3(const double x[3], double s[3], double c[3])
 {
     const double two_over_pi = 0.63661977236758134308;
     const double pio2_hi = 1.57079632673412561417e+00; /* first 33 bits of pi/2 */
@@ -94,7 +103,7 @@ static inline void sincos3(const double x[3], double s[3], double c[3])
  * |d| <= ROT_MAX the first omitted terms, d^9/9! and d^10/10!, are below 6e-18, so
  * this is as accurate as sincos3. Beyond ROT_MAX (long solver_step, fast motion)
  * it falls back to sincos3. */
-static inline void rotate3(const double ph[3], const double s0[3], const double c0[3],
+ALWAYS_INLINE void rotate3(const double ph[3], const double s0[3], const double c0[3],
                            const double dq[4], double t, double s[3], double c[3])
 {
     const double d[3] = {t * dq[1], t * (dq[1] + dq[2]), t * (dq[1] + dq[2] + dq[3])};
@@ -113,20 +122,30 @@ static inline void rotate3(const double ph[3], const double s0[3], const double 
 }
 
 /* tanh(x) = sgn(x) (1 - e) / (1 + e), e = exp(-2|x|): one exp instead of libm's tanh,
- * within 2.3e-16 of it (absolute); rounds to +-1 for |x| > 20. */
+ * within 2.3e-16 of it (absolute). libm's table-driven exp has a shorter latency than
+ * a table-free series (tanh is on the critical path from one RK4 stage to the next),
+ * and the call costs no spills on the common paths, which do not call it. */
 static inline double tanh_fast(double x)
 {
     const double ax = fabs(x), x2 = x * x;
-    if (ax > 20.0) return copysign(1.0, x);
     if (ax < 0.01) /* Taylor series: next term 62/2835 x^9, below 3e-18 relative */
         return x * (1.0 + x2 * (-1.0 / 3 + x2 * (2.0 / 15 + x2 * (-17.0 / 315))));
     const double e = exp(-2.0 * ax);
     return copysign((1.0 - e) / (1.0 + e), x);
 }
 
+/* Coulomb friction Dd tanh(dq / friction_eps). tanh rounds to +-1 beyond |x| = 20
+ * (1 - tanh 20 = 8.5e-18), so that common case is one comparison with the
+ * precomputed speed 20 friction_eps. */
+ALWAYS_INLINE double coulomb(const Derived *p, double dq)
+{
+    if (fabs(dq) > p->dq_sat) return copysign(p->Dd, dq);
+    return p->Dd * tanh_fast(dq * p->inv_eps);
+}
+
 /* ddq at speeds dq and motor torques tau_u = ku * u, given sin s and cos c of the
  * absolute link angles (q2, q2 + q3, q2 + q3 + q4). */
-static inline void accel_trig(const Derived *p, const double s[3], const double c[3],
+ALWAYS_INLINE void accel_trig(const Derived *p, const double s[3], const double c[3],
                               const double dq[4], const double tau_u[4], double ddq[4])
 {
     const double (*A)[3] = p->A;
@@ -164,7 +183,7 @@ static inline void accel_trig(const Derived *p, const double s[3], const double 
 
     double tau[4];
     for (int i = 0; i < 4; i++) {
-        tau[i] = tau_u[i] - p->b * dq[i] - p->Dd * tanh_fast(dq[i] * p->inv_eps);
+        tau[i] = tau_u[i] - p->b * dq[i] - coulomb(p, dq[i]);
     }
     /* joint 1: d/dt((I1a + J) wz) = tau, with dJ/dt = -2 (sA . w) */
     ddq[0] = (tau[0] + 2.0 * wz * (sA0 * w0 + sA1 * w1 + sA2 * w2)) / (p->I1a + J);

@@ -83,6 +83,7 @@ typedef struct {
     double ku;        /* KT/(Ra r) [N m/V] */
     double Dd;        /* [N m] */
     double inv_eps;   /* 1/friction_eps [s/rad] */
+    double dq_sat;    /* 20 friction_eps: tanh(dq/friction_eps) is +-1 beyond [rad/s] */
     double V_max;     /* [V] */
     /* angle-independent parts of the joint 2-4 inertia (model_accel) [kg m^2] */
     double m22;       /* A22 + Ja */
