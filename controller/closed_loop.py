@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -22,19 +21,9 @@ import numpy as np
 from nmpc import NmpcError, __version__
 from nmpc.workflows.schema import CONTROLLERS, Workflow
 
-__all__ = ["ClosedLoopController", "check_task", "preflight", "make_controller", "simulate", "start_posture", "SimulationInfo"]
+__all__ = ["ClosedLoopController", "check_task", "preflight", "make_controller", "simulate", "start_posture"]
 
 _MODEL_FREE = ("oracle", "jacobian")
-
-
-@dataclass
-class SimulationInfo:
-    """What the loop measured besides the log: counts and timings."""
-
-    steps: int = 0
-    fallbacks: int = 0
-    solve_time_s: list[float] = field(default_factory=list)
-    learn_time_s: list[float] = field(default_factory=list)
 
 
 class ClosedLoopController:
@@ -67,37 +56,14 @@ class ClosedLoopController:
         return time.perf_counter() - t0
 
 
-_Q_PREF_DEG = (0.0, 60.0, -90.0, -30.0)  # natural elbow-up posture used to pick an IK solution
-
-
 def check_task(wf: Workflow, q0: np.ndarray) -> None:
-    """Refuse, before any run, a task that cannot be done: a waypoint out of reach,
-    a path through an obstacle, a start posture in collision or off the path start."""
+    """Refuse, before any run, a task that cannot be done: the geometric checks of
+    :func:`nmpc.controller.geometry.check_task` (reach, path through an obstacle, start
+    posture in collision) and a start posture whose end-effector is off the first waypoint."""
     from nmpc.controller import geometry as geo
-    from nmpc.controller.path import PolylinePath
 
+    geo.check_task(wf, q0)
     arm = geo.Arm.from_config(wf.plant, wf.controller.link_radius)
-    spheres = geo.Spheres.from_config(wf.obstacles)
-    for i, w in enumerate(wf.path.waypoints):
-        dist = float(np.linalg.norm(w))
-        if dist > arm.reach:
-            raise NmpcError(
-                f"path waypoint {i} {list(w)} is {dist:.3f} m from the shoulder, beyond the "
-                f"arm's reach l2+l3+l4 = {arm.reach:.3f} m: the path is unreachable"
-            )
-    path = PolylinePath.from_config(wf.path)
-    pts = path.sample(max(64, 16 * len(wf.path.waypoints)))
-    for j, ob in enumerate(wf.obstacles):
-        d = np.linalg.norm(pts - np.asarray(ob.center), axis=-1).min() - ob.radius
-        if d < 0.0:
-            raise NmpcError(f"the path passes through obstacle {j} (centre {list(ob.center)}, radius {ob.radius} m)")
-    if len(spheres):
-        c0 = float(geo.min_clearance(q0, spheres, arm))
-        if c0 < 0.0:
-            raise NmpcError(
-                f"the start posture {np.rad2deg(q0).round(1).tolist()} deg collides with an obstacle "
-                f"(clearance {c0 * 1e3:.1f} mm)"
-            )
     off = float(np.linalg.norm(geo.end_effector(q0, arm) - np.asarray(wf.path.waypoints[0])))
     if off > 0.01:
         raise NmpcError(
@@ -107,22 +73,13 @@ def check_task(wf: Workflow, q0: np.ndarray) -> None:
 
 
 def start_posture(wf: Workflow) -> np.ndarray:
-    """``simulate.q0_deg``, or an IK solution on the first waypoint near a natural posture
-    with at least ``min_clearance`` to every obstacle [rad]."""
+    """``simulate.q0_deg`` [rad], or the computed start posture of
+    :func:`nmpc.controller.geometry.start_posture`."""
     from nmpc.controller import geometry as geo
 
     if wf.simulate.q0_deg is not None:
         return np.deg2rad(np.asarray(wf.simulate.q0_deg, dtype=float))
-    arm = geo.Arm.from_config(wf.plant, wf.controller.link_radius)
-    spheres = geo.Spheres.from_config(wf.obstacles)
-    first = np.asarray(wf.path.waypoints[0], dtype=float)
-    if np.linalg.norm(first) > arm.reach:
-        check_task(wf, np.deg2rad(_Q_PREF_DEG))  # raises the reach error
-    q_pref = np.deg2rad(np.asarray(_Q_PREF_DEG))
-    q_pref[0] = math.atan2(first[1], first[0])
-    return geo.inverse_kinematics(
-        first, q_pref, arm, spheres if len(spheres) else None, wf.controller.min_clearance
-    )
+    return geo.start_posture(wf)
 
 
 def make_controller(
@@ -276,7 +233,6 @@ def simulate(
             "package_version": __version__,
             "Ts": repr(Ts),
         }
-        info = SimulationInfo()
         payload = wf.plant.payload_mass
         next_event = 0
         with RunWriter(out, metadata, force=force) as log:  # an exception keeps NAME.partial.mcap
@@ -308,8 +264,7 @@ def simulate(
                 res = ctrl.step(t, q, dq)
                 V = np.asarray(res.V, dtype=float)
                 if getattr(res, "fallback", res.status != "ok"):
-                    info.fallbacks += 1
-                    log.event(t, "solver_fallback", {"status": str(res.status),
+                        log.event(t, "solver_fallback", {"status": str(res.status),
                                                      "solver_status": str(getattr(res, "solver_status", ""))})
                 ref = ref_path.reference(t)
                 log.reference(t, ref, float(np.linalg.norm(meas.ee - ref)), float(ref_path.distance(meas.ee)))
@@ -321,9 +276,6 @@ def simulate(
                 log.control(t, V, float(res.cost), str(res.status), int(res.iterations), float(res.solve_time_s), learn_s)
                 if res.predicted_q is not None:
                     log.model_error(t + Ts, np.asarray(res.predicted_q), meas.q)
-                info.steps += 1
-                info.solve_time_s.append(float(res.solve_time_s))
-                info.learn_time_s.append(learn_s)
                 if progress is not None:
                     progress(t + Ts, scen.duration_s)
                 if not np.all(np.isfinite(meas.q)):

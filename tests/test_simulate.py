@@ -134,8 +134,8 @@ def test_cli_runs_and_summarises(wf, model_dir, tmp_path):
         ("", ["--scenario", "nope"], "unknown scenario 'nope'"),
         ("", ["--controller", "magic"], "unknown controller 'magic'"),
         ("Ts = 0.25\n", [], "trained for Ts = 0.5 s"),
-        ("[[obstacles]]\ncenter = [0.5, -0.3, 0.5]\nradius = 0.05\n", [], "passes through obstacle"),
-        ('[path]\nwaypoints = [[2.0, 0.0, 0.5], [0.5, 0.3, 0.5]]\n', [], "unreachable"),
+        ("[[obstacles]]\ncenter = [0.5, -0.3, 0.5]\nradius = 0.05\n", [], "the path passes"),
+        ('[path]\nwaypoints = [[2.0, 0.0, 0.5], [0.5, 0.3, 0.5]]\n', [], "beyond the reach"),
         ("[simulate]\nq0_deg = [0, 0, 0, 0]\n", [], "from the first waypoint"),
     ],
 )
