@@ -14,7 +14,7 @@ from nmpc.data.collect import collect_transitions
 from nmpc.data.types import Transitions
 from nmpc.workflows.schema import OnlineConfig
 
-from test_model_data import make_dataset, small_workflow
+from _model_data import make_dataset, small_workflow
 
 torch.set_num_threads(1)
 

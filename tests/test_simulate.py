@@ -18,7 +18,7 @@ from nmpc.controller.train import train
 from nmpc.data.runlog import read_run
 from nmpc.workflows.schema import builtin_workflow, parse_workflow
 
-from test_model_data import make_dataset, small_workflow
+from _model_data import make_dataset, small_workflow
 
 torch.set_num_threads(1)
 runner = CliRunner()

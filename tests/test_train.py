@@ -16,7 +16,7 @@ from nmpc.cli.main import app
 from nmpc.controller.model import load_model, read_model_meta
 from nmpc.controller.train import train
 
-from test_model_data import make_dataset, small_workflow
+from _model_data import make_dataset, small_workflow
 
 torch.set_num_threads(1)
 runner = CliRunner()
