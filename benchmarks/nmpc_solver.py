@@ -98,7 +98,8 @@ def path_states(wf: Workflow, n: int, arm: Arm, obstacles: Spheres) -> list[tupl
 # -- this project's solver ----------------------------------------------------------
 @dataclass
 class Ours:
-    """The NMPC's evaluate closure (as in :meth:`nmpc.controller.nmpc.NMPC.step`) for one state."""
+    """The NMPC's evaluate closure (as in :meth:`nmpc.controller.nmpc.NMPC.step`) for one state:
+    the compiled kernel when numba is there (``NMPC_NO_NUMBA=1``: the numpy path)."""
 
     pred: FastPredictor
     cost: NmpcCost
@@ -116,6 +117,10 @@ class Ours:
         return out.reshape(J.shape[0], 4, 4 * Nc)
 
     def evaluator(self, q0: np.ndarray, dq0: np.ndarray, ref: np.ndarray):
+        fused = self.cost.fused(self.pred, self.Nc)  # the compiled path the NMPC uses, if available
+        if fused is not None:
+            return lambda u, jac: fused(q0, dq0, ref, u, jac)[0]
+
         def evaluate(u: np.ndarray, jac: bool):
             V = u.reshape(self.Nc, 4)[self.hold]
             if jac:
@@ -140,7 +145,7 @@ def casadi_nlp(p: NetParams, wf: Workflow, cfg, arm: Arm, obs: Spheres, Np: int,
     cP = cfg.Q / (math.exp(cfg.DP_max) - math.exp(cfg.DP_min))
     cR = cfg.R / (math.exp(-cfg.DO_min) - math.exp(-cfg.DO_max))
     f = 0
-    g_vel, g_clr = [], []
+    g_vel, g_clr, g_q = [], [], []
     hard = bool(cfg.hard_clearance) and len(obs) > 0
     for j in range(Np):
         V = u[4 * min(j, Nc - 1): 4 * min(j, Nc - 1) + 4]
@@ -184,12 +189,17 @@ def casadi_nlp(p: NetParams, wf: Workflow, cfg, arm: Arm, obs: Spheres, Np: int,
         else:
             f = f - cR * math.exp(-cfg.DO_max)
         g_vel.append(dq)
+        g_q.append(q)
         if hard:
             g_clr += ds
     dq_max = math.radians(cfg.dq_max_deg_s)
     g = ca.vertcat(*g_vel, *g_clr)
     lbg = np.concatenate([np.full(4 * Np, -dq_max), np.full(len(g_clr), cfg.min_clearance)])
     ubg = np.concatenate([np.full(4 * Np, dq_max), np.full(len(g_clr), np.inf)])
+    if getattr(cfg, "q_min_deg", None) is not None:  # joint-position bounds on the predictions
+        g = ca.vertcat(g, *g_q)
+        lbg = np.concatenate([lbg, np.tile(np.radians(cfg.q_min_deg), Np)])
+        ubg = np.concatenate([ubg, np.tile(np.radians(cfg.q_max_deg), Np)])
     return {"x": u, "p": par, "f": f, "g": g}, lbg, ubg
 
 
