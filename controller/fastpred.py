@@ -151,8 +151,8 @@ class NetParams:
                 a = np.tanh(a)
         return a
 
-    def jacobian(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Outputs (4, N, n_out) and their exact Jacobian (4, N, n_out, P) w.r.t. :meth:`flat`."""
+    def _forward_acts(self, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Outputs (4, N, n_out) and the inputs of every layer [x, tanh(...), ...]."""
         acts = [x]
         a = x
         last = len(self.weights) - 1
@@ -161,7 +161,12 @@ class NetParams:
             if li < last:
                 a = np.tanh(a)
                 acts.append(a)
-        y = a
+        return a, acts
+
+    def jacobian(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Outputs (4, N, n_out) and their exact Jacobian (4, N, n_out, P) w.r.t. :meth:`flat`."""
+        y, acts = self._forward_acts(x)
+        last = len(self.weights) - 1
         nj, n, no = y.shape
         blocks: list[np.ndarray] = []
         # delta: d y[o] / d (pre-activation of the current layer), (4, N, O, width)
@@ -177,14 +182,8 @@ class NetParams:
 
     def loss_grad(self, x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-net mean squared error (4,) on (x, t) and its gradient (4, P) w.r.t. :meth:`flat` (backprop)."""
-        acts = [x]
-        a = x
+        a, acts = self._forward_acts(x)
         last = len(self.weights) - 1
-        for li, (w, b) in enumerate(zip(self.weights, self.biases)):
-            a = a @ w.transpose(0, 2, 1) + b[:, None, :]
-            if li < last:
-                a = np.tanh(a)
-                acts.append(a)
         e = a - t
         n = e.shape[1] * e.shape[2]
         loss = (e * e).sum(axis=(1, 2)) / n
