@@ -155,15 +155,14 @@ def evaluate_checks(wf: Workflow, run_metrics: dict[str, dict[str, Any]]) -> lis
 
 @dataclass
 class _Ctx:
-    wf: Workflow
+    """What deciding "run or reuse" needs: keys, the manifest, the result being built."""
+
     out: Path
-    seed: int
     keys: dict[str, str]
     manifest: dict[str, Any]
     manifest_path: Path
     result: PipelineResult
     force: bool
-    quiet: bool
     only: set[str]
     log: Callable[[str], None]
 
@@ -245,7 +244,7 @@ def run_pipeline(
     )
     result = PipelineResult(out_dir=out_dir, manifest_path=manifest_path)
     say = log or (lambda _msg: None)
-    ctx = _Ctx(wf, out_dir, seed, keys, manifest, manifest_path, result, force, quiet, only_set, say)
+    ctx = _Ctx(out_dir, keys, manifest, manifest_path, result, force, only_set, say)
 
     ds_path = out_dir / "datasets" / f"{keys['collect']}.parquet"
     ds = ctx.run_or_reuse(
