@@ -143,13 +143,7 @@ class NetParams:
 
     def forward(self, x: np.ndarray) -> np.ndarray:
         """Normalised outputs (4, N, n_out) for normalised inputs ``x`` (4, N, 9)."""
-        a = x
-        last = len(self.weights) - 1
-        for li, (w, b) in enumerate(zip(self.weights, self.biases)):
-            a = a @ w.transpose(0, 2, 1) + b[:, None, :]
-            if li < last:
-                a = np.tanh(a)
-        return a
+        return self._forward_acts(x)[0]
 
     def _forward_acts(self, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
         """Outputs (4, N, n_out) and the inputs of every layer [x, tanh(...), ...]."""
