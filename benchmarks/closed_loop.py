@@ -39,25 +39,34 @@ def _load_kernels(wf: object) -> str:
     if fastpred._kernels() is None:
         return "off (numpy path)"
     p = fastpred.NetParams(
-        weights=(np.zeros((4, 10, 9)), np.zeros((4, 1, 10))), biases=(np.zeros((4, 10)), np.zeros((4, 1))),
-        x_mean=np.zeros((4, 9)), x_std=np.ones((4, 9)), y_mean=np.zeros((4, 1)), y_std=np.ones((4, 1)),
+        weights=(np.zeros((4, 10, 9)), np.zeros((4, 1, 10))),
+        biases=(np.zeros((4, 10)), np.zeros((4, 1))),
+        x_mean=np.zeros((4, 9)),
+        x_std=np.ones((4, 9)),
+        y_mean=np.zeros((4, 1)),
+        y_std=np.ones((4, 1)),
         Ts=wf.Ts,  # type: ignore[attr-defined]
     )
     cfg = wf.controller  # type: ignore[attr-defined]
     fused = NmpcCost(cfg, Arm(), Spheres.from_config(list(wf.obstacles))).fused(  # type: ignore[attr-defined]
-        fastpred.FastPredictor(p), cfg.Nc)
+        fastpred.FastPredictor(p), cfg.Nc
+    )
     fused(np.zeros(4), np.zeros(4), np.zeros((cfg.Np, 3)), np.zeros(4 * cfg.Nc), True)
     return f"numba, loaded/compiled in {time.perf_counter() - t0:.2f} s (not timed below)"
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--workflow", default="paper")
     ap.add_argument("--model", type=Path)
     ap.add_argument("--scenario", default="nominal")
     ap.add_argument("--controller", default="neuro")
     ap.add_argument("--solver", choices=("sqp", "slsqp"))
-    ap.add_argument("--no-kernels", action="store_true", help="numpy path instead of the compiled kernels")
+    ap.add_argument(
+        "--no-kernels", action="store_true", help="numpy path instead of the compiled kernels"
+    )
     args = ap.parse_args()
     if args.no_kernels:
         os.environ["NMPC_NO_NUMBA"] = "1"
@@ -82,20 +91,28 @@ def main() -> None:
             model = train(ds, wf, Path(tmp) / "model", quiet=True)
         print(f"kernels: {_load_kernels(wf)}", flush=True)
         t0 = time.perf_counter()
-        run = simulate(wf, model, args.scenario, args.controller, Path(tmp) / "run.mcap", quiet=True)
+        run = simulate(
+            wf, model, args.scenario, args.controller, Path(tmp) / "run.mcap", quiet=True
+        )
         wall = time.perf_counter() - t0
         log = read_run(run)
     c = log.control
     total = c.solve_time_s + c.learn_time_s
-    print(f"workflow {wf.name}, scenario {args.scenario}, controller {args.controller}, "
-          f"solver {wf.controller.solver}, Np {wf.controller.Np}, Nc {wf.controller.Nc}, Ts {wf.Ts} s, "
-          f"{c.t.size} control steps")
+    print(
+        f"workflow {wf.name}, scenario {args.scenario}, controller {args.controller}, "
+        f"solver {wf.controller.solver}, Np {wf.controller.Np}, Nc {wf.controller.Nc}, Ts {wf.Ts} s, "
+        f"{c.t.size} control steps"
+    )
     print(f"  solve         {_stats(c.solve_time_s)}   iterations mean {np.mean(c.iterations):.1f}")
     print(f"  online update {_stats(c.learn_time_s)}")
     print(f"  solve+update  {_stats(total)}")
-    print(f"  steps under Ts: {np.mean(total < wf.Ts) * 100:.1f} %   (median step / Ts = {np.median(total) / wf.Ts:.2e})")
+    print(
+        f"  steps under Ts: {np.mean(total < wf.Ts) * 100:.1f} %   (median step / Ts = {np.median(total) / wf.Ts:.2e})"
+    )
     sim_time = log.state.t[-1]
-    print(f"  whole run: {wall:.2f} s wall for {sim_time:.1f} s simulated ({sim_time / wall:.1f}x real time)")
+    print(
+        f"  whole run: {wall:.2f} s wall for {sim_time:.1f} s simulated ({sim_time / wall:.1f}x real time)"
+    )
 
 
 if __name__ == "__main__":

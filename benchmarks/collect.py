@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from nmpc.data.collect import collect_transitions
 from nmpc.data.dataset import read_dataset, write_dataset
 from nmpc.plant_fmu.plant import Plant
@@ -46,8 +47,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workflow", default="paper")
     ap.add_argument("--samples", type=int, default=100_000, help="rows of the size-test dataset")
-    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                    help="processes for the parallel figure [default: all cores]")
+    ap.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="processes for the parallel figure [default: all cores]",
+    )
     args = ap.parse_args()
     wf = load_workflow(args.workflow)
     c = wf.collect
@@ -55,22 +60,32 @@ def main() -> None:
         raw = _raw_rate(plant, wf.Ts, 2000)
         tr, info = collect_transitions(wf, plant=plant)
         rate = len(tr) / info["wall_s"]
-        print(f"workflow {wf.name}: {c.episodes} episodes x {c.steps_per_episode} steps, "
-              f"Ts = {wf.Ts} s, solver_step = {wf.plant.solver_step} s")
+        print(
+            f"workflow {wf.name}: {c.episodes} episodes x {c.steps_per_episode} steps, "
+            f"Ts = {wf.Ts} s, solver_step = {wf.plant.solver_step} s"
+        )
         print(f"raw plant step rate      : {raw:8.0f} samples/s")
-        print(f"collect (policy+supervisor): {rate:8.0f} samples/s "
-              f"({rate / raw:.2f} of raw; target >= 5000)")
+        print(
+            f"collect (policy+supervisor): {rate:8.0f} samples/s "
+            f"({rate / raw:.2f} of raw; target >= 5000)"
+        )
         if args.workers > 1:
             tr_w, info_w = collect_transitions(wf, plant=plant, workers=args.workers)
             rate_w = len(tr_w) / info_w["wall_s"]
             same = np.array_equal(tr_w.V, tr.V)
-            print(f"collect, {args.workers} workers     : {rate_w:8.0f} samples/s "
-                  f"({rate_w / rate:.2f} x one worker; identical rows: {same})")
-        print(f"supervisor: {info['overrides']} overrides, {info['retries']} retries, "
-              f"{info['unresolved']} unresolved of {len(tr)} steps")
+            print(
+                f"collect, {args.workers} workers     : {rate_w:8.0f} samples/s "
+                f"({rate_w / rate:.2f} x one worker; identical rows: {same})"
+            )
+        print(
+            f"supervisor: {info['overrides']} overrides, {info['retries']} retries, "
+            f"{info['unresolved']} unresolved of {len(tr)} steps"
+        )
         # dataset size: the same excitation, more episodes
         episodes = max(1, -(-args.samples // c.steps_per_episode))
-        big = parse_workflow({**wf.to_dict(), "collect": {**wf.to_dict()["collect"], "episodes": episodes}})
+        big = parse_workflow(
+            {**wf.to_dict(), "collect": {**wf.to_dict()["collect"], "episodes": episodes}}
+        )
         t0 = time.perf_counter()
         tr_big, _ = collect_transitions(big, plant=plant)
         t_collect = time.perf_counter() - t0
@@ -84,10 +99,12 @@ def main() -> None:
         t_read = time.perf_counter() - t0
         size = p.stat().st_size
     raw_bytes = len(tr_big) * 24 * 8
-    print(f"{len(tr_big)}-sample dataset: {size / 1e6:.2f} MB on disk "
-          f"({size / len(tr_big):.0f} B/sample, {size / raw_bytes:.2f} of raw float64), "
-          f"collected in {t_collect:.1f} s ({len(tr_big) / t_collect:.0f} samples/s), "
-          f"written in {t_write:.2f} s, read in {t_read:.2f} s")
+    print(
+        f"{len(tr_big)}-sample dataset: {size / 1e6:.2f} MB on disk "
+        f"({size / len(tr_big):.0f} B/sample, {size / raw_bytes:.2f} of raw float64), "
+        f"collected in {t_collect:.1f} s ({len(tr_big) / t_collect:.0f} samples/s), "
+        f"written in {t_write:.2f} s, read in {t_read:.2f} s"
+    )
 
 
 if __name__ == "__main__":

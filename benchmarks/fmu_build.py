@@ -1,6 +1,6 @@
 """FMU build time: cold (compile + zip into a fresh cache) and cached (hash check only).
 
-    python benchmarks/fmu_build.py
+python benchmarks/fmu_build.py
 """
 
 from __future__ import annotations

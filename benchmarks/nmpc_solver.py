@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from nmpc import NmpcError
 from nmpc.controller.cost import NmpcCost
 from nmpc.controller.fastpred import FastPredictor, NetParams
@@ -59,22 +60,37 @@ def random_params(wf: Workflow, seed: int = 0) -> NetParams:
     rng = np.random.default_rng(seed)
     n_out = 2 if wf.model.predict_velocity else 1
     widths = (9, *wf.model.hidden, n_out)
-    ws = tuple(rng.normal(0.0, 1.0 / math.sqrt(i), (4, o, i)) for i, o in itertools.pairwise(widths))
+    ws = tuple(
+        rng.normal(0.0, 1.0 / math.sqrt(i), (4, o, i)) for i, o in itertools.pairwise(widths)
+    )
     bs = tuple(rng.normal(0.0, 0.1, (4, o)) for o in widths[1:])
     x_std = np.tile([6.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0], (4, 1))
     x_mean = np.tile([0.0, 0.0, 1.0, -1.4, -0.3, 0.0, 0.0, 0.0, 0.0], (4, 1))
     y_std = np.full((4, n_out), 0.3)
-    return NetParams(ws, bs, x_mean, x_std, np.zeros((4, n_out)), y_std, wf.Ts,
-                     increment=wf.model.increment_target, predict_velocity=wf.model.predict_velocity)
+    return NetParams(
+        ws,
+        bs,
+        x_mean,
+        x_std,
+        np.zeros((4, n_out)),
+        y_std,
+        wf.Ts,
+        increment=wf.model.increment_target,
+        predict_velocity=wf.model.predict_velocity,
+    )
 
 
 def load_params(wf: Workflow, model_dir: Path | None, seed: int) -> tuple[NetParams, str]:
     """Weights of ``model_dir`` (or the first ``data/models/*``), else :func:`random_params`."""
     if model_dir is None:
-        cands = sorted(p for p in (HERE.parent / "data" / "models").glob("*") if (p / "model.json").is_file())
+        cands = sorted(
+            p for p in (HERE.parent / "data" / "models").glob("*") if (p / "model.json").is_file()
+        )
         model_dir = cands[0] if cands else None
     if model_dir is None:
-        return random_params(wf, seed), f"random weights (seed {seed}, architecture {list(wf.model.hidden)})"
+        return random_params(
+            wf, seed
+        ), f"random weights (seed {seed}, architecture {list(wf.model.hidden)})"
     from nmpc.controller.model import load_model
 
     model = load_model(model_dir)
@@ -82,7 +98,9 @@ def load_params(wf: Workflow, model_dir: Path | None, seed: int) -> tuple[NetPar
     return model.params(), f"trained model {model_dir}"
 
 
-def path_states(wf: Workflow, n: int, arm: Arm, obstacles: Spheres) -> list[tuple[float, np.ndarray, np.ndarray]]:
+def path_states(
+    wf: Workflow, n: int, arm: Arm, obstacles: Spheres
+) -> list[tuple[float, np.ndarray, np.ndarray]]:
     """``n`` (t [s], q [rad], dq [rad/s]) on the path over one lap, by IK with 5 cm clearance."""
     path = PolylinePath.from_config(wf.path)
     q = np.deg2rad([0.0, 60.0, -90.0, -30.0])
@@ -148,12 +166,12 @@ def casadi_nlp(p: NetParams, wf: Workflow, cfg, arm: Arm, obs: Spheres, Np: int,
     g_vel, g_clr, g_q = [], [], []
     hard = bool(cfg.hard_clearance) and len(obs) > 0
     for j in range(Np):
-        V = u[4 * min(j, Nc - 1): 4 * min(j, Nc - 1) + 4]
+        V = u[4 * min(j, Nc - 1) : 4 * min(j, Nc - 1) + 4]
         qn, dqn = [], []
         for i in range(4):
             x = (ca.vertcat(V[i], q, dq) - p.x_mean[i]) / p.x_std[i]
             a = x
-            for li, (w, b) in enumerate(zip(p.weights, p.biases)):
+            for li, (w, b) in enumerate(zip(p.weights, p.biases, strict=True)):
                 a = ca.mtimes(ca.DM(w[i]), a) + ca.DM(b[i])
                 if li < len(p.weights) - 1:
                     a = ca.tanh(a)
@@ -173,7 +191,7 @@ def casadi_nlp(p: NetParams, wf: Workflow, cfg, arm: Arm, obs: Spheres, Np: int,
             rho = rho + L[k] * ca.cos(phi[k])
             z = z + L[k] * ca.sin(phi[k])
             pts.append(ca.vertcat(ca.cos(q[0]) * rho, ca.sin(q[0]) * rho, z))
-        e = pts[3] - par[8 + 3 * j: 11 + 3 * j]
+        e = pts[3] - par[8 + 3 * j : 11 + 3 * j]
         DP = ca.sqrt(ca.sumsqr(e) + cfg.smooth_delta**2)
         f = f + cP * (ca.exp(DP) - math.exp(cfg.DP_min))
         ds = []
@@ -215,16 +233,38 @@ def casadi_solvers(nlp: dict, tol: float, max_iter: int, hessian: str = "limited
     import casadi as ca
 
     quiet = {"print_time": False, "error_on_fail": False}
-    sqp = ca.nlpsol("sqp", "sqpmethod", nlp, {
-        **quiet, "qpsol": "qpoases", "qpsol_options": {"printLevel": "none", "error_on_fail": False},
-        "print_header": False, "print_iteration": False, "print_status": False,
-        **hess,
-        "tol_pr": tol, "tol_du": tol, "max_iter": max_iter,
-    })
-    ipopt = ca.nlpsol("ipopt", "ipopt", nlp, {
-        **quiet, "ipopt": {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": max_iter,
-                           "hessian_approximation": "exact"},
-    })
+    sqp = ca.nlpsol(
+        "sqp",
+        "sqpmethod",
+        nlp,
+        {
+            **quiet,
+            "qpsol": "qpoases",
+            "qpsol_options": {"printLevel": "none", "error_on_fail": False},
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            **hess,
+            "tol_pr": tol,
+            "tol_du": tol,
+            "max_iter": max_iter,
+        },
+    )
+    ipopt = ca.nlpsol(
+        "ipopt",
+        "ipopt",
+        nlp,
+        {
+            **quiet,
+            "ipopt": {
+                "print_level": 0,
+                "sb": "yes",
+                "tol": tol,
+                "max_iter": max_iter,
+                "hessian_approximation": "exact",
+            },
+        },
+    )
     return {"sqp": sqp, "ipopt": ipopt}
 
 
@@ -249,8 +289,17 @@ def _pct(x: list[float], p: float) -> float:
     return float(np.percentile(np.asarray(x), p))
 
 
-def run(wf: Workflow, params: NetParams, states, repeat: int, tol: float, max_iter: int,
-        configs=CONFIGS, hessian: str = "limited-memory", log=print) -> list[dict]:
+def run(
+    wf: Workflow,
+    params: NetParams,
+    states,
+    repeat: int,
+    tol: float,
+    max_iter: int,
+    configs=CONFIGS,
+    hessian: str = "limited-memory",
+    log=print,
+) -> list[dict]:
     """Solve every state for every (Np, Nc) with the three solvers; one row per configuration."""
     import casadi as ca
 
@@ -270,7 +319,9 @@ def run(wf: Workflow, params: NetParams, states, repeat: int, tol: float, max_it
         t_build = time.perf_counter() - t_build
         lb, ub = np.full(4 * Nc, -cfg.V_max), np.full(4 * Nc, cfg.V_max)
         t_w, q_w, dq_w = states[0]  # one untimed warm-up solve each
-        p_w = np.concatenate([q_w, dq_w, path.reference(t_w + wf.Ts * np.arange(1, Np + 1)).ravel()])
+        p_w = np.concatenate(
+            [q_w, dq_w, path.reference(t_w + wf.Ts * np.arange(1, Np + 1)).ravel()]
+        )
         with _quiet_stdout():
             for S in solvers.values():
                 S(x0=np.zeros(4 * Nc), p=p_w, lbx=lb, ubx=ub, lbg=lbg, ubg=ubg)
@@ -292,7 +343,7 @@ def run(wf: Workflow, params: NetParams, states, repeat: int, tol: float, max_it
                 t0 = time.perf_counter()
                 try:
                     res = solve_sqp(evaluate, u0, lb, ub, max_iter=max_iter, tol=tol)
-                except Exception as err:  # noqa: BLE001 -- the NMPC block falls back on this; here it is a failure
+                except Exception as err:
                     times["ours"].append(time.perf_counter() - t0)
                     errors.append(f"Np={Np} Nc={Nc} t={t:.2f}: {type(err).__name__}: {err}")
                     res = None
@@ -312,25 +363,41 @@ def run(wf: Workflow, params: NetParams, states, repeat: int, tol: float, max_it
                         times[name].append(time.perf_counter() - t0)
                     fails[name] += int(not S.stats()["success"])
                     sol_u[name] = np.asarray(sol["x"]).ravel()
-            transcription = max(transcription, abs(float(f_cas(res.u, pvec)) - res.f) / max(abs(res.f), 1e-12))
+            transcription = max(
+                transcription, abs(float(f_cas(res.u, pvec)) - res.f) / max(abs(res.f), 1e-12)
+            )
             for name, u in sol_u.items():
                 ev = evaluate(u, False)
-                feas = float(np.max(-ev.g, initial=0.0)) <= 1e-6 and np.all(u >= lb - 1e-9) and np.all(u <= ub + 1e-9)
+                feas = (
+                    float(np.max(-ev.g, initial=0.0)) <= 1e-6
+                    and np.all(u >= lb - 1e-9)
+                    and np.all(u <= ub + 1e-9)
+                )
                 if not feas:  # not compared (the solver's own status counts it as not converged)
                     continue
                 r = (res.f - ev.f) / max(abs(ev.f), 1e-12)
                 rel[name].append(abs(r))
                 worse[name] += int(r > 1e-6)
-        row = {"Np": Np, "Nc": Nc, "build_s": t_build, "transcription": transcription, "fails": fails,
-               "worse": worse, "n": len(states), "errors": errors}
+        row = {
+            "Np": Np,
+            "Nc": Nc,
+            "build_s": t_build,
+            "transcription": transcription,
+            "fails": fails,
+            "worse": worse,
+            "n": len(states),
+            "errors": errors,
+        }
         for k, v in times.items():
             row[f"{k}_med"], row[f"{k}_p99"] = _pct(v, 50), _pct(v, 99)
         for k, v in rel.items():
             row[f"{k}_rel_max"] = max(v) if v else float("nan")
             row[f"{k}_agree"] = sum(x <= 1e-6 for x in v)
         rows.append(row)
-        log(f"Np={Np:2d} Nc={Nc}: ours {row['ours_med']*1e3:.2f} ms, sqpmethod {row['sqp_med']*1e3:.2f} ms, "
-            f"ipopt {row['ipopt_med']*1e3:.2f} ms (CasADi build {t_build:.2f} s)")
+        log(
+            f"Np={Np:2d} Nc={Nc}: ours {row['ours_med'] * 1e3:.2f} ms, sqpmethod {row['sqp_med'] * 1e3:.2f} ms, "
+            f"ipopt {row['ipopt_med'] * 1e3:.2f} ms (CasADi build {t_build:.2f} s)"
+        )
     return rows
 
 
@@ -338,17 +405,19 @@ def table(rows: list[dict]) -> str:
     """The markdown table of :func:`run`'s rows."""
     ms = 1e3
     lines = [
-        ("| Np | Nc | ours median / p99 [ms] | CasADi SQP+qpOASES median / p99 [ms] | IPOPT median / p99 [ms] "
-         "| ours/SQP | ours/IPOPT | cost agrees (≤1e-6 rel.) SQP / IPOPT | max rel. cost diff SQP / IPOPT "
-         "| ours higher by >1e-6 SQP / IPOPT | not converged ours / SQP / IPOPT |"),
+        (
+            "| Np | Nc | ours median / p99 [ms] | CasADi SQP+qpOASES median / p99 [ms] | IPOPT median / p99 [ms] "
+            "| ours/SQP | ours/IPOPT | cost agrees (≤1e-6 rel.) SQP / IPOPT | max rel. cost diff SQP / IPOPT "
+            "| ours higher by >1e-6 SQP / IPOPT | not converged ours / SQP / IPOPT |"
+        ),
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         f = r["fails"]
         lines.append(
-            f"| {r['Np']} | {r['Nc']} | {r['ours_med']*ms:.2f} / {r['ours_p99']*ms:.2f} "
-            f"| {r['sqp_med']*ms:.2f} / {r['sqp_p99']*ms:.2f} | {r['ipopt_med']*ms:.2f} / {r['ipopt_p99']*ms:.2f} "
-            f"| {r['ours_med']/r['sqp_med']:.2f} | {r['ours_med']/r['ipopt_med']:.2f} "
+            f"| {r['Np']} | {r['Nc']} | {r['ours_med'] * ms:.2f} / {r['ours_p99'] * ms:.2f} "
+            f"| {r['sqp_med'] * ms:.2f} / {r['sqp_p99'] * ms:.2f} | {r['ipopt_med'] * ms:.2f} / {r['ipopt_p99'] * ms:.2f} "
+            f"| {r['ours_med'] / r['sqp_med']:.2f} | {r['ours_med'] / r['ipopt_med']:.2f} "
             f"| {r['sqp_agree']}/{r['n']} / {r['ipopt_agree']}/{r['n']} "
             f"| {r['sqp_rel_max']:.1e} / {r['ipopt_rel_max']:.1e} "
             f"| {r['worse']['sqp']} / {r['worse']['ipopt']} | {f['ours']} / {f['sqp']} / {f['ipopt']} |"
@@ -359,16 +428,28 @@ def table(rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workflow", default="paper", help="workflow file or built-in name")
-    ap.add_argument("--model", type=Path, default=None, help="model directory (default: first data/models/*)")
-    ap.add_argument("--states", type=int, default=40, help="states along the path per configuration")
+    ap.add_argument(
+        "--model", type=Path, default=None, help="model directory (default: first data/models/*)"
+    )
+    ap.add_argument(
+        "--states", type=int, default=40, help="states along the path per configuration"
+    )
     ap.add_argument("--repeat", type=int, default=3, help="timed solves per state and solver")
-    ap.add_argument("--tol", type=float, default=None, help="tolerance of all solvers (default: the workflow's)")
+    ap.add_argument(
+        "--tol", type=float, default=None, help="tolerance of all solvers (default: the workflow's)"
+    )
     ap.add_argument("--max-iter", type=int, default=100)
-    ap.add_argument("--casadi-hessian", choices=("limited-memory", "exact"), default="limited-memory",
-                    help="Hessian of CasADi's sqpmethod")
+    ap.add_argument(
+        "--casadi-hessian",
+        choices=("limited-memory", "exact"),
+        default="limited-memory",
+        help="Hessian of CasADi's sqpmethod",
+    )
     ap.add_argument("--seed", type=int, default=0, help="seed of the random weights")
     ap.add_argument("--quick", action="store_true", help="Np, Nc in {5} x {1, 2} only, 6 states")
-    ap.add_argument("--readme", action="store_true", help="write the table into benchmarks/README.md")
+    ap.add_argument(
+        "--readme", action="store_true", help="write the table into benchmarks/README.md"
+    )
     a = ap.parse_args(argv)
     try:
         import casadi
@@ -387,18 +468,22 @@ def main(argv: list[str] | None = None) -> int:
     except NmpcError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    head = (f"Workflow `{wf.name}` (Ts = {wf.Ts} s, {len(wf.obstacles)} obstacles, hard clearance "
-            f"{wf.controller.hard_clearance}), {source}; {len(states)} states along the path x {a.repeat} "
-            f"timed solves each; tolerance {tol:g}, max {a.max_iter} iterations; sqpmethod Hessian "
-            f"{a.casadi_hessian}. "
-            f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, "
-            f"numpy {np.__version__}, casadi {casadi.__version__}. Max relative difference between "
-            f"CasADi's cost and ours at the same point: {max(r['transcription'] for r in rows):.1e}.")
+    head = (
+        f"Workflow `{wf.name}` (Ts = {wf.Ts} s, {len(wf.obstacles)} obstacles, hard clearance "
+        f"{wf.controller.hard_clearance}), {source}; {len(states)} states along the path x {a.repeat} "
+        f"timed solves each; tolerance {tol:g}, max {a.max_iter} iterations; sqpmethod Hessian "
+        f"{a.casadi_hessian}. "
+        f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, "
+        f"numpy {np.__version__}, casadi {casadi.__version__}. Max relative difference between "
+        f"CasADi's cost and ours at the same point: {max(r['transcription'] for r in rows):.1e}."
+    )
     errs = [e for r in rows for e in r["errors"]]
     text = head + "\n\n" + table(rows)
     if errs:
-        text += "\n\nExceptions raised by this project's solver (counted as not converged):\n\n" + "\n".join(
-            f"* {e}" for e in errs)
+        text += (
+            "\n\nExceptions raised by this project's solver (counted as not converged):\n\n"
+            + "\n".join(f"* {e}" for e in errs)
+        )
     print()
     print(text)
     if a.readme:
@@ -406,7 +491,7 @@ def main(argv: list[str] | None = None) -> int:
         doc = readme.read_text(encoding="utf-8") if readme.is_file() else ""
         start, end = "<!-- nmpc_solver:begin -->", "<!-- nmpc_solver:end -->"
         if start in doc and end in doc:
-            doc = doc[: doc.index(start) + len(start)] + "\n" + text + "\n" + doc[doc.index(end):]
+            doc = doc[: doc.index(start) + len(start)] + "\n" + text + "\n" + doc[doc.index(end) :]
             readme.write_text(doc, encoding="utf-8")
         else:
             print("benchmarks/README.md has no table markers; not written", file=sys.stderr)

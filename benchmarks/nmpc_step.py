@@ -28,8 +28,11 @@ def _random_predictor(Ts: float, rng: np.random.Generator) -> FastPredictor:
     p = NetParams(
         weights=(rng.normal(0, 0.5, (4, 10, 9)), rng.normal(0, 0.3, (4, 1, 10))),
         biases=(rng.normal(0, 0.1, (4, 10)), np.zeros((4, 1))),
-        x_mean=np.zeros((4, 9)), x_std=np.r_[10.0, [1.0] * 8] * np.ones((4, 9)),
-        y_mean=np.zeros((4, 1)), y_std=np.full((4, 1), 0.05), Ts=Ts,
+        x_mean=np.zeros((4, 9)),
+        x_std=np.r_[10.0, [1.0] * 8] * np.ones((4, 9)),
+        y_mean=np.zeros((4, 1)),
+        y_std=np.full((4, 1), 0.05),
+        Ts=Ts,
     )
     return FastPredictor(p)
 
@@ -51,19 +54,27 @@ def _evaluation_times(wf: object, path: PolylinePath, q: np.ndarray) -> None:
         return min(timeit.repeat(fn, number=n, repeat=5)) / n * 1e6
 
     if fused is None:
-        print(f"evaluation (Np={ctrl.Np}, Nc={ctrl.Nc}, with derivatives): numpy {best_us(numpy_path, 300):.1f} us "
-              f"(compiled path off)")
+        print(
+            f"evaluation (Np={ctrl.Np}, Nc={ctrl.Nc}, with derivatives): numpy {best_us(numpy_path, 300):.1f} us "
+            f"(compiled path off)"
+        )
         return
-    print(f"kernels loaded/compiled in {load_s:.2f} s (with the controller; not in the times below)")
-    print(f"evaluation (Np={ctrl.Np}, Nc={ctrl.Nc}, with derivatives): compiled "
-          f"{best_us(lambda: fused(q, dq, ref, u, True), 3000):.1f} us, numpy {best_us(numpy_path, 300):.1f} us; "
-          f"without derivatives compiled {best_us(lambda: fused(q, dq, ref, u, False), 3000):.1f} us")
+    print(
+        f"kernels loaded/compiled in {load_s:.2f} s (with the controller; not in the times below)"
+    )
+    print(
+        f"evaluation (Np={ctrl.Np}, Nc={ctrl.Nc}, with derivatives): compiled "
+        f"{best_us(lambda: fused(q, dq, ref, u, True), 3000):.1f} us, numpy {best_us(numpy_path, 300):.1f} us; "
+        f"without derivatives compiled {best_us(lambda: fused(q, dq, ref, u, False), 3000):.1f} us"
+    )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=60)
-    ap.add_argument("--no-kernels", action="store_true", help="numpy path instead of the compiled kernels")
+    ap.add_argument(
+        "--no-kernels", action="store_true", help="numpy path instead of the compiled kernels"
+    )
     args = ap.parse_args()
     if args.no_kernels:
         os.environ["NMPC_NO_NUMBA"] = "1"
@@ -74,7 +85,10 @@ def main() -> None:
     for Np, Nc in [(5, 1), (5, 2), (10, 1), (10, 2)]:
         rng = np.random.default_rng(0)
         pred = _random_predictor(wf.Ts, rng)
-        states = [(k * wf.Ts, q + rng.normal(0, 0.03, 4), rng.normal(0, 0.05, 4)) for k in range(args.steps)]
+        states = [
+            (k * wf.Ts, q + rng.normal(0, 0.03, 4), rng.normal(0, 0.05, 4))
+            for k in range(args.steps)
+        ]
         out = {}
         for solver in ("sqp", "slsqp"):
             cfg = wf.controller.model_copy(update={"solver": solver, "Np": Np, "Nc": Nc})
@@ -86,14 +100,18 @@ def main() -> None:
                 costs.append(r.cost)
                 its.append(r.iterations)
             out[solver] = np.array(times), np.array(costs)
-            print(f"Np={Np:2d} Nc={Nc} {solver:6s} median {1e3 * np.median(times):7.2f} ms  "
-                  f"p99 {1e3 * np.percentile(times, 99):7.2f} ms  mean iterations {np.mean(its):5.1f}  "
-                  f"fallbacks {ctrl.fallbacks}")
+            print(
+                f"Np={Np:2d} Nc={Nc} {solver:6s} median {1e3 * np.median(times):7.2f} ms  "
+                f"p99 {1e3 * np.percentile(times, 99):7.2f} ms  mean iterations {np.mean(its):5.1f}  "
+                f"fallbacks {ctrl.fallbacks}"
+            )
         (ta, fa), (tb, fb) = out["sqp"], out["slsqp"]
         d = (fa - fb) / (np.abs(fb) + 1e-3)
-        print(f"Np={Np:2d} Nc={Nc} SLSQP/SQP time: median {np.median(tb) / np.median(ta):.2f}x, "
-              f"p99 {np.percentile(tb, 99) / np.percentile(ta, 99):.2f}x; cost: same {int(np.sum(np.abs(d) <= 1e-6))}, "
-              f"SQP lower {int(np.sum(d < -1e-6))}, SQP higher {int(np.sum(d > 1e-6))} of {len(d)}")
+        print(
+            f"Np={Np:2d} Nc={Nc} SLSQP/SQP time: median {np.median(tb) / np.median(ta):.2f}x, "
+            f"p99 {np.percentile(tb, 99) / np.percentile(ta, 99):.2f}x; cost: same {int(np.sum(np.abs(d) <= 1e-6))}, "
+            f"SQP lower {int(np.sum(d < -1e-6))}, SQP higher {int(np.sum(d > 1e-6))} of {len(d)}"
+        )
 
 
 if __name__ == "__main__":

@@ -16,7 +16,9 @@ from pathlib import Path
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--workflow", default="paper")
     ap.add_argument("--out", type=Path, help="output directory (default: a temporary one)")
     args = ap.parse_args()
@@ -38,7 +40,9 @@ def main() -> None:
     for name, art in sorted(manifest["artefacts"].items(), key=lambda kv: kv[1]["created"]):
         print(f"  {name:28s} {art['wall_s']:8.2f} s")
     print(f"cold: {t_cold:8.2f} s")
-    print(f"warm: {t_warm:8.2f} s   (stages run: {len(warm.ran)}; cold/warm = {t_cold / t_warm:.0f}x)")
+    print(
+        f"warm: {t_warm:8.2f} s   (stages run: {len(warm.ran)}; cold/warm = {t_cold / t_warm:.0f}x)"
+    )
     failed = [c.describe() for c in cold.checks if not c.passed]
     print("checks:", "all passed" if not failed else "; ".join(failed))
     if warm.ran:

@@ -16,6 +16,7 @@ import statistics
 import time
 
 import numpy as np
+
 from nmpc.plant_fmu.plant import Plant
 
 Q0 = [0.2, 0.5, -0.7, 0.4]
@@ -75,8 +76,10 @@ def main() -> None:
         print(f"  Plant.step 0.5 s (500 RK4 sub-steps): {full:8.1f} us")
         print(f"  Plant.step 1 us (1 RK4 sub-step):     {empty:8.1f} us  (fmpy/Python overhead)")
         print(f"  fmi2DoStep 0.5 s alone (ctypes):      {raw:8.1f} us")
-        print(f"  per RK4 sub-step: {raw / 500 * 1e3:.0f} ns; overhead share of a 0.5 s step: "
-              f"{empty / full:.3f}")
+        print(
+            f"  per RK4 sub-step: {raw / 500 * 1e3:.0f} ns; overhead share of a 0.5 s step: "
+            f"{empty / full:.3f}"
+        )
     if args.baseline:
         (f, _, r), (bf, _, br) = med["fmu"], med["baseline"]
         print(f"ratio to baseline: Plant.step 0.5 s {f / bf:.3f}, fmi2DoStep 0.5 s {r / br:.3f}")

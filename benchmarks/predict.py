@@ -45,8 +45,10 @@ def main() -> None:
         return torch.cat([q[0], dq[0]], dim=1)
 
     t_torch = _median_us(lambda: torch.autograd.functional.jacobian(f, Vt), n=300)
-    print(f"rollout_jac Np=5: numpy {t_np:.1f} us, torch autograd {t_torch:.1f} us, "
-          f"ratio {t_torch / t_np:.1f}x (target <= 50 us)")
+    print(
+        f"rollout_jac Np=5: numpy {t_np:.1f} us, torch autograd {t_torch:.1f} us, "
+        f"ratio {t_torch / t_np:.1f}x (target <= 50 us)"
+    )
 
     cfg = OnlineConfig()
     L = OnlineLearner(m, cfg)
@@ -71,14 +73,16 @@ def main() -> None:
             loss = ((m.forward_norm(xw) - tw) ** 2).mean()
             grads = torch.autograd.grad(loss, params)
             with torch.no_grad():
-                for p, g in zip(params, grads):
+                for p, g in zip(params, grads, strict=True):
                     p -= cfg.learning_rate * g
         with torch.no_grad():
-            ((m.forward_norm(xw) - tw) ** 2).mean() < l0
+            return bool(((m.forward_norm(xw) - tw) ** 2).mean() < l0)  # the guard's test
 
     t_upd_torch = _median_us(upd_torch, n=500)
-    print(f"online update (window {cfg.window}, {cfg.steps_per_update} steps): numpy {t_upd:.1f} us, "
-          f"torch autograd {t_upd_torch:.1f} us, ratio {t_upd_torch / t_upd:.1f}x (target <= 500 us)")
+    print(
+        f"online update (window {cfg.window}, {cfg.steps_per_update} steps): numpy {t_upd:.1f} us, "
+        f"torch autograd {t_upd_torch:.1f} us, ratio {t_upd_torch / t_upd:.1f}x (target <= 500 us)"
+    )
 
     from nmpc.workflows import builtin_workflow
 
@@ -91,8 +95,10 @@ def main() -> None:
         Lp.update(d[:, 0], d[:, 1], d[:, 2] * 20, d[:, 3], d[:, 4])
 
     t_paper = _median_us(upd_paper, n=2000)
-    print(f"online update, paper.toml [online] (method {paper.method}, layers {paper.layers}, "
-          f"window {paper.window}): {t_paper:.1f} us ({t_paper / t_upd:.2f} of the default; target <= 500 us)")
+    print(
+        f"online update, paper.toml [online] (method {paper.method}, layers {paper.layers}, "
+        f"window {paper.window}): {t_paper:.1f} us ({t_paper / t_upd:.2f} of the default; target <= 500 us)"
+    )
 
 
 if __name__ == "__main__":

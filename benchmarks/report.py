@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from nmpc.data.runlog import RunWriter, read_run
 from nmpc.report import compute_metrics, make_report
 from nmpc.workflows.schema import builtin_workflow

@@ -28,10 +28,12 @@ def main() -> None:
     ap.add_argument("--optimizer", default="lm", choices=["lm", "adam", "lbfgs"])
     args = ap.parse_args()
     wf = builtin_workflow("paper")
-    wf = wf.model_copy(update={
-        "collect": wf.collect.model_copy(update={"episodes": 80, "steps_per_episode": 250}),
-        "train": wf.train.model_copy(update={"optimizer": args.optimizer}),
-    })
+    wf = wf.model_copy(
+        update={
+            "collect": wf.collect.model_copy(update={"episodes": 80, "steps_per_episode": 250}),
+            "train": wf.train.model_copy(update={"optimizer": args.optimizer}),
+        }
+    )
     with tempfile.TemporaryDirectory() as tmp:
         ds = collect(wf, Path(tmp) / "d.parquet", quiet=True)
         t0 = time.perf_counter()
@@ -39,8 +41,10 @@ def main() -> None:
         wall = time.perf_counter() - t0
         meta = read_model_meta(out)
     h = meta["history"]
-    print(f"optimizer {args.optimizer}: {meta['dataset']['rows']} samples, train wall time {wall:.1f} s "
-          f"(target <= 30 s), {h['epochs']} epochs")
+    print(
+        f"optimizer {args.optimizer}: {meta['dataset']['rows']} samples, train wall time {wall:.1f} s "
+        f"(target <= 30 s), {h['epochs']} epochs"
+    )
     for key in ("one_step_rmse", "5_step_rmse"):
         for name, v in meta["metrics"][key].items():
             print(f"  {key:14s} {name:8s} [deg] " + " ".join(f"{x:8.3f}" for x in np.degrees(v)))

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+
 from nmpc.cli._common import console, handle_errors
 
 __all__ = ["register"]
@@ -12,15 +13,24 @@ __all__ = ["register"]
 
 @handle_errors
 def _collect(
-    workflow: str = typer.Argument(..., metavar="WORKFLOW.toml",
-                                   help="Workflow file (or a built-in name: paper, fast, smoke)."),
-    out: Path | None = typer.Option(None, "--out", "-o",
-                                       help="Dataset to write [default: data/datasets/NAME.parquet]."),
-    seed: int | None = typer.Option(None, "--seed", min=0, help="Seed [default: the workflow's seed]."),
+    workflow: str = typer.Argument(
+        ..., metavar="WORKFLOW.toml", help="Workflow file (or a built-in name: paper, fast, smoke)."
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="Dataset to write [default: data/datasets/NAME.parquet]."
+    ),
+    seed: int | None = typer.Option(
+        None, "--seed", min=0, help="Seed [default: the workflow's seed]."
+    ),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing dataset."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, no summary."),
-    workers: int = typer.Option(1, "--workers", "-j", min=1,
-                                help="Processes running episodes in parallel (same data for any value)."),
+    workers: int = typer.Option(
+        1,
+        "--workers",
+        "-j",
+        min=1,
+        help="Processes running episodes in parallel (same data for any value).",
+    ),
 ) -> None:
     """Run the plant under the excitation policy and write a Parquet dataset."""
     from nmpc.data.collect import collect

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+
 from nmpc.cli._common import console, err_console, handle_errors
 
 __all__ = ["app"]
@@ -23,7 +24,9 @@ def _default_fmu(fmu: Path | None) -> Path:
 @app.command("build")
 @handle_errors
 def _build(
-    out: Path | None = typer.Option(None, "--out", "-o", help="Directory for NmpcArm.fmu [default: the cache]."),
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="Directory for NmpcArm.fmu [default: the cache]."
+    ),
     force: bool = typer.Option(False, "--force", help="Rebuild / overwrite an existing FMU."),
 ) -> None:
     """Compile the plant FMU; the last line printed is the path of the .fmu file."""
@@ -39,8 +42,9 @@ def _info(
     fmu: Path | None = typer.Argument(None, help="FMU file [default: the cached build]."),
 ) -> None:
     """List the FMU's variables: name, causality, variability, start, unit."""
-    from nmpc.plant_fmu.info import fmu_variables
     from rich.table import Table
+
+    from nmpc.plant_fmu.info import fmu_variables
 
     path = _default_fmu(fmu)
     table = Table(title=str(path))
@@ -67,5 +71,3 @@ def _validate(
         err_console.print(f"{path}: {len(problems)} problem(s)", markup=False, highlight=False)
         raise typer.Exit(1)
     console.print(f"{path}: no problems found", markup=False, highlight=False)
-
-

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.markup import escape
@@ -14,13 +13,22 @@ from nmpc.cli._common import console, handle_errors
 
 @handle_errors
 def pipeline(
-    workflow: Optional[Path] = typer.Argument(
-        None, help="Workflow TOML (or a built-in name: paper, fast, smoke); default: the paper workflow."
+    workflow: Path | None = typer.Argument(
+        None,
+        help="Workflow TOML (or a built-in name: paper, fast, smoke); default: the paper workflow.",
     ),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output directory [default: data/pipeline/NAME]."),
-    only: Optional[str] = typer.Option(None, "--only", help="Comma-separated stages to run: collect,train,simulate,report."),
-    force: bool = typer.Option(False, "--force", help="Re-run the selected stages even when up to date."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of every stage [default: the workflow's]."),
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="Output directory [default: data/pipeline/NAME]."
+    ),
+    only: str | None = typer.Option(
+        None, "--only", help="Comma-separated stages to run: collect,train,simulate,report."
+    ),
+    force: bool = typer.Option(
+        False, "--force", help="Re-run the selected stages even when up to date."
+    ),
+    seed: int | None = typer.Option(
+        None, "--seed", help="Seed of every stage [default: the workflow's]."
+    ),
     json_out: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
@@ -33,7 +41,9 @@ def pipeline(
     out_dir = out if out is not None else Path("data") / "pipeline" / wf.name
     stages = [s.strip() for s in only.split(",") if s.strip()] if only else None
     log = (lambda _m: None) if json_out else console.print
-    result = run_pipeline(wf, out_dir, only=stages, force=force, seed=seed, quiet=quiet or json_out, log=log)
+    result = run_pipeline(
+        wf, out_dir, only=stages, force=force, seed=seed, quiet=quiet or json_out, log=log
+    )
     if json_out:
         typer.echo(json.dumps(result.to_dict(), indent=2))
     else:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+
 from nmpc.cli._common import err_console, handle_errors
 
 __all__ = ["register"]

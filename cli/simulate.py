@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -37,12 +36,22 @@ def _summary_table(metrics: dict, title: str):
 
 @handle_errors
 def simulate(
-    workflow: Path = typer.Argument(..., help="Workflow TOML (or a built-in name: paper, fast, smoke)."),
-    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Trained model directory (nmpc train)."),
-    scenario: str = typer.Option("nominal", "--scenario", "-s", help="Scenario name from the workflow."),
-    controller: str = typer.Option("neuro", "--controller", "-c", help="neuro | frozen | oracle | jacobian."),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="MCAP log [default: data/runs/WORKFLOW-SCENARIO-CONTROLLER.mcap]."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed [default: the workflow's]."),
+    workflow: Path = typer.Argument(
+        ..., help="Workflow TOML (or a built-in name: paper, fast, smoke)."
+    ),
+    model: Path | None = typer.Option(
+        None, "--model", "-m", help="Trained model directory (nmpc train)."
+    ),
+    scenario: str = typer.Option(
+        "nominal", "--scenario", "-s", help="Scenario name from the workflow."
+    ),
+    controller: str = typer.Option(
+        "neuro", "--controller", "-c", help="neuro | frozen | oracle | jacobian."
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="MCAP log [default: data/runs/WORKFLOW-SCENARIO-CONTROLLER.mcap]."
+    ),
+    seed: int | None = typer.Option(None, "--seed", help="Seed [default: the workflow's]."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing log."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, no summary."),
 ) -> None:
@@ -70,7 +79,13 @@ def simulate(
         ) as bar:
             task = bar.add_task(f"{scenario}/{controller}", total=wf.scenario(scenario).duration_s)
             path = run(
-                wf, model, scenario, controller, out, seed=seed, force=force,
+                wf,
+                model,
+                scenario,
+                controller,
+                out,
+                seed=seed,
+                force=force,
                 progress=lambda t, _total: bar.update(task, completed=t),
             )
         metrics = compute_metrics(read_run(path))

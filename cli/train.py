@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -14,14 +13,26 @@ __all__ = ["register"]
 
 @handle_errors
 def _train(
-    dataset: Path = typer.Argument(..., metavar="DATASET.parquet", help="Dataset from `nmpc collect`."),
-    config: str = typer.Option("paper", "--config", "-c", metavar="WORKFLOW.toml",
-                               help="Workflow file (or a built-in name) with [model] and [train]."),
-    out: Optional[Path] = typer.Option(None, "--out", "-o",
-                                       help="Model directory to write [default: data/models/NAME]."),
-    seed: Optional[int] = typer.Option(None, "--seed", min=0, help="Seed [default: the workflow's [train] seed]."),
+    dataset: Path = typer.Argument(
+        ..., metavar="DATASET.parquet", help="Dataset from `nmpc collect`."
+    ),
+    config: str = typer.Option(
+        "paper",
+        "--config",
+        "-c",
+        metavar="WORKFLOW.toml",
+        help="Workflow file (or a built-in name) with [model] and [train].",
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="Model directory to write [default: data/models/NAME]."
+    ),
+    seed: int | None = typer.Option(
+        None, "--seed", min=0, help="Seed [default: the workflow's [train] seed]."
+    ),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing model directory."),
-    onnx: bool = typer.Option(False, "--onnx", help="Also export the nets as model.onnx (needs 'onnx')."),
+    onnx: bool = typer.Option(
+        False, "--onnx", help="Also export the nets as model.onnx (needs 'onnx')."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, no summary."),
 ) -> None:
     """Train the prediction model (split by episode, early stopping) and report held-out RMSE."""
@@ -46,7 +57,10 @@ def _train(
         if key not in m:
             continue
         for name, vals in m[key].items():
-            console.print(f"  {label} RMSE {name:>8} [deg]: " + "  ".join(f"{v * 57.29577951308232:8.3f}" for v in vals))
+            console.print(
+                f"  {label} RMSE {name:>8} [deg]: "
+                + "  ".join(f"{v * 57.29577951308232:8.3f}" for v in vals)
+            )
 
 
 def register(app: typer.Typer) -> None:

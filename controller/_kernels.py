@@ -55,7 +55,7 @@ def work_size(Np: int, Nc: int, M: int, nh: int, no: int) -> int:
 
 @njit(cache=True)
 def _take(work, off, n):
-    return work[off:off + n], off + n
+    return work[off : off + n], off + n
 
 
 @njit(cache=True)
@@ -171,8 +171,32 @@ def rollout(q0, dq0, u, waT, wa, wo, bo, A, B, mode, Nc, Ts, Np, jac, q, dq, dq_
 
 
 @njit(cache=True)
-def evaluate(q0, dq0, u, ref, waT, wa, wo, bo, A, B, mode, Nc, cst, geo, jac, q, dq, g, DP_out, DO_out, grad, hess, G,
-             work):
+def evaluate(
+    q0,
+    dq0,
+    u,
+    ref,
+    waT,
+    wa,
+    wo,
+    bo,
+    A,
+    B,
+    mode,
+    Nc,
+    cst,
+    geo,
+    jac,
+    q,
+    dq,
+    g,
+    DP_out,
+    DO_out,
+    grad,
+    hess,
+    G,
+    work,
+):
     """Rollout + cost + constraints (+ gradient, Gauss-Newton Hessian, constraint Jacobian
     with ``jac``) at ``u``; fills the output arrays and returns the cost ``f``."""
     Np = ref.shape[0]
@@ -370,8 +394,11 @@ def evaluate(q0, dq0, u, ref, waT, wa, wo, bo, A, B, mode, Nc, cst, geo, jac, q,
                         pa1 = Pu[j, sg, 1, col]
                         pa2 = Pu[j, sg, 2, col]
                         X = m0 * pa0 + m1 * pa1 + m2 * pa2
-                        Y = (tm0 * (Pu[j, sg + 1, 0, col] - pa0) + tm1 * (Pu[j, sg + 1, 1, col] - pa1)
-                             + tm2 * (Pu[j, sg + 1, 2, col] - pa2))
+                        Y = (
+                            tm0 * (Pu[j, sg + 1, 0, col] - pa0)
+                            + tm1 * (Pu[j, sg + 1, 1, col] - pa1)
+                            + tm2 * (Pu[j, sg + 1, 2, col] - pa2)
+                        )
                         ddc = -(X + Y)
                         dDO[col] += wsm * ddc
                         if hard:

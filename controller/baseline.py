@@ -60,6 +60,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
 from nmpc import NmpcError
 from nmpc.controller.geometry import (
     Arm,
@@ -71,7 +72,13 @@ from nmpc.controller.geometry import (
     link_points_jac,
 )
 
-__all__ = ["BaselineGains", "BaselineResult", "JacobianController", "clearance_potential", "damped_pinv"]
+__all__ = [
+    "BaselineGains",
+    "BaselineResult",
+    "JacobianController",
+    "clearance_potential",
+    "damped_pinv",
+]
 
 
 @dataclass(frozen=True)
@@ -88,7 +95,9 @@ class BaselineGains:
     null_speed_max: float = 1.0  # cap on the null-space joint speed [rad/s]
     kp: float = 0.0  # joint-level proportional gain on the velocity error [-]
     ki: float = 1.0  # joint-level integral gain per step on the velocity error [-]
-    end_velocity: bool = True  # velocity error from the measured dq at the end of the period (else the mean)
+    end_velocity: bool = (
+        True  # velocity error from the measured dq at the end of the period (else the mean)
+    )
     adapt_gravity: bool = True  # adaptive gravity compensation (masses by recursive least squares)
     forgetting: float = 0.98  # RLS forgetting factor per step [-], (0, 1]
     mass_prior_kg: float = 10.0  # prior std of the estimated masses [kg]
@@ -100,7 +109,17 @@ class BaselineGains:
             raise NmpcError("baseline forgetting must be in (0, 1]")
         if self.newton_iters < 1:
             raise NmpcError("baseline newton_iters must be >= 1")
-        for name in ("max_correction_m", "w_threshold", "lam_max", "d_act", "k_null", "null_speed_max", "kp", "ki", "mass_prior_kg"):
+        for name in (
+            "max_correction_m",
+            "w_threshold",
+            "lam_max",
+            "d_act",
+            "k_null",
+            "null_speed_max",
+            "kp",
+            "ki",
+            "mass_prior_kg",
+        ):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0.0):
                 raise NmpcError(f"baseline {name} must be finite and >= 0")
@@ -199,7 +218,9 @@ class JacobianController:
         """``Y`` (4, 4) [V/kg]: load voltage of each joint per kg at the centres of links 2-4 and the tip."""
         _, J = link_points_jac(np.asarray(q, dtype=float), self.arm)
         dz = J[:, 2, :]  # (4 points, 4 joints): d z / d q of shoulder, elbow, wrist, tip
-        bodies = np.stack([0.5 * (dz[0] + dz[1]), 0.5 * (dz[1] + dz[2]), 0.5 * (dz[2] + dz[3]), dz[3]], axis=1)
+        bodies = np.stack(
+            [0.5 * (dz[0] + dz[1]), 0.5 * (dz[1] + dz[2]), 0.5 * (dz[2] + dz[3]), dz[3]], axis=1
+        )
         return self._Vg_per_Nm * self._g * bodies
 
     def load_voltage(self, q: np.ndarray) -> np.ndarray:
@@ -282,7 +303,11 @@ class JacobianController:
                 self._update_masses(q, y_load - self._I)
                 model = self.gravity_regressor(q) @ self.theta
             I_new = self._I + g.ki * (y_load - model - self._I)
-        V_g = self.gravity_regressor(q + 0.5 * dq_cmd * self.Ts) @ self.theta if g.adapt_gravity else np.zeros(4)
+        V_g = (
+            self.gravity_regressor(q + 0.5 * dq_cmd * self.Ts) @ self.theta
+            if g.adapt_gravity
+            else np.zeros(4)
+        )
         V_raw = self.Kv * dq_cmd + V_g + g.kp * self.Kv * e + I_new
         V = np.clip(V_raw, -self.V_max, self.V_max)
         # Anti-windup: the integral moves only on joints that are not driven into saturation.
@@ -291,12 +316,26 @@ class JacobianController:
         self._V_prev = V.copy()
         self._dq_cmd_prev = dq_cmd.copy()
 
-        dp = float(np.linalg.norm(end_effector(q + dq_cmd * self.Ts, self.arm) - np.asarray(self._ref(t + self.Ts))))
-        cost = self._Q * (np.exp(dp) - np.exp(self._dp_min)) / (np.exp(self._dp_max) - np.exp(self._dp_min))
+        dp = float(
+            np.linalg.norm(
+                end_effector(q + dq_cmd * self.Ts, self.arm) - np.asarray(self._ref(t + self.Ts))
+            )
+        )
+        cost = (
+            self._Q
+            * (np.exp(dp) - np.exp(self._dp_min))
+            / (np.exp(self._dp_max) - np.exp(self._dp_min))
+        )
         return BaselineResult(
-            V=V, cost=float(cost), status="ok", iterations=g.newton_iters,
-            solve_time_s=time.perf_counter() - t0, predicted_q=None,
-            dq_cmd=dq_cmd, dq_null=d_null, aim=aim,
+            V=V,
+            cost=float(cost),
+            status="ok",
+            iterations=g.newton_iters,
+            solve_time_s=time.perf_counter() - t0,
+            predicted_q=None,
+            dq_cmd=dq_cmd,
+            dq_null=d_null,
+            aim=aim,
         )
 
     def min_clearance(self, q: np.ndarray) -> float:

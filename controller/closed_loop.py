@@ -21,7 +21,14 @@ import numpy as np
 from nmpc import NmpcError, __version__
 from nmpc.workflows.schema import CONTROLLERS, Workflow
 
-__all__ = ["ClosedLoopController", "check_task", "preflight", "make_controller", "simulate", "start_posture"]
+__all__ = [
+    "ClosedLoopController",
+    "check_task",
+    "preflight",
+    "make_controller",
+    "simulate",
+    "start_posture",
+]
 
 _MODEL_FREE = ("oracle", "jacobian")
 
@@ -34,7 +41,9 @@ class ClosedLoopController:
     ``solve_time_s`` and ``predicted_q`` (one-step prediction of q(k+1), or None).
     """
 
-    def __init__(self, nmpc: Any, learner: Any = None, plant_sync: Callable[[], None] | None = None):
+    def __init__(
+        self, nmpc: Any, learner: Any = None, plant_sync: Callable[[], None] | None = None
+    ):
         self.nmpc = nmpc
         self.learner = learner
         self._sync = plant_sync
@@ -95,7 +104,9 @@ def make_controller(
     from nmpc.data.artefact import sha256_dir
 
     path = PolylinePath.from_config(wf.path)
-    arm = Arm.from_config(wf.plant, wf.controller.link_radius)  # the controller knows the kinematics
+    arm = Arm.from_config(
+        wf.plant, wf.controller.link_radius
+    )  # the controller knows the kinematics
     if kind == "jacobian":
         from nmpc.controller.baseline import JacobianController
 
@@ -104,8 +115,11 @@ def make_controller(
         from nmpc.controller.predictors import OraclePredictor
 
         oracle = OraclePredictor(
-            plant.fmu_path, wf.Ts, params=wf.plant.fmu_parameters(),
-            solver_step=wf.plant.solver_step, V_max=wf.controller.V_max,
+            plant.fmu_path,
+            wf.Ts,
+            params=wf.plant.fmu_parameters(),
+            solver_step=wf.plant.solver_step,
+            V_max=wf.controller.V_max,
         )
         # the joint bounds mark where a learned model is valid; the true plant is valid
         # everywhere, and bounding its exact (held-voltage) predictions makes the problem
@@ -147,8 +161,12 @@ def _replay_data(wf: Workflow, model_dir: Path) -> Any:
 
 
 def preflight(
-    wf: Workflow, model_dir: str | Path | None, scenario: str, controller: str,
-    out: str | Path, force: bool = False,
+    wf: Workflow,
+    model_dir: str | Path | None,
+    scenario: str,
+    controller: str,
+    out: str | Path,
+    force: bool = False,
 ) -> np.ndarray:
     """Every check that can fail before a run, in one place; returns the start posture [rad].
 
@@ -216,10 +234,14 @@ def simulate(
 
     # the loop's linear algebra is on 4-40 element arrays: BLAS threads only add
     # synchronisation (SLSQP ran 10-40x slower with them on a loaded 2-core machine)
-    with threadpool_limits(limits=1, user_api="blas"), \
-            Plant(params=wf.plant.fmu_parameters(), solver_step=wf.plant.solver_step) as plant:
+    with (
+        threadpool_limits(limits=1, user_api="blas"),
+        Plant(params=wf.plant.fmu_parameters(), solver_step=wf.plant.solver_step) as plant,
+    ):
         meas = plant.reset(q0, np.zeros(4))
-        ctrl, model_sha = make_controller(controller, wf, Path(model_dir) if model_dir else None, plant, seed)
+        ctrl, model_sha = make_controller(
+            controller, wf, Path(model_dir) if model_dir else None, plant, seed
+        )
         ctrl.reset(meas.q, meas.dq)
         metadata = {
             "workflow": wf.to_json(),
@@ -264,16 +286,32 @@ def simulate(
                 res = ctrl.step(t, q, dq)
                 V = np.asarray(res.V, dtype=float)
                 if getattr(res, "fallback", res.status != "ok"):
-                        log.event(t, "solver_fallback", {"status": str(res.status),
-                                                     "solver_status": str(getattr(res, "solver_status", ""))})
+                    log.event(
+                        t,
+                        "solver_fallback",
+                        {
+                            "status": str(res.status),
+                            "solver_status": str(getattr(res, "solver_status", "")),
+                        },
+                    )
                 ref = ref_path.reference(t)
-                log.reference(t, ref, float(np.linalg.norm(meas.ee - ref)), float(ref_path.distance(meas.ee)))
+                log.reference(
+                    t, ref, float(np.linalg.norm(meas.ee - ref)), float(ref_path.distance(meas.ee))
+                )
                 for i in range(n_sub):
                     meas = plant.step(V, t + (i + 1) * dt_sub - meas.t)
                     _apply_events(meas.t)
                     _log_plant(meas)
                 learn_s = ctrl.observe(q, dq, V, meas.q, meas.dq)
-                log.control(t, V, float(res.cost), str(res.status), int(res.iterations), float(res.solve_time_s), learn_s)
+                log.control(
+                    t,
+                    V,
+                    float(res.cost),
+                    str(res.status),
+                    int(res.iterations),
+                    float(res.solve_time_s),
+                    learn_s,
+                )
                 if res.predicted_q is not None:
                     log.model_error(t + Ts, np.asarray(res.predicted_q), meas.q)
                 if progress is not None:
@@ -281,5 +319,7 @@ def simulate(
                 if not np.all(np.isfinite(meas.q)):
                     raise NmpcError(f"plant state became non-finite at t = {meas.t:.3f} s")
             ref = ref_path.reference(meas.t)
-            log.reference(meas.t, ref, float(np.linalg.norm(meas.ee - ref)), float(ref_path.distance(meas.ee)))
+            log.reference(
+                meas.t, ref, float(np.linalg.norm(meas.ee - ref)), float(ref_path.distance(meas.ee))
+            )
     return out

@@ -92,7 +92,10 @@ class NmpcCost:
         qmin, qmax = getattr(cfg, "q_min_deg", None), getattr(cfg, "q_max_deg", None)
         self._q_lim = None
         if qmin is not None and qmax is not None:
-            self._q_lim = (np.radians(np.asarray(qmin, dtype=float)), np.radians(np.asarray(qmax, dtype=float)))
+            self._q_lim = (
+                np.radians(np.asarray(qmin, dtype=float)),
+                np.radians(np.asarray(qmax, dtype=float)),
+            )
 
         self._fused_ws: dict[tuple[int, ...], tuple] = {}  # scratch of fused() per shape
 
@@ -116,11 +119,29 @@ class NmpcCost:
         Ts = float(predictor.Ts)
         consts = self._fused_ws.get(("consts", Ts))
         if consts is None:
-            cst = np.array([Ts, self._cP, self._eP0, self._cR, self._eO0, self._delta2, self._kappa, self._dq_max,
-                            self._dmin, float(self._hard), float(self._q_lim is not None)])
+            cst = np.array(
+                [
+                    Ts,
+                    self._cP,
+                    self._eP0,
+                    self._cR,
+                    self._eO0,
+                    self._delta2,
+                    self._kappa,
+                    self._dq_max,
+                    self._dmin,
+                    float(self._hard),
+                    float(self._q_lim is not None),
+                ]
+            )
             q_lo, q_hi = self._q_lim if self._q_lim is not None else (np.zeros(4), np.zeros(4))
-            geo = np.concatenate([self._L, self._inv_L2, q_lo, q_hi, self._centers.reshape(-1), self._rr])
-            consts = self._fused_ws[("consts", Ts)] = (cst, np.ascontiguousarray(geo, dtype=np.float64))
+            geo = np.concatenate(
+                [self._L, self._inv_L2, q_lo, q_hi, self._centers.reshape(-1), self._rr]
+            )
+            consts = self._fused_ws[("consts", Ts)] = (
+                cst,
+                np.ascontiguousarray(geo, dtype=np.float64),
+            )
         cst, geo = consts
         M = len(self.obstacles)
         cache = self._fused_ws
@@ -135,16 +156,45 @@ class NmpcCost:
             ws = cache.get(key)
             if ws is None:
                 nu, ng = 4 * Nc, ng_of(Np)
-                ws = (ng, empty(nu), empty((nu, nu)), empty((ng, nu)), empty(k.work_size(Np, Nc, M, *key[2:])))
+                ws = (
+                    ng,
+                    empty(nu),
+                    empty((nu, nu)),
+                    empty((ng, nu)),
+                    empty(k.work_size(Np, Nc, M, *key[2:])),
+                )
                 cache[key] = ws
             ng, grad, hess, G, work = ws
             q, dq, g, DP, DO = empty((Np, 4)), empty((Np, 4)), empty(ng), empty(Np), empty(Np)
             if jac:
                 nu = 4 * Nc
                 grad, hess, G = empty(nu), empty((nu, nu)), empty((ng, nu))
-            f = k.evaluate(contig(q0, dtype=np.float64), contig(dq0, dtype=np.float64), contig(u, dtype=np.float64),
-                           contig(ref, dtype=np.float64), waT, wa, wo, bo, A, B, mode, Nc, cst, geo, jac, q, dq, g, DP,
-                           DO, grad, hess, G, work)
+            f = k.evaluate(
+                contig(q0, dtype=np.float64),
+                contig(dq0, dtype=np.float64),
+                contig(u, dtype=np.float64),
+                contig(ref, dtype=np.float64),
+                waT,
+                wa,
+                wo,
+                bo,
+                A,
+                B,
+                mode,
+                Nc,
+                cst,
+                geo,
+                jac,
+                q,
+                dq,
+                g,
+                DP,
+                DO,
+                grad,
+                hess,
+                G,
+                work,
+            )
             out = CostEval(f=f, g=g, D_P=DP, D_O=DO)
             if jac:
                 out.grad, out.hess, out.jac_g = grad, hess, G

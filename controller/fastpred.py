@@ -48,6 +48,7 @@ def _kernels() -> ModuleType | None:
             _KERNELS = k
     return _KERNELS  # type: ignore[return-value]
 
+
 N_JOINTS = 4
 N_INPUTS = 9
 INPUT_LAYOUT = ("V_i", "q1", "q2", "q3", "q4", "dq1", "dq2", "dq3", "dq4")
@@ -92,25 +93,30 @@ class NetParams:
     @property
     def n_params(self) -> int:
         """Parameters per net."""
-        return int(sum(w.shape[1] * w.shape[2] + b.shape[1] for w, b in zip(self.weights, self.biases)))
+        return int(
+            sum(
+                w.shape[1] * w.shape[2] + b.shape[1]
+                for w, b in zip(self.weights, self.biases, strict=True)
+            )
+        )
 
     # -- parameter vector ------------------------------------------------------
     def flat(self) -> np.ndarray:
         """(4, P) parameters per net: ``[W1, b1, W2, b2, ...]`` row-major (torch order)."""
         parts = []
-        for w, b in zip(self.weights, self.biases):
+        for w, b in zip(self.weights, self.biases, strict=True):
             parts += [w.reshape(N_JOINTS, -1), b]
         return np.concatenate(parts, axis=1)
 
-    def with_flat(self, theta: np.ndarray) -> "NetParams":
+    def with_flat(self, theta: np.ndarray) -> NetParams:
         """A copy with the parameters ``theta`` (4, P)."""
         theta = np.asarray(theta, dtype=np.float64)
         ws, bs, o = [], [], 0
-        for w, b in zip(self.weights, self.biases):
+        for w, b in zip(self.weights, self.biases, strict=True):
             n = w.shape[1] * w.shape[2]
-            ws.append(theta[:, o:o + n].reshape(w.shape).copy())
+            ws.append(theta[:, o : o + n].reshape(w.shape).copy())
             o += n
-            bs.append(theta[:, o:o + b.shape[1]].copy())
+            bs.append(theta[:, o : o + b.shape[1]].copy())
             o += b.shape[1]
         return replace(self, weights=tuple(ws), biases=tuple(bs))
 
@@ -125,18 +131,21 @@ class NetParams:
         x[:, :, 5:9] = dq[None]
         return (x - self.x_mean[:, None, :]) / self.x_std[:, None, :]
 
-    def raw_targets(self, q: np.ndarray, dq: np.ndarray, q_next: np.ndarray,
-                    dq_next: np.ndarray) -> np.ndarray:
+    def raw_targets(
+        self, q: np.ndarray, dq: np.ndarray, q_next: np.ndarray, dq_next: np.ndarray
+    ) -> np.ndarray:
         """Physical targets (4, N, n_out) for samples (N, 4)."""
-        q, dq, q_next, dq_next = (np.atleast_2d(np.asarray(a, dtype=np.float64))
-                                  for a in (q, dq, q_next, dq_next))
+        q, dq, q_next, dq_next = (
+            np.atleast_2d(np.asarray(a, dtype=np.float64)) for a in (q, dq, q_next, dq_next)
+        )
         cols = [q_next - q if self.increment else q_next]
         if self.predict_velocity:
             cols.append(dq_next - dq if self.increment else dq_next)
         return np.stack(cols, axis=-1).transpose(1, 0, 2)
 
-    def targets(self, q: np.ndarray, dq: np.ndarray, q_next: np.ndarray,
-                dq_next: np.ndarray) -> np.ndarray:
+    def targets(
+        self, q: np.ndarray, dq: np.ndarray, q_next: np.ndarray, dq_next: np.ndarray
+    ) -> np.ndarray:
         """Normalised targets (4, N, n_out)."""
         t = self.raw_targets(q, dq, q_next, dq_next)
         return (t - self.y_mean[:, None, :]) / self.y_std[:, None, :]
@@ -150,7 +159,7 @@ class NetParams:
         acts = [x]
         a = x
         last = len(self.weights) - 1
-        for li, (w, b) in enumerate(zip(self.weights, self.biases)):
+        for li, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             a = a @ w.transpose(0, 2, 1) + b[:, None, :]
             if li < last:
                 a = np.tanh(a)
@@ -181,7 +190,7 @@ class NetParams:
         e = a - t
         n = e.shape[1] * e.shape[2]
         loss = (e * e).sum(axis=(1, 2)) / n
-        delta = e * (2.0 / n)                                  # (4, N, out)
+        delta = e * (2.0 / n)  # (4, N, out)
         blocks: list[np.ndarray] = []
         for li in range(last, -1, -1):
             blocks.append(delta.sum(axis=1))
@@ -190,7 +199,9 @@ class NetParams:
                 delta = (delta @ self.weights[li]) * (1.0 - acts[li] ** 2)
         return loss, np.concatenate(blocks[::-1], axis=1)
 
-    def predict(self, q: np.ndarray, dq: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def predict(
+        self, q: np.ndarray, dq: np.ndarray, V: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """One step in physical units: (N, 4) -> q_next, dq_next (N, 4)."""
         q = np.atleast_2d(np.asarray(q, dtype=np.float64))
         dq = np.atleast_2d(np.asarray(dq, dtype=np.float64))
@@ -208,7 +219,7 @@ def _block_diag(w: np.ndarray) -> np.ndarray:
     nj, o, i = w.shape
     out = np.zeros((nj * o, nj * i))
     for j in range(nj):
-        out[j * o:(j + 1) * o, j * i:(j + 1) * i] = w[j]
+        out[j * o : (j + 1) * o, j * i : (j + 1) * i] = w[j]
     return out
 
 
@@ -247,11 +258,11 @@ class FastPredictor:
         """Use new weights (folds the normalisation again; a few microseconds)."""
         self._p = p
         nj = N_JOINTS
-        w1 = p.weights[0] / p.x_std[:, None, :]                      # physical inputs
+        w1 = p.weights[0] / p.x_std[:, None, :]  # physical inputs
         b1 = p.biases[0] - np.einsum("ihk,ik->ih", w1, p.x_mean)
         h = w1.shape[1]
         vel = p.predict_velocity
-        d_scale = 1.0 if vel else 1.0 / p.Ts                          # d -> dq
+        d_scale = 1.0 if vel else 1.0 / p.Ts  # d -> dq
         wa = np.zeros((nj * h, 13))
         for i in range(nj):
             rows = slice(i * h, (i + 1) * h)
@@ -260,9 +271,12 @@ class FastPredictor:
             wa[rows, 8 + i] = w1[i, :, 0]
             wa[rows, 12] = b1[i]
         self._wa = wa
-        self._hidden = [(_block_diag(w), b.reshape(-1)) for w, b in zip(p.weights[1:-1], p.biases[1:-1])]
-        wo = p.weights[-1] * p.y_std[:, :, None]                      # (4, O, H)
-        bo = p.biases[-1] * p.y_std + p.y_mean                         # (4, O)
+        self._hidden = [
+            (_block_diag(w), b.reshape(-1))
+            for w, b in zip(p.weights[1:-1], p.biases[1:-1], strict=True)
+        ]
+        wo = p.weights[-1] * p.y_std[:, :, None]  # (4, O, H)
+        bo = p.biases[-1] * p.y_std + p.y_mean  # (4, O)
         no = p.n_out
         # output rows ordered [q-part of joints 1..4, dq-part of joints 1..4]
         wo_bd = np.zeros((no * nj, wo.shape[2] * nj))
@@ -270,7 +284,7 @@ class FastPredictor:
         hl = wo.shape[2]
         for i in range(nj):
             for o in range(no):
-                wo_bd[o * nj + i, i * hl:(i + 1) * hl] = wo[i, o]
+                wo_bd[o * nj + i, i * hl : (i + 1) * hl] = wo[i, o]
                 bo_v[o * nj + i] = bo[i, o]
         self._wo, self._bo = wo_bd, bo_v
         # next internal state s' = A s + B y
@@ -292,12 +306,20 @@ class FastPredictor:
         if len(p.weights) == 2:
             wo_c = np.ascontiguousarray(np.concatenate([wo[:, o] for o in range(no)], axis=0))
             mode = np.array([int(self._simple), int(vel)], dtype=np.int64)
-            self._kernel_params = (np.ascontiguousarray(wa.T), np.ascontiguousarray(wa), wo_c,
-                                   np.ascontiguousarray(bo_v),
-                                   np.ascontiguousarray(A, dtype=np.float64),
-                                   np.ascontiguousarray(B, dtype=np.float64), mode, float(p.Ts))
+            self._kernel_params = (
+                np.ascontiguousarray(wa.T),
+                np.ascontiguousarray(wa),
+                wo_c,
+                np.ascontiguousarray(bo_v),
+                np.ascontiguousarray(A, dtype=np.float64),
+                np.ascontiguousarray(B, dtype=np.float64),
+                mode,
+                float(p.Ts),
+            )
 
-    def _check(self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _check(
+        self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         V = np.asarray(V, dtype=np.float64)
         if V.ndim != 2 or V.shape[1] != N_JOINTS or V.shape[0] < 1:
             raise NmpcError(f"V must have shape (Np, 4), got {V.shape}")
@@ -325,7 +347,9 @@ class FastPredictor:
         dqn = s[:, 4:] if self._p.predict_velocity else s[:, 4:] / self._p.Ts
         return qn, dqn
 
-    def rollout(self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def rollout(
+        self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Predicted q (Np, 4) [rad] and dq (Np, 4) [rad/s] at k+1..k+Np for inputs V (Np, 4) [V]."""
         s, V = self._check(q0, dq0, V)
         k = _kernels() if self._kernel_params is not None else None
@@ -333,16 +357,36 @@ class FastPredictor:
             return self._rollout_kernel(k, q0, dq0, V, False)
         return self._rollout_numpy(s, V)
 
-    def _rollout_kernel(self, k: ModuleType, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray, jac: bool):
+    def _rollout_kernel(
+        self, k: ModuleType, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray, jac: bool
+    ):
         waT, wa, wo, bo, A, B, mode, Ts = self._kernel_params  # type: ignore[misc]
         npred = V.shape[0]
         q, dq = np.empty((npred, 4)), np.empty((npred, 4))
         shape = (npred, 4, 4 * npred) if jac else (1, 4, 4 * npred)
         dq_du, ddq_du = np.empty(shape), np.empty(shape)
         work = np.empty(k.work_size(npred, npred, 0, wa.shape[0], wo.shape[0]))
-        k.rollout(np.ascontiguousarray(q0, dtype=np.float64).reshape(4),
-                  np.ascontiguousarray(dq0, dtype=np.float64).reshape(4), np.ascontiguousarray(V).reshape(-1),
-                  waT, wa, wo, bo, A, B, mode, npred, Ts, npred, jac, q, dq, dq_du, ddq_du, work)
+        k.rollout(
+            np.ascontiguousarray(q0, dtype=np.float64).reshape(4),
+            np.ascontiguousarray(dq0, dtype=np.float64).reshape(4),
+            np.ascontiguousarray(V).reshape(-1),
+            waT,
+            wa,
+            wo,
+            bo,
+            A,
+            B,
+            mode,
+            npred,
+            Ts,
+            npred,
+            jac,
+            q,
+            dq,
+            dq_du,
+            ddq_du,
+            work,
+        )
         if not jac:
             return q, dq
         return q, dq, dq_du.reshape(npred, 4, npred, 4), ddq_du.reshape(npred, 4, npred, 4)
@@ -394,7 +438,7 @@ class FastPredictor:
         ncol = 4 * npred + 8
         # T: rows 0:8 d s / d [V_flat, s0]; rows 8:12 d V_j / d [V_flat, s0]
         T = np.zeros((12, ncol))
-        T[0:8, 4 * npred:] = np.eye(8)
+        T[0:8, 4 * npred :] = np.eye(8)
         Sv = np.empty((npred, 8))
         Sj = np.empty((npred, 8, ncol))
         u = np.empty(13)
@@ -407,14 +451,14 @@ class FastPredictor:
             u[:8] = s
             u[8:12] = V[j]
             a = np.tanh(wa @ u)
-            G = (1.0 - a * a)[:, None] * wa12            # d a / d u[:12]
+            G = (1.0 - a * a)[:, None] * wa12  # d a / d u[:12]
             for w, b in self._hidden:
                 a = np.tanh(w @ a + b)
                 G = (1.0 - a * a)[:, None] * (w @ G)
             y = bo + wo @ a
             T[8:12, :] = 0.0
-            T[8:12, 4 * j:4 * j + 4] = eye4
-            Dy = (wo @ G) @ T                            # d y / d [V_flat, s0]
+            T[8:12, 4 * j : 4 * j + 4] = eye4
+            Dy = (wo @ G) @ T  # d y / d [V_flat, s0]
             if simple:
                 s = s.copy()
                 s[:4] += y
@@ -428,12 +472,12 @@ class FastPredictor:
             Sj[j] = T[0:8]
         q, dq = self._out(Sv)
         scale = 1.0 if self._p.predict_velocity else 1.0 / self._p.Ts
-        JV = Sj[:, :, :4 * npred].reshape(npred, 8, npred, 4)
+        JV = Sj[:, :, : 4 * npred].reshape(npred, 8, npred, 4)
         dq_dV = JV[:, :4].copy()
         ddq_dV = JV[:, 4:] * scale
         if not with_state:
             return q, dq, dq_dV, ddq_dV
-        Jx = Sj[:, :, 4 * npred:].copy()              # w.r.t. internal s0 = [q0, d0]
-        ds0 = 1.0 if self._p.predict_velocity else self._p.Ts   # d d0 / d dq0
+        Jx = Sj[:, :, 4 * npred :].copy()  # w.r.t. internal s0 = [q0, d0]
+        ds0 = 1.0 if self._p.predict_velocity else self._p.Ts  # d d0 / d dq0
         Jx[:, :, 4:] *= ds0
         return q, dq, dq_dV, ddq_dV, Jx[:, :4], Jx[:, 4:] * scale

@@ -59,7 +59,7 @@ class Arm:
         return self.l2 + self.l3 + self.l4
 
     @classmethod
-    def from_config(cls, plant: object, link_radius: float) -> "Arm":
+    def from_config(cls, plant: object, link_radius: float) -> Arm:
         """Lengths from a :class:`~nmpc.workflows.schema.PlantConfig` (kinematics only)."""
         return cls(float(plant.l2), float(plant.l3), float(plant.l4), float(link_radius))  # type: ignore[attr-defined]
 
@@ -85,7 +85,7 @@ class Spheres:
         return int(self.radii.shape[0])
 
     @classmethod
-    def from_config(cls, obstacles: Sequence[object]) -> "Spheres":
+    def from_config(cls, obstacles: Sequence[object]) -> Spheres:
         """From the workflow's ``[[obstacles]]`` entries (``center``, ``radius``)."""
         return cls(
             np.array([o.center for o in obstacles], dtype=float).reshape(-1, 3),  # type: ignore[attr-defined]
@@ -192,7 +192,9 @@ def clearances(q: np.ndarray, obstacles: Spheres, arm: Arm = Arm()) -> np.ndarra
     return d
 
 
-def clearances_jac(q: np.ndarray, obstacles: Spheres, arm: Arm = Arm()) -> tuple[np.ndarray, np.ndarray]:
+def clearances_jac(
+    q: np.ndarray, obstacles: Spheres, arm: Arm = Arm()
+) -> tuple[np.ndarray, np.ndarray]:
     """Clearances (..., 3, M) [m] and their gradients d/dq, shape (..., 3, M, 4) [m/rad]."""
     pts, J = link_points_jac(q, arm)
     d, ga, gb = segment_sphere_distance(
@@ -259,11 +261,27 @@ def inverse_kinematics(
             }
         )
     # deterministic multi-start: the given start, then the preference bent at the elbow/wrist
-    starts = [x0] + [qp + np.radians(dv) for dv in ((0, 30, -30, 0), (0, -30, 30, 0), (0, 0, 30, -30),
-                                                    (0, 0, -30, 30), (0, 45, -60, 15), (0, -45, 60, -15))]
+    starts = [x0] + [
+        qp + np.radians(dv)
+        for dv in (
+            (0, 30, -30, 0),
+            (0, -30, 30, 0),
+            (0, 0, 30, -30),
+            (0, 0, -30, 30),
+            (0, 45, -60, 15),
+            (0, -45, 60, -15),
+        )
+    ]
     best: np.ndarray | None = None
     for start in starts:
-        res = minimize(f, start, jac=True, method="SLSQP", constraints=cons, options={"maxiter": 300, "ftol": 1e-12})
+        res = minimize(
+            f,
+            start,
+            jac=True,
+            method="SLSQP",
+            constraints=cons,
+            options={"maxiter": 300, "ftol": 1e-12},
+        )
         q = res.x
         ok = np.linalg.norm(end_effector(q, arm) - tgt) <= max(tol_m, 1e-6)
         if obstacles is not None and len(obstacles) > 0:
@@ -272,7 +290,9 @@ def inverse_kinematics(
             best = q
             break
     if best is None:
-        raise NmpcError(f"no posture found with the end-effector on {tgt.tolist()} (clearance >= {min_clearance_m} m)")
+        raise NmpcError(
+            f"no posture found with the end-effector on {tgt.tolist()} (clearance >= {min_clearance_m} m)"
+        )
     return best
 
 
@@ -291,7 +311,9 @@ class ArmGeometry:
         self.obstacles = obstacles
 
     @classmethod
-    def from_config(cls, plant: object, link_radius: float, obstacles: Sequence[object]) -> "ArmGeometry":
+    def from_config(
+        cls, plant: object, link_radius: float, obstacles: Sequence[object]
+    ) -> ArmGeometry:
         """From ``PlantConfig`` (link lengths), the capsule radius [m] and ``[[obstacles]]``."""
         return cls(Arm.from_config(plant, link_radius), Spheres.from_config(list(obstacles)))
 
@@ -328,7 +350,10 @@ def start_posture(wf: object) -> np.ndarray:
     target = np.asarray(wf.path.waypoints[0], dtype=float)  # type: ignore[attr-defined]
     try:
         return inverse_kinematics(
-            target, _natural_preference(target), geom.arm, geom.obstacles,
+            target,
+            _natural_preference(target),
+            geom.arm,
+            geom.obstacles,
             float(wf.controller.min_clearance) + START_MARGIN_M,  # type: ignore[attr-defined]
         )
     except NmpcError as err:
@@ -357,8 +382,14 @@ def check_task(wf: object, q0: np.ndarray, samples_per_m: float = 200.0) -> None
             )
     path = PolylinePath.from_config(wf.path)  # type: ignore[attr-defined]
     if len(obs):
-        pts = path.point_at(np.linspace(0.0, path.length, max(2, int(path.length * samples_per_m) + 1)))
-        gap = np.linalg.norm(pts[:, None, :] - obs.centers[None], axis=2) - obs.radii - arm.link_radius
+        pts = path.point_at(
+            np.linspace(0.0, path.length, max(2, int(path.length * samples_per_m) + 1))
+        )
+        gap = (
+            np.linalg.norm(pts[:, None, :] - obs.centers[None], axis=2)
+            - obs.radii
+            - arm.link_radius
+        )
         j, m = np.unravel_index(int(np.argmin(gap)), gap.shape)
         if gap[j, m] < dmin:
             raise NmpcError(

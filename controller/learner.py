@@ -70,7 +70,9 @@ class OnlineLearner:
         Always reflects the latest weights.
     """
 
-    def __init__(self, model: Any, cfg: OnlineConfig, replay: Transitions | None = None, seed: int = 0) -> None:
+    def __init__(
+        self, model: Any, cfg: OnlineConfig, replay: Transitions | None = None, seed: int = 0
+    ) -> None:
         p = model if isinstance(model, NetParams) else model.params()
         self.cfg = cfg
         self._p0 = p
@@ -84,8 +86,10 @@ class OnlineLearner:
         self._pos = 0
         self._replay: tuple[np.ndarray, np.ndarray] | None = None
         if replay is not None and cfg.replay > 0 and len(replay) > 0:
-            self._replay = (p.inputs(replay.q, replay.dq, replay.V),
-                            p.targets(replay.q, replay.dq, replay.q_next, replay.dq_next))
+            self._replay = (
+                p.inputs(replay.q, replay.dq, replay.V),
+                p.targets(replay.q, replay.dq, replay.q_next, replay.dq_next),
+            )
         self.n_updates = 0
         self.n_rejected = 0
         self.n_changes = 0
@@ -119,7 +123,9 @@ class OnlineLearner:
         n = self._n
         return self._x[:, :n], self._t[:, :n]
 
-    def _add(self, q: np.ndarray, dq: np.ndarray, V: np.ndarray, q_next: np.ndarray, dq_next: np.ndarray) -> None:
+    def _add(
+        self, q: np.ndarray, dq: np.ndarray, V: np.ndarray, q_next: np.ndarray, dq_next: np.ndarray
+    ) -> None:
         p = self._p
         x = p.inputs(q, dq, V)[:, 0]
         t = p.targets(q, dq, q_next, dq_next)[:, 0]
@@ -130,8 +136,9 @@ class OnlineLearner:
         self._pos = (self._pos + 1) % self.cfg.window
         self._n = min(self._n + 1, self.cfg.window)
 
-    def update(self, q: np.ndarray, dq: np.ndarray, V: np.ndarray, q_next: np.ndarray,
-               dq_next: np.ndarray) -> dict[str, Any]:
+    def update(
+        self, q: np.ndarray, dq: np.ndarray, V: np.ndarray, q_next: np.ndarray, dq_next: np.ndarray
+    ) -> dict[str, Any]:
         """Add one measured transition (q, dq, V -> q_next, dq_next; (4,) each, SI) and train.
 
         Returns ``{"accepted", "loss_before", "loss_after", "time_s"}``: the window
@@ -149,11 +156,16 @@ class OnlineLearner:
             r = r[:, [self._pos_newest]]
             self._restart_window()
             xw, tw = self._window()
-        loss0 = (r ** 2).mean(axis=(1, 2))
+        loss0 = (r**2).mean(axis=(1, 2))
         if not cfg.enabled or cfg.steps_per_update == 0:
             lb = float(loss0.mean())
-            return {"accepted": False, "loss_before": lb, "loss_after": lb, "change": change,
-                    "time_s": time.perf_counter() - t0}
+            return {
+                "accepted": False,
+                "loss_before": lb,
+                "loss_after": lb,
+                "change": change,
+                "time_s": time.perf_counter() - t0,
+            }
         boost = self._boost > 0
         if boost:
             self._boost -= 1
@@ -207,7 +219,7 @@ class OnlineLearner:
                 p = p_old.with_flat(theta)
             accepted = bool((~bad).any())
         else:
-            if not np.isfinite(theta).all():      # never emit NaN, even unguarded
+            if not np.isfinite(theta).all():  # never emit NaN, even unguarded
                 theta, p, loss1 = theta0, p_old, loss0
             accepted = bool(np.isfinite(loss1).all())
         self.n_updates += 1
@@ -216,8 +228,13 @@ class OnlineLearner:
         else:
             self._p = p
             self.predictor.set_params(p)
-        return {"accepted": accepted, "loss_before": float(loss0.mean()),
-                "loss_after": float(loss1.mean()), "change": change, "time_s": time.perf_counter() - t0}
+        return {
+            "accepted": accepted,
+            "loss_before": float(loss0.mean()),
+            "loss_after": float(loss1.mean()),
+            "change": change,
+            "time_s": time.perf_counter() - t0,
+        }
 
     def _columns(self, layers: str) -> np.ndarray:
         """Trainable columns of :meth:`NetParams.flat` for an ``[online] layers`` value."""
@@ -235,11 +252,11 @@ class OnlineLearner:
         cfg = self.cfg
         if cfg.change_factor <= 0.0 or self._n < 2 or self._boost > 0:
             return False
-        err = np.abs(r[:, :, 0]) * self._p.y_std[:, :1]          # (4, n) |q(k+1) error| [rad]
+        err = np.abs(r[:, :, 0]) * self._p.y_std[:, :1]  # (4, n) |q(k+1) error| [rad]
         i = self._pos_newest
         e_new = float(err[:, i].max())
         others = np.delete(err, i, axis=1)
-        level = float(np.sqrt((others ** 2).mean(axis=1)).max())
+        level = float(np.sqrt((others**2).mean(axis=1)).max())
         if e_new > max(cfg.change_factor * level, np.radians(cfg.change_min_deg)):
             self.n_changes += 1
             self._boost = cfg.change_boost_updates

@@ -55,7 +55,9 @@ class ModelError(NmpcError):
 class JointMLP(nn.Module):
     """A bare MLP on normalised data: 9 inputs -> tanh hidden layers -> linear ``n_out``."""
 
-    def __init__(self, hidden: tuple[int, ...] = (10,), n_out: int = 1, n_in: int = N_INPUTS) -> None:
+    def __init__(
+        self, hidden: tuple[int, ...] = (10,), n_out: int = 1, n_in: int = N_INPUTS
+    ) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         width = n_in
@@ -84,9 +86,15 @@ class NeuralModel(nn.Module):
         Target statistics per net (default 0 / 1).
     """
 
-    def __init__(self, cfg: ModelConfig, Ts: float, x_mean: np.ndarray | None = None,
-                 x_std: np.ndarray | None = None, y_mean: np.ndarray | None = None,
-                 y_std: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        cfg: ModelConfig,
+        Ts: float,
+        x_mean: np.ndarray | None = None,
+        x_std: np.ndarray | None = None,
+        y_mean: np.ndarray | None = None,
+        y_std: np.ndarray | None = None,
+    ) -> None:
         super().__init__()
         self.cfg = cfg
         self.Ts = float(Ts)
@@ -97,7 +105,9 @@ class NeuralModel(nn.Module):
         def stat(a: np.ndarray | None, shape: tuple[int, int], fill: float) -> torch.Tensor:
             arr = np.full(shape, fill) if a is None else np.asarray(a, dtype=np.float64)
             if arr.shape != shape:
-                raise ModelError(f"normalisation statistics: expected shape {shape}, got {arr.shape}")
+                raise ModelError(
+                    f"normalisation statistics: expected shape {shape}, got {arr.shape}"
+                )
             return torch.as_tensor(arr.copy(), dtype=torch.float64)
 
         self.register_buffer("x_mean", stat(x_mean, (N_JOINTS, N_INPUTS), 0.0), persistent=False)
@@ -109,15 +119,23 @@ class NeuralModel(nn.Module):
     def inputs(self, q: torch.Tensor, dq: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
         """Normalised inputs (N, 4, 9) from physical (N, 4) tensors."""
         n = q.shape[0]
-        x = torch.cat([V.unsqueeze(-1), q.unsqueeze(1).expand(n, N_JOINTS, 4),
-                       dq.unsqueeze(1).expand(n, N_JOINTS, 4)], dim=-1)
+        x = torch.cat(
+            [
+                V.unsqueeze(-1),
+                q.unsqueeze(1).expand(n, N_JOINTS, 4),
+                dq.unsqueeze(1).expand(n, N_JOINTS, 4),
+            ],
+            dim=-1,
+        )
         return (x - self.x_mean) / self.x_std
 
     def forward_norm(self, x: torch.Tensor) -> torch.Tensor:
         """Normalised outputs (N, 4, n_out) for normalised inputs (N, 4, 9)."""
         return torch.stack([net(x[:, i]) for i, net in enumerate(self.nets)], dim=1)
 
-    def forward(self, q: torch.Tensor, dq: torch.Tensor, V: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, q: torch.Tensor, dq: torch.Tensor, V: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """One step: q [rad], dq [rad/s], V [V] (N, 4) -> q(k+1), dq(k+1) (N, 4)."""
         y = self.forward_norm(self.inputs(q, dq, V)) * self.y_std + self.y_mean
         inc = self.cfg.increment_target
@@ -128,7 +146,9 @@ class NeuralModel(nn.Module):
             dqn = (qn - q) / self.Ts
         return qn, dqn
 
-    def rollout(self, q0: torch.Tensor, dq0: torch.Tensor, V: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def rollout(
+        self, q0: torch.Tensor, dq0: torch.Tensor, V: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Recursive prediction: q0, dq0 (N, 4), V (N, Np, 4) -> q, dq (N, Np, 4)."""
         qs, dqs = [], []
         q, dq = q0, dq0
@@ -139,10 +159,16 @@ class NeuralModel(nn.Module):
         return torch.stack(qs, dim=1), torch.stack(dqs, dim=1)
 
     # -- statistics and the numpy twin ----------------------------------------
-    def set_normalisation(self, x_mean: np.ndarray, x_std: np.ndarray, y_mean: np.ndarray,
-                          y_std: np.ndarray) -> None:
+    def set_normalisation(
+        self, x_mean: np.ndarray, x_std: np.ndarray, y_mean: np.ndarray, y_std: np.ndarray
+    ) -> None:
         """Replace the normalisation statistics (physical units)."""
-        for name, val in (("x_mean", x_mean), ("x_std", x_std), ("y_mean", y_mean), ("y_std", y_std)):
+        for name, val in (
+            ("x_mean", x_mean),
+            ("x_std", x_std),
+            ("y_mean", y_mean),
+            ("y_std", y_std),
+        ):
             cur = getattr(self, name)
             arr = np.asarray(val, dtype=np.float64)
             if arr.shape != tuple(cur.shape):
@@ -154,13 +180,25 @@ class NeuralModel(nn.Module):
         ws, bs = [], []
         linears = [[m for m in net.layers if isinstance(m, nn.Linear)] for net in self.nets]
         for li in range(len(linears[0])):
-            ws.append(np.stack([lin[li].weight.detach().cpu().numpy() for lin in linears]).astype(np.float64))
-            bs.append(np.stack([lin[li].bias.detach().cpu().numpy() for lin in linears]).astype(np.float64))
+            ws.append(
+                np.stack([lin[li].weight.detach().cpu().numpy() for lin in linears]).astype(
+                    np.float64
+                )
+            )
+            bs.append(
+                np.stack([lin[li].bias.detach().cpu().numpy() for lin in linears]).astype(
+                    np.float64
+                )
+            )
         return NetParams(
-            weights=tuple(ws), biases=tuple(bs),
-            x_mean=self.x_mean.numpy().copy(), x_std=self.x_std.numpy().copy(),
-            y_mean=self.y_mean.numpy().copy(), y_std=self.y_std.numpy().copy(),
-            Ts=self.Ts, increment=self.cfg.increment_target,
+            weights=tuple(ws),
+            biases=tuple(bs),
+            x_mean=self.x_mean.numpy().copy(),
+            x_std=self.x_std.numpy().copy(),
+            y_mean=self.y_mean.numpy().copy(),
+            y_std=self.y_std.numpy().copy(),
+            Ts=self.Ts,
+            increment=self.cfg.increment_target,
             predict_velocity=self.cfg.predict_velocity,
         )
 
@@ -170,7 +208,7 @@ class NeuralModel(nn.Module):
         if len(p.weights) != len(linears[0]):
             raise ModelError("parameter set has a different number of layers")
         with torch.no_grad():
-            for li, (w, b) in enumerate(zip(p.weights, p.biases)):
+            for li, (w, b) in enumerate(zip(p.weights, p.biases, strict=True)):
                 for i, lin in enumerate(linears):
                     lin[li].weight.copy_(torch.as_tensor(w[i]))
                     lin[li].bias.copy_(torch.as_tensor(b[i]))
@@ -199,17 +237,30 @@ class NeuralModel(nn.Module):
 
 def _check_compatible(arch: dict[str, Any], workflow: Workflow) -> None:
     if not np.isclose(arch["Ts"], workflow.Ts, rtol=1e-12, atol=0.0):
-        raise ModelError(f"model was trained for Ts = {arch['Ts']} s, the workflow has Ts = {workflow.Ts} s")
+        raise ModelError(
+            f"model was trained for Ts = {arch['Ts']} s, the workflow has Ts = {workflow.Ts} s"
+        )
     m = workflow.model
-    for key, want in (("hidden", list(m.hidden)), ("activation", m.activation),
-                      ("predict_velocity", m.predict_velocity), ("increment_target", m.increment_target)):
+    for key, want in (
+        ("hidden", list(m.hidden)),
+        ("activation", m.activation),
+        ("predict_velocity", m.predict_velocity),
+        ("increment_target", m.increment_target),
+    ):
         if arch[key] != want:
-            raise ModelError(f"model architecture differs from the workflow's [model]: "
-                             f"{key} = {arch[key]!r} in the model, {want!r} in the workflow")
+            raise ModelError(
+                f"model architecture differs from the workflow's [model]: "
+                f"{key} = {arch[key]!r} in the model, {want!r} in the workflow"
+            )
 
 
-def save_model(model: NeuralModel, out: str | Path, meta: dict[str, Any] | None = None,
-               force: bool = False, onnx: bool = False) -> Path:
+def save_model(
+    model: NeuralModel,
+    out: str | Path,
+    meta: dict[str, Any] | None = None,
+    force: bool = False,
+    onnx: bool = False,
+) -> Path:
     """Write the model artefact directory ``out`` atomically (see the module docstring).
 
     ``meta`` (JSON-able) is merged into ``model.json`` (training config, metrics, ...).
@@ -219,7 +270,9 @@ def save_model(model: NeuralModel, out: str | Path, meta: dict[str, Any] | None 
 
     doc: dict[str, Any] = {"format": MODEL_FORMAT, "version": __version__}
     doc.update(model.architecture())
-    doc["normalisation"] = {k: getattr(model, k).numpy().tolist() for k in ("x_mean", "x_std", "y_mean", "y_std")}
+    doc["normalisation"] = {
+        k: getattr(model, k).numpy().tolist() for k in ("x_mean", "x_std", "y_mean", "y_std")
+    }
     for k, v in (meta or {}).items():
         if k in doc:
             raise ModelError(f"model metadata key {k!r} is reserved")
@@ -246,12 +299,15 @@ def read_model_meta(path: str | Path) -> dict[str, Any]:
     except (OSError, json.JSONDecodeError) as err:
         raise ModelError(f"{f}: cannot read: {err}") from None
     if doc.get("format") != MODEL_FORMAT:
-        raise ModelError(f"{p}: model format {doc.get('format')!r} is not supported (this is {MODEL_FORMAT})")
+        raise ModelError(
+            f"{p}: model format {doc.get('format')!r} is not supported (this is {MODEL_FORMAT})"
+        )
     if doc.get("n_joints") != N_JOINTS:
         raise ModelError(f"{p}: model is for {doc.get('n_joints')} joints, this arm has {N_JOINTS}")
     if doc.get("input_layout") != list(INPUT_LAYOUT):
-        raise ModelError(f"{p}: model input layout {doc.get('input_layout')} differs from "
-                         f"{list(INPUT_LAYOUT)}")
+        raise ModelError(
+            f"{p}: model input layout {doc.get('input_layout')} differs from {list(INPUT_LAYOUT)}"
+        )
     return doc
 
 
@@ -262,19 +318,26 @@ def load_model(path: str | Path, workflow: Workflow | None = None) -> NeuralMode
 
     doc = read_model_meta(path)
     try:
-        cfg = ModelConfig(hidden=tuple(doc["hidden"]), activation=doc["activation"],
-                          predict_velocity=doc["predict_velocity"],
-                          increment_target=doc["increment_target"])
+        cfg = ModelConfig(
+            hidden=tuple(doc["hidden"]),
+            activation=doc["activation"],
+            predict_velocity=doc["predict_velocity"],
+            increment_target=doc["increment_target"],
+        )
         nrm = doc["normalisation"]
-        model = NeuralModel(cfg, doc["Ts"], *(np.asarray(nrm[k]) for k in ("x_mean", "x_std", "y_mean", "y_std")))
+        model = NeuralModel(
+            cfg, doc["Ts"], *(np.asarray(nrm[k]) for k in ("x_mean", "x_std", "y_mean", "y_std"))
+        )
     except (KeyError, TypeError, ValueError) as err:
         raise ModelError(f"{path}: malformed {_META}: {err}") from None
     try:
         state = load_file(str(Path(path) / _WEIGHTS))
         model.load_state_dict(state, strict=True)
     except (OSError, SafetensorError, RuntimeError) as err:
-        raise ModelError(f"{path}: weights do not match the architecture in {_META}: "
-                         f"{' '.join(str(err).split())[:200]}") from None
+        raise ModelError(
+            f"{path}: weights do not match the architecture in {_META}: "
+            f"{' '.join(str(err).split())[:200]}"
+        ) from None
     model.eval()
     if workflow is not None:
         model.check_compatible(workflow)
@@ -285,7 +348,9 @@ def _require_onnx() -> None:
     try:
         import onnx  # noqa: F401
     except ImportError:
-        raise ModelError("ONNX export needs the optional 'onnx' package: pip install 'nmpc-arm[onnx]'") from None
+        raise ModelError(
+            "ONNX export needs the optional 'onnx' package: pip install 'nmpc-arm[onnx]'"
+        ) from None
 
 
 class _OnnxNets(nn.Module):
@@ -302,8 +367,15 @@ def export_onnx(model: NeuralModel, path: str | Path) -> Path:
     _require_onnx()
     x = torch.zeros((1, N_JOINTS, N_INPUTS), dtype=torch.float64)
     try:
-        torch.onnx.export(_OnnxNets(model), (x,), str(path), input_names=["x"], output_names=["y"],
-                          dynamic_axes={"x": {0: "N"}, "y": {0: "N"}}, dynamo=False)
+        torch.onnx.export(
+            _OnnxNets(model),
+            (x,),
+            str(path),
+            input_names=["x"],
+            output_names=["y"],
+            dynamic_axes={"x": {0: "N"}, "y": {0: "N"}},
+            dynamo=False,
+        )
     except Exception as err:  # torch.onnx raises several unrelated types
         raise ModelError(f"ONNX export failed: {' '.join(str(err).split())[:200]}") from None
     return Path(path)

@@ -105,8 +105,10 @@ class NMPC:
         self.Np = int(cfg.Np)  # type: ignore[attr-defined]
         self.Nc = int(cfg.Nc)  # type: ignore[attr-defined]
         self.arm = arm if arm is not None else Arm(link_radius=float(cfg.link_radius))  # type: ignore[attr-defined]
-        self.obstacles = obstacles if isinstance(obstacles, Spheres) else Spheres.from_config(list(obstacles))
-        self._ref = getattr(path, "reference", None) or getattr(path, "position")
+        self.obstacles = (
+            obstacles if isinstance(obstacles, Spheres) else Spheres.from_config(list(obstacles))
+        )
+        self._ref = getattr(path, "reference", None) or path.position
         self.path = path
         self.cost = NmpcCost(cfg, self.arm, self.obstacles)
         vmax = float(cfg.V_max)  # type: ignore[attr-defined]
@@ -132,7 +134,9 @@ class NMPC:
     @predictor.setter
     def predictor(self, p: Predictor) -> None:
         if abs(float(p.Ts) - self.Ts) > 1e-9 * self.Ts:
-            raise NmpcError(f"predictor sampling time {p.Ts} s differs from the controller's Ts = {self.Ts} s")
+            raise NmpcError(
+                f"predictor sampling time {p.Ts} s differs from the controller's Ts = {self.Ts} s"
+            )
         self._predictor = p
 
     def reset(self, q: np.ndarray | None = None, dq: np.ndarray | None = None) -> None:
@@ -195,7 +199,14 @@ class NMPC:
         res: SolveResult | None = None
         reason = ""
         try:
-            res = solver(evaluate, u0, self.lb, self.ub, max_iter=int(self.cfg.max_iter), tol=float(self.cfg.tol))  # type: ignore[attr-defined]
+            res = solver(
+                evaluate,
+                u0,
+                self.lb,
+                self.ub,
+                max_iter=int(self.cfg.max_iter),
+                tol=float(self.cfg.tol),
+            )  # type: ignore[attr-defined]
             if not (np.all(np.isfinite(res.u)) and math.isfinite(res.f)):
                 reason = "non_finite"
             elif res.status in ("qp_failed", "non_finite"):
@@ -215,10 +226,23 @@ class NMPC:
                 u = V_seq.ravel()
             self._u_prev = u
             return StepResult(
-                V=V_seq[0].copy(), V_seq=V_seq.copy(), cost=float("nan"), status="fallback", solver_status=reason,
-                iterations=res.iterations if res is not None else 0, solve_time_s=solve_time, converged=False,
-                fallback=True, max_violation=float("nan"), predicted_q=None, q_pred=None, dq_pred=None,
-                ee_pred=None, ref=ref, D_P=None, D_O=None,
+                V=V_seq[0].copy(),
+                V_seq=V_seq.copy(),
+                cost=float("nan"),
+                status="fallback",
+                solver_status=reason,
+                iterations=res.iterations if res is not None else 0,
+                solve_time_s=solve_time,
+                converged=False,
+                fallback=True,
+                max_violation=float("nan"),
+                predicted_q=None,
+                q_pred=None,
+                dq_pred=None,
+                ee_pred=None,
+                ref=ref,
+                D_P=None,
+                D_O=None,
             )
         assert res is not None
         u = res.u
@@ -229,9 +253,21 @@ class NMPC:
         self._u_good = u.copy()
         V_seq = u.reshape(self.Nc, 4)
         return StepResult(
-            V=V_seq[0].copy(), V_seq=V_seq.copy(), cost=float(res.f),
-            status="ok" if res.max_violation <= 1e-6 else "infeasible", solver_status=res.status,
-            iterations=res.iterations, solve_time_s=solve_time, converged=res.converged, fallback=False,
-            max_violation=res.max_violation, predicted_q=qp[0].copy(), q_pred=qp.copy(), dq_pred=dqp.copy(),
-            ee_pred=link_points(qp, self.arm)[:, 3].copy(), ref=ref, D_P=res.ev.D_P.copy(), D_O=res.ev.D_O.copy(),
+            V=V_seq[0].copy(),
+            V_seq=V_seq.copy(),
+            cost=float(res.f),
+            status="ok" if res.max_violation <= 1e-6 else "infeasible",
+            solver_status=res.status,
+            iterations=res.iterations,
+            solve_time_s=solve_time,
+            converged=res.converged,
+            fallback=False,
+            max_violation=res.max_violation,
+            predicted_q=qp[0].copy(),
+            q_pred=qp.copy(),
+            dq_pred=dqp.copy(),
+            ee_pred=link_points(qp, self.arm)[:, 3].copy(),
+            ref=ref,
+            D_P=res.ev.D_P.copy(),
+            D_O=res.ev.D_O.copy(),
         )

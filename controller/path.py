@@ -17,7 +17,9 @@ class PolylinePath:
     """A polyline through ``waypoints`` (N, 3) [m], optionally closed, traversed once
     per ``lap_time_s`` [s] at constant speed starting at the first waypoint."""
 
-    def __init__(self, waypoints: Sequence[Sequence[float]], closed: bool = True, lap_time_s: float = 25.0):
+    def __init__(
+        self, waypoints: Sequence[Sequence[float]], closed: bool = True, lap_time_s: float = 25.0
+    ):
         w = np.asarray(waypoints, dtype=float)
         if w.ndim != 2 or w.shape[1] != 3 or w.shape[0] < 2:
             raise NmpcError("a path needs at least two 3-D waypoints")
@@ -38,7 +40,7 @@ class PolylinePath:
         self._cum = np.concatenate([[0.0], np.cumsum(seg_len)])
 
     @classmethod
-    def from_config(cls, cfg: object) -> "PolylinePath":
+    def from_config(cls, cfg: object) -> PolylinePath:
         """From a :class:`~nmpc.workflows.schema.PathConfig`."""
         return cls(cfg.waypoints, cfg.closed, cfg.lap_time_s)  # type: ignore[attr-defined]
 

@@ -24,7 +24,9 @@ class Predictor(Protocol):
 
     Ts: float
 
-    def rollout(self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def rollout(
+        self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Predicted q, dq (Np, 4) for inputs V (Np, 4)."""
         ...
 
@@ -68,7 +70,9 @@ class LinearToyPredictor:
         q, dq, V = (np.asarray(x, dtype=float) for x in (q, dq, V))
         return q + self._a * dq + self._b * V, self._e * dq + self._c * V
 
-    def rollout(self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def rollout(
+        self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         V = _check_V(V)
         q, dq = np.asarray(q0, dtype=float).copy(), np.asarray(dq0, dtype=float).copy()
         Q, D = np.empty_like(V), np.empty_like(V)
@@ -77,7 +81,7 @@ class LinearToyPredictor:
             Q[j], D[j] = q, dq
         return Q, D
 
-    def rollout_jac(self, q0, dq0, V):  # noqa: D102 (protocol)
+    def rollout_jac(self, q0, dq0, V):
         V = _check_V(V)
         n = V.shape[0]
         Q, D = self.rollout(q0, dq0, V)
@@ -131,7 +135,11 @@ class OraclePredictor:
 
     def sync(self, source: Any) -> None:
         """Take the current state of ``source`` (a ``Plant`` or serialized state bytes)."""
-        data = source if isinstance(source, (bytes, bytearray)) else source.serialize_state(source.get_state())
+        data = (
+            source
+            if isinstance(source, (bytes, bytearray))
+            else source.serialize_state(source.get_state())
+        )
         self._state = self.plant.deserialize_state(bytes(data))
 
     def _start(self, q0: np.ndarray, dq0: np.ndarray) -> Any:
@@ -151,12 +159,14 @@ class OraclePredictor:
         self.rollouts += V.shape[0]
         return Q, D, S
 
-    def rollout(self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def rollout(
+        self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         V = _check_V(V)
         Q, D, _ = self._run(self._start(q0, dq0), V, keep=False)
         return Q, D
 
-    def rollout_jac(self, q0, dq0, V):  # noqa: D102 (protocol)
+    def rollout_jac(self, q0, dq0, V):
         V = _check_V(V)
         n = V.shape[0]
         Q, D, states = self._run(self._start(q0, dq0), V, keep=True)

@@ -190,7 +190,13 @@ def _convexify(B: np.ndarray, floor: float = 1e-8) -> tuple[np.ndarray, np.ndarr
 
 
 def solve_qp(
-    H: np.ndarray, c: np.ndarray, A: np.ndarray, b: np.ndarray, x0: np.ndarray, max_iter: int = 200, tol: float = 1e-12
+    H: np.ndarray,
+    c: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    x0: np.ndarray,
+    max_iter: int = 200,
+    tol: float = 1e-12,
 ) -> tuple[np.ndarray, np.ndarray, bool]:
     """Strictly convex QP ``min ½ xᵀHx + cᵀx  s.t.  A x <= b``.
 
@@ -200,8 +206,13 @@ def solve_qp(
     the active set; ``H x + c + Aᵀ lam = 0``) and whether it succeeded.
     """
     T, _ = _convexify(np.asarray(H, dtype=float), 0.0)
-    x, lam, st = _qp_dual(T, np.asarray(c, dtype=float), -np.asarray(A, dtype=float), -np.asarray(b, dtype=float),
-                          max_iter)
+    x, lam, st = _qp_dual(
+        T,
+        np.asarray(c, dtype=float),
+        -np.asarray(A, dtype=float),
+        -np.asarray(b, dtype=float),
+        max_iter,
+    )
     if st != QP_OK:
         return np.asarray(x0, dtype=float).copy(), np.zeros(len(b)), False
     return x, lam, True
@@ -210,8 +221,14 @@ def solve_qp(
 # -- SQP --------------------------------------------------------------------------
 def _finite(ev: CostEval, jac: bool) -> bool:
     ok = bool(np.isfinite(ev.f) and np.isfinite(ev.g).all())
-    return ok and (not jac or bool(np.isfinite(ev.grad).all() and np.isfinite(ev.jac_g).all()
-                                   and np.isfinite(ev.hess).all()))
+    return ok and (
+        not jac
+        or bool(
+            np.isfinite(ev.grad).all()
+            and np.isfinite(ev.jac_g).all()
+            and np.isfinite(ev.hess).all()
+        )
+    )
 
 
 def _viol(g: np.ndarray) -> float:
@@ -274,7 +291,9 @@ def solve_sqp(
         pGp = float(p @ (G @ p))
         model = -(gp + 0.5 * pGp)
         pmax = float(np.max(np.abs(p), initial=0.0))
-        if v0 <= 1e-9 and (pmax <= tol * (1.0 + float(np.max(np.abs(u)))) or model <= tol * (1.0 + abs(ev.f))):
+        if v0 <= 1e-9 and (
+            pmax <= tol * (1.0 + float(np.max(np.abs(u)))) or model <= tol * (1.0 + abs(ev.f))
+        ):
             status, converged = "converged", True
             break
         rho = max(rho, 1.1 * float(lam_g.max(initial=0.0)) + 1e-6)
@@ -352,7 +371,12 @@ def _elastic_qp(T: np.ndarray, c: np.ndarray, A: np.ndarray, b: np.ndarray, ng: 
 
 
 def solve_slsqp(
-    evaluate: Evaluate, u0: np.ndarray, lb: np.ndarray, ub: np.ndarray, max_iter: int = 50, tol: float = 1e-8
+    evaluate: Evaluate,
+    u0: np.ndarray,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    max_iter: int = 50,
+    tol: float = 1e-8,
 ) -> SolveResult:
     """scipy SLSQP reference on the same problem (exact gradients, no Hessian)."""
     cache: dict[bytes, CostEval] = {}
@@ -371,13 +395,18 @@ def solve_slsqp(
         u0,
         jac=True,
         method="SLSQP",
-        bounds=list(zip(lb, ub)),
+        bounds=list(zip(lb, ub, strict=True)),
         constraints=cons,
         options={"maxiter": max_iter, "ftol": tol},
     )
     u = np.clip(res.x, lb, ub)
     ev = evaluate(u, True)
     return SolveResult(
-        u, float(ev.f), ev, "converged" if res.success else str(res.message), int(res.nit), bool(res.success),
+        u,
+        float(ev.f),
+        ev,
+        "converged" if res.success else str(res.message),
+        int(res.nit),
+        bool(res.success),
         float(np.max(-ev.g, initial=0.0)),
     )

@@ -69,8 +69,10 @@ def load_transitions(path: str | Path) -> tuple[Transitions, str, int]:
     if dropped == len(frame):
         raise TrainError(f"dataset {path}: all {dropped} rows have non-finite values")
     if dropped:
-        warnings.warn(f"dataset {path}: dropped {dropped} of {len(frame)} rows with non-finite values",
-                      stacklevel=2)
+        warnings.warn(
+            f"dataset {path}: dropped {dropped} of {len(frame)} rows with non-finite values",
+            stacklevel=2,
+        )
         frame = frame[good]
     return ds.transitions() if not dropped else _frame_tr(frame), ds.sha256, dropped
 
@@ -81,11 +83,15 @@ def _frame_tr(frame: Any) -> Transitions:
     return frame_to_transitions(frame.reset_index(drop=True))
 
 
-def split_by_episode(tr: Transitions, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def split_by_episode(
+    tr: Transitions, val_fraction: float, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Boolean masks (train, val): whole episodes, ``round(val_fraction * n)`` (at least 1) held out."""
     eps = np.unique(tr.episode)
     if eps.size < 2:
-        raise TrainError(f"need at least 2 episodes to hold one out for validation, dataset has {eps.size}")
+        raise TrainError(
+            f"need at least 2 episodes to hold one out for validation, dataset has {eps.size}"
+        )
     n_val = min(eps.size - 1, max(1, int(round(val_fraction * eps.size))))
     val_eps = np.random.default_rng(seed).permutation(eps)[:n_val]
     val = np.isin(tr.episode, val_eps)
@@ -94,6 +100,7 @@ def split_by_episode(tr: Transitions, val_fraction: float, seed: int) -> tuple[n
 
 def fit_normalisation(tr: Transitions, cfg: ModelConfig) -> tuple[np.ndarray, ...]:
     """(x_mean, x_std (4, 9), y_mean, y_std (4, n_out)) from training rows, physical units."""
+
     def ms(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         s = a.std(axis=0)
         return a.mean(axis=0), np.where(s > 1e-12, s, 1.0)
@@ -114,8 +121,8 @@ def fit_normalisation(tr: Transitions, cfg: ModelConfig) -> tuple[np.ndarray, ..
 
 @dataclass
 class _Data:
-    x: np.ndarray   # (4, N, 9) normalised inputs
-    t: np.ndarray   # (4, N, O) normalised targets
+    x: np.ndarray  # (4, N, 9) normalised inputs
+    t: np.ndarray  # (4, N, O) normalised targets
 
 
 def _data(p: NetParams, tr: Transitions) -> _Data:
@@ -131,25 +138,46 @@ class _Progress:
     def __init__(self, total: int, quiet: bool) -> None:
         self.bar = None
         if not quiet:
-            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+            from rich.progress import (
+                BarColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
 
-            self.bar = Progress(TextColumn("train"), BarColumn(), TextColumn("epoch {task.completed}/{task.total}"),
-                                TextColumn("{task.fields[msg]}"), TimeElapsedColumn(), TextColumn("ETA"),
-                                TimeRemainingColumn(), transient=False)
+            self.bar = Progress(
+                TextColumn("train"),
+                BarColumn(),
+                TextColumn("epoch {task.completed}/{task.total}"),
+                TextColumn("{task.fields[msg]}"),
+                TimeElapsedColumn(),
+                TextColumn("ETA"),
+                TimeRemainingColumn(),
+                transient=False,
+            )
             self.bar.start()
             self.task = self.bar.add_task("train", total=total, msg="")
 
     def update(self, epoch: int, train_loss: float, val_loss: float) -> None:
         if self.bar is not None:
-            self.bar.update(self.task, completed=epoch, msg=f"loss {train_loss:.3e} val {val_loss:.3e}")
+            self.bar.update(
+                self.task, completed=epoch, msg=f"loss {train_loss:.3e} val {val_loss:.3e}"
+            )
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.stop()
 
 
-def fit(model: NeuralModel, tr_train: Transitions, tr_val: Transitions, cfg: TrainConfig,
-        seed: int = 0, quiet: bool = True) -> dict[str, Any]:
+def fit(
+    model: NeuralModel,
+    tr_train: Transitions,
+    tr_val: Transitions,
+    cfg: TrainConfig,
+    seed: int = 0,
+    quiet: bool = True,
+) -> dict[str, Any]:
     """Train ``model`` in place (its normalisation must already be set); returns the history.
 
     The weights of the epoch with the lowest validation loss are kept (per net
@@ -170,8 +198,9 @@ def fit(model: NeuralModel, tr_train: Transitions, tr_val: Transitions, cfg: Tra
     return hist
 
 
-def _fit_lm(model: NeuralModel, p: NetParams, dtr: _Data, dva: _Data, cfg: TrainConfig,
-            prog: _Progress) -> dict[str, Any]:
+def _fit_lm(
+    model: NeuralModel, p: NetParams, dtr: _Data, dva: _Data, cfg: TrainConfig, prog: _Progress
+) -> dict[str, Any]:
     theta = p.flat()
     P = theta.shape[1]
     mu = np.full(N_JOINTS, cfg.lm_mu)
@@ -179,7 +208,10 @@ def _fit_lm(model: NeuralModel, p: NetParams, dtr: _Data, dva: _Data, cfg: Train
     best_val = _net_loss(p, dva)
     best_theta = theta.copy()
     best_epoch = np.zeros(N_JOINTS, dtype=int)
-    hist: dict[str, Any] = {"train_loss": [float(loss.mean())], "val_loss": [float(best_val.mean())]}
+    hist: dict[str, Any] = {
+        "train_loss": [float(loss.mean())],
+        "val_loss": [float(best_val.mean())],
+    }
     eye = np.eye(P)
     epoch = 0
     stale = 0
@@ -223,13 +255,18 @@ def _fit_lm(model: NeuralModel, p: NetParams, dtr: _Data, dva: _Data, cfg: Train
         if stale >= cfg.patience or not improved.any() and (mu >= _MU_MAX).all():
             break
     model.load_params(p.with_flat(best_theta))
-    hist.update(epochs=epoch, best_epoch=best_epoch.tolist(), stopped_early=epoch < cfg.max_epochs,
-                best_val_loss=best_val.tolist())
+    hist.update(
+        epochs=epoch,
+        best_epoch=best_epoch.tolist(),
+        stopped_early=epoch < cfg.max_epochs,
+        best_val_loss=best_val.tolist(),
+    )
     return hist
 
 
-def _fit_torch(model: NeuralModel, dtr: _Data, dva: _Data, cfg: TrainConfig, prog: _Progress,
-               seed: int) -> dict[str, Any]:
+def _fit_torch(
+    model: NeuralModel, dtr: _Data, dva: _Data, cfg: TrainConfig, prog: _Progress, seed: int
+) -> dict[str, Any]:
     xt = torch.as_tensor(dtr.x.transpose(1, 0, 2).copy())
     tt = torch.as_tensor(dtr.t.transpose(1, 0, 2).copy())
     xv = torch.as_tensor(dva.x.transpose(1, 0, 2).copy())
@@ -243,7 +280,9 @@ def _fit_torch(model: NeuralModel, dtr: _Data, dva: _Data, cfg: TrainConfig, pro
     if cfg.optimizer == "adam":
         opt: torch.optim.Optimizer = torch.optim.Adam(params, lr=cfg.learning_rate)
     else:
-        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=20, history_size=20, line_search_fn="strong_wolfe")
+        opt = torch.optim.LBFGS(
+            params, lr=1.0, max_iter=20, history_size=20, line_search_fn="strong_wolfe"
+        )
     best = float("inf")
     best_state = {k: v.clone() for k, v in model.nets.state_dict().items()}
     best_epoch, stale, epoch = 0, 0, 0
@@ -253,11 +292,12 @@ def _fit_torch(model: NeuralModel, dtr: _Data, dva: _Data, cfg: TrainConfig, pro
         if cfg.optimizer == "adam":
             perm = torch.randperm(n, generator=gen)
             for s in range(0, n, cfg.batch_size):
-                idx = perm[s:s + cfg.batch_size]
+                idx = perm[s : s + cfg.batch_size]
                 opt.zero_grad()
                 loss_on(xt[idx], tt[idx]).backward()
                 opt.step()
         else:
+
             def closure() -> torch.Tensor:
                 opt.zero_grad()
                 lo = loss_on(xt, tt)
@@ -281,13 +321,17 @@ def _fit_torch(model: NeuralModel, dtr: _Data, dva: _Data, cfg: TrainConfig, pro
             if stale >= cfg.patience:
                 break
     model.nets.load_state_dict(best_state)
-    hist.update(epochs=epoch, best_epoch=best_epoch, stopped_early=epoch < cfg.max_epochs,
-                best_val_loss=best)
+    hist.update(
+        epochs=epoch,
+        best_epoch=best_epoch,
+        stopped_early=epoch < cfg.max_epochs,
+        best_val_loss=best,
+    )
     return hist
 
 
 def _rmse(err: np.ndarray) -> list[float]:
-    return np.sqrt((err ** 2).mean(axis=0)).tolist()
+    return np.sqrt((err**2).mean(axis=0)).tolist()
 
 
 def evaluate(p: NetParams, tr: Transitions, horizon: int = 5) -> dict[str, Any]:
@@ -309,7 +353,9 @@ def evaluate(p: NetParams, tr: Transitions, horizon: int = 5) -> dict[str, Any]:
         starts = np.arange(n - horizon + 1)
         ok = np.ones(starts.size, dtype=bool)
         for j in range(1, horizon):
-            ok &= (tr.episode[starts + j] == tr.episode[starts]) & (tr.k[starts + j] == tr.k[starts] + j)
+            ok &= (tr.episode[starts + j] == tr.episode[starts]) & (
+                tr.k[starts + j] == tr.k[starts] + j
+            )
         starts = starts[ok]
     else:
         starts = np.zeros(0, dtype=int)
@@ -327,8 +373,15 @@ def evaluate(p: NetParams, tr: Transitions, horizon: int = 5) -> dict[str, Any]:
     return out
 
 
-def train(dataset_path: str | Path, workflow: Workflow, out: str | Path, seed: int | None = None,
-          force: bool = False, onnx: bool = False, quiet: bool = False) -> Path:
+def train(
+    dataset_path: str | Path,
+    workflow: Workflow,
+    out: str | Path,
+    seed: int | None = None,
+    force: bool = False,
+    onnx: bool = False,
+    quiet: bool = False,
+) -> Path:
     """Train the model of ``workflow`` on ``dataset_path`` and write the artefact directory ``out``.
 
     ``seed`` defaults to ``[train] seed``. Returns ``out``. Raises :class:`NmpcError`

@@ -12,13 +12,22 @@ from pathlib import Path
 
 from nmpc import NmpcError
 
+
 def _umask_mode(base: int) -> int:
     mask = os.umask(0)
     os.umask(mask)
     return base & ~mask
 
 
-__all__ = ["ArtefactError", "sha256_file", "sha256_dir", "check_output", "ensure_dir", "atomic_path", "atomic_dir"]
+__all__ = [
+    "ArtefactError",
+    "sha256_file",
+    "sha256_dir",
+    "check_output",
+    "ensure_dir",
+    "atomic_path",
+    "atomic_dir",
+]
 
 
 class ArtefactError(NmpcError):

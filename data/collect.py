@@ -68,6 +68,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from nmpc import NmpcError
 from nmpc.data.artefact import check_output
 from nmpc.data.types import Transitions
@@ -181,8 +182,14 @@ class Supervisor:
         need_down = (q > self.q_high) | (dq > self.dq_max)
         return np.where(need_up, -1, np.where(need_down, 1, 0))
 
-    def fallback(self, attempt: int, proposal: np.ndarray, pull: np.ndarray,
-                 current: np.ndarray, violation: np.ndarray) -> np.ndarray:
+    def fallback(
+        self,
+        attempt: int,
+        proposal: np.ndarray,
+        pull: np.ndarray,
+        current: np.ndarray,
+        violation: np.ndarray,
+    ) -> np.ndarray:
         """Voltages for retry ``attempt`` (1, 2, ...) after ``current`` gave ``violation``.
 
         Joints that were admissible keep their voltage; a violating joint gets the
@@ -214,8 +221,9 @@ class CollectProgress:
         return self.samples_done / self.elapsed_s if self.elapsed_s > 0 else 0.0
 
 
-def _episode(plant: Any, workflow: Workflow, index: int, rng: np.random.Generator,
-             stats: dict[str, int]) -> Transitions:
+def _episode(
+    plant: Any, workflow: Workflow, index: int, rng: np.random.Generator, stats: dict[str, int]
+) -> Transitions:
     cfg = workflow.collect
     Ts = workflow.Ts
     n = cfg.steps_per_episode
@@ -223,7 +231,8 @@ def _episode(plant: Any, workflow: Workflow, index: int, rng: np.random.Generato
     sup = Supervisor(cfg, workflow.plant.V_max)
     q0 = policy.start_posture()
     payload = (
-        float(rng.uniform(0.0, cfg.payload_max_kg)) if cfg.random_payload
+        float(rng.uniform(0.0, cfg.payload_max_kg))
+        if cfg.random_payload
         else float(workflow.plant.payload_mass)
     )
     params = _plant_params(workflow)
@@ -258,7 +267,11 @@ def _episode(plant: Any, workflow: Workflow, index: int, rng: np.random.Generato
         episode=np.full(n, index, dtype=np.int64),
         k=steps,
         t=steps * Ts,
-        q=q[:-1], dq=dq[:-1], V=V, q_next=q[1:], dq_next=dq[1:],
+        q=q[:-1],
+        dq=dq[:-1],
+        V=V,
+        q_next=q[1:],
+        dq_next=dq[1:],
         payload_mass=np.full(n, payload),
     )
 
@@ -288,7 +301,9 @@ def _worker_init(fmu_path: str, workflow_json: str) -> None:
     _WORKER["plant"] = Plant(fmu_path, params=_plant_params(wf), solver_step=wf.plant.solver_step)
 
 
-def _worker_episode(index: int, child: np.random.SeedSequence) -> tuple[int, Transitions, dict[str, int]]:
+def _worker_episode(
+    index: int, child: np.random.SeedSequence
+) -> tuple[int, Transitions, dict[str, int]]:
     stats = {"overrides": 0, "retries": 0, "unresolved": 0}
     tr = _episode(_WORKER["plant"], _WORKER["workflow"], index, np.random.default_rng(child), stats)
     return index, tr, stats
@@ -331,8 +346,15 @@ def collect_transitions(
     def done(index: int, tr: Transitions) -> None:
         parts[index] = tr
         if progress is not None:
-            progress(CollectProgress(len(parts), cfg.episodes, len(parts) * cfg.steps_per_episode,
-                                     total, time.perf_counter() - t0))
+            progress(
+                CollectProgress(
+                    len(parts),
+                    cfg.episodes,
+                    len(parts) * cfg.steps_per_episode,
+                    total,
+                    time.perf_counter() - t0,
+                )
+            )
 
     try:
         fmu_sha = str(plant.fmu_sha256)
@@ -344,8 +366,10 @@ def collect_transitions(
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
             with ProcessPoolExecutor(
-                workers, mp_context=multiprocessing.get_context("spawn"),
-                initializer=_worker_init, initargs=(str(plant.fmu_path), workflow.to_json()),
+                workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_worker_init,
+                initargs=(str(plant.fmu_path), workflow.to_json()),
             ) as pool:
                 futures = [pool.submit(_worker_episode, e, c) for e, c in enumerate(children)]
                 for fut in as_completed(futures):
@@ -359,8 +383,13 @@ def collect_transitions(
     wall = time.perf_counter() - t0
     tr = Transitions.concat([parts[e] for e in range(cfg.episodes)])
     info: dict[str, Any] = dict(stats)
-    info.update(samples=len(tr), wall_s=round(wall, 3), workers=workers,
-                samples_per_s=round(len(tr) / wall, 1) if wall > 0 else None, fmu_sha256=fmu_sha)
+    info.update(
+        samples=len(tr),
+        wall_s=round(wall, 3),
+        workers=workers,
+        samples_per_s=round(len(tr) / wall, 1) if wall > 0 else None,
+        fmu_sha256=fmu_sha,
+    )
     return tr, info
 
 
@@ -430,13 +459,19 @@ def collect(
         bar, progress = _rich_progress(workflow.collect.episodes)
         bar.start()
     try:
-        tr, info = collect_transitions(workflow, seed=seed, plant=plant, progress=progress,
-                                       workers=workers)
+        tr, info = collect_transitions(
+            workflow, seed=seed, plant=plant, progress=progress, workers=workers
+        )
     finally:
         if bar is not None:
             bar.stop()
     fmu_sha = info.pop("fmu_sha256")
     return write_dataset(
-        tr, out, workflow_json=workflow.to_json(), seed=seed, fmu_sha256=fmu_sha,
-        extra={"collect": info}, force=force,
+        tr,
+        out,
+        workflow_json=workflow.to_json(),
+        seed=seed,
+        fmu_sha256=fmu_sha,
+        extra={"collect": info},
+        force=force,
     )

@@ -41,6 +41,7 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
+
 from nmpc import NmpcError, __version__
 from nmpc.data.artefact import atomic_path, sha256_file
 from nmpc.data.types import Transitions
@@ -124,8 +125,15 @@ class Dataset:
 def arrow_schema() -> pa.Schema:
     """The declared Arrow schema (each field has ``unit`` metadata)."""
     return pa.schema(
-        [pa.field(c, pa.int64() if d == "int64" else pa.float64(), nullable=False,
-                  metadata={"unit": UNITS[c]}) for c, d, _ in _DECL]
+        [
+            pa.field(
+                c,
+                pa.int64() if d == "int64" else pa.float64(),
+                nullable=False,
+                metadata={"unit": UNITS[c]},
+            )
+            for c, d, _ in _DECL
+        ]
     )
 
 
@@ -266,7 +274,7 @@ def _decode_meta(raw: dict[bytes, bytes] | None) -> dict[str, Any]:
         key = k.decode("utf-8", "replace")
         if not key.startswith(_PREFIX):
             continue
-        key = key[len(_PREFIX):]
+        key = key[len(_PREFIX) :]
         text = v.decode("utf-8", "replace")
         if key in ("schema_version", "seed"):
             out[key] = int(text)
@@ -327,4 +335,6 @@ def read_dataset(path: str | Path) -> Dataset:
         if field.type != want:
             raise DatasetError(f"{p}: column {field.name!r} is {field.type}, expected {want}")
     frame = table.replace_schema_metadata(None).to_pandas()
-    return Dataset(frame=frame, metadata=meta, sha256=sha256_file(p), data_sha256=data_section_sha256(p))
+    return Dataset(
+        frame=frame, metadata=meta, sha256=sha256_file(p), data_sha256=data_section_sha256(p)
+    )

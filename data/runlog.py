@@ -47,6 +47,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from nmpc import NmpcError, __version__
 from nmpc.data.artefact import ArtefactError, check_output, sha256_file
 
@@ -276,7 +277,7 @@ class RunWriter:
         self._t_end_ns = 0
         self._closed = False
         try:
-            self._file = open(self.partial, "wb")
+            self._file = open(self.partial, "wb")  # noqa: SIM115 -- owned by the writer, closed in close()/abort()
         except OSError as err:
             raise ArtefactError(f"cannot write {self.partial}: {err.strerror}") from None
         self._w = Writer(self._file, chunk_size=256 * 1024, compression=CompressionType.ZSTD)

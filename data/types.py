@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
+
 from nmpc import NmpcError
 
 __all__ = ["Transitions"]
@@ -73,7 +74,9 @@ class Transitions:
         """Rows of ``parts`` one after the other."""
         if not parts:
             raise NmpcError("Transitions.concat needs at least one batch")
-        return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)})
+        return cls(
+            **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)}
+        )
 
     def select(self, mask: np.ndarray) -> Transitions:
         """The rows where boolean ``mask`` is true (or the given integer indices)."""

@@ -113,9 +113,7 @@ def _compiler() -> str:
         path = shutil.which(c)
         if path:
             return path
-    raise BuildError(
-        "no C compiler found (tried " + ", ".join(cands) + "); install gcc or set $CC"
-    )
+    raise BuildError("no C compiler found (tried " + ", ".join(cands) + "); install gcc or set $CC")
 
 
 def source_hash() -> str:
@@ -174,8 +172,8 @@ def model_description_xml(guid: str) -> str:
         start = "" if v.causality == "output" else f' start="{_fmt(v.start)}"'
         unit = f" unit={quoteattr(v.unit)}" if v.unit else ""
         lines.append(
-            f"    <ScalarVariable name={quoteattr(v.name)} valueReference=\"{v.vr}\""
-            f" causality=\"{v.causality}\" variability=\"{v.variability}\""
+            f'    <ScalarVariable name={quoteattr(v.name)} valueReference="{v.vr}"'
+            f' causality="{v.causality}" variability="{v.variability}"'
             f" description={quoteattr(v.description)}>"
         )
         lines.append(f"      <Real{unit}{start}/>")

@@ -9,6 +9,7 @@ few microseconds of Python on top of the FMU's own work.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import math
 import shutil
@@ -20,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from nmpc import NmpcError
 
 __all__ = ["PARAMETER_NAMES", "Measurement", "Plant", "PlantError", "PlantState"]
@@ -34,8 +36,26 @@ _DQ0 = ("dq1_0", "dq2_0", "dq3_0", "dq4_0")
 
 #: Tunable parameters plus ``solver_step`` (settable at :meth:`Plant.reset`).
 PARAMETER_NAMES = (
-    "payload_mass", "m2", "m3", "m4", "l2", "l3", "l4", "I1", "Ra", "KT", "KE",
-    "Jm", "Bm", "r", "Dv", "Dd", "friction_eps", "V_max", "g", "solver_step",
+    "payload_mass",
+    "m2",
+    "m3",
+    "m4",
+    "l2",
+    "l3",
+    "l4",
+    "I1",
+    "Ra",
+    "KT",
+    "KE",
+    "Jm",
+    "Bm",
+    "r",
+    "Dv",
+    "Dd",
+    "friction_eps",
+    "V_max",
+    "g",
+    "solver_step",
 )
 
 
@@ -87,6 +107,7 @@ class Plant:
     ) -> None:
         from fmpy import read_model_description
         from fmpy.fmi2 import FMU2Slave
+
         from nmpc.data.artefact import sha256_file
 
         if fmu_path is None:
@@ -105,13 +126,13 @@ class Plant:
         self.fmu_path = path
         self.fmu_sha256: str = sha256_file(path)
         self._vr = {v.name: v.valueReference for v in md.modelVariables}
-        self._start = {
-            v.name: float(v.start) for v in md.modelVariables if v.start is not None
-        }
+        self._start = {v.name: float(v.start) for v in md.modelVariables if v.start is not None}
         missing = [n for n in (*_Q, *_DQ, *_DDQ, *_EE, *_V, *_Q0, *_DQ0) if n not in self._vr]
         if missing:
             raise PlantError(f"{path} lacks the variables {', '.join(missing)}")
-        self._params: dict[str, float] = {n: self._start[n] for n in PARAMETER_NAMES if n in self._start}
+        self._params: dict[str, float] = {
+            n: self._start[n] for n in PARAMETER_NAMES if n in self._start
+        }
         base = dict(params or {})
         base.setdefault("solver_step", solver_step)
         self._check_names(base)
@@ -195,7 +216,9 @@ class Plant:
         return a
 
     # -- public API ----------------------------------------------------------
-    def reset(self, q0: Any, dq0: Any = None, params: dict[str, float] | None = None) -> Measurement:
+    def reset(
+        self, q0: Any, dq0: Any = None, params: dict[str, float] | None = None
+    ) -> Measurement:
         """Restart at t = 0 from q0 [rad] (4,), dq0 [rad/s] (4,, default 0), with the
         parameters given here on top of those from the constructor/:meth:`set_params`."""
         self._alive()
@@ -225,7 +248,12 @@ class Plant:
             v[0], v[1], v[2], v[3] = V
         except (TypeError, ValueError):
             raise PlantError(f"V must have 4 entries, got {V!r}") from None
-        if not (math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2]) and math.isfinite(v[3])):
+        if not (
+            math.isfinite(v[0])
+            and math.isfinite(v[1])
+            and math.isfinite(v[2])
+            and math.isfinite(v[3])
+        ):
             raise PlantError(f"voltage must be finite, got {list(v)}")
         if not (dt > 0.0 and math.isfinite(dt)):
             raise PlantError(f"step size dt must be finite and > 0, got {dt}")
@@ -328,7 +356,5 @@ class Plant:
         self.close()
 
     def __del__(self) -> None:
-        try:
+        with contextlib.suppress(Exception):
             self.close()
-        except Exception:
-            pass

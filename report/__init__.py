@@ -74,7 +74,7 @@ def make_report(
             "inputs": [
                 {"path": str(r.path), "sha256": r.sha256, "metadata": r.metadata} for r in logs
             ],
-            "runs": [{"label": lab, "metrics": m} for lab, m in zip(labels, metrics)],
+            "runs": [{"label": lab, "metrics": m} for lab, m in zip(labels, metrics, strict=True)],
         }
         (tmp / "metrics.json").write_text(
             json.dumps(doc, indent=2, sort_keys=True), encoding="utf-8"

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from nmpc.data.runlog import RunLog
 from nmpc.report.metrics import run_workflow, scenario_events, step_times
 
@@ -49,7 +50,7 @@ def run_labels(runs: list[RunLog]) -> list[str]:
     """Legend labels: ``controller/scenario``, made unique with the file name, ``(truncated)`` marked."""
     base = [r.label for r in runs]
     out = []
-    for r, b in zip(runs, base):
+    for r, b in zip(runs, base, strict=True):
         lab = f"{b} [{r.path.name}]" if base.count(b) > 1 else b
         out.append(f"{lab} (truncated)" if r.truncated else lab)
     return out

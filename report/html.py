@@ -53,7 +53,7 @@ def _metrics_table(labels: list[str], metrics: list[dict[str, Any]]) -> str:
 
 def _events_table(labels: list[str], metrics: list[dict[str, Any]]) -> str:
     rows = []
-    for lab, m in zip(labels, metrics):
+    for lab, m in zip(labels, metrics, strict=True):
         for ev in m.get("events", []):
             rows.append(
                 "<tr>"
@@ -125,7 +125,7 @@ def write_html(
     warns = "".join(
         f'<div class="warn"><strong>Warning:</strong> run {escape(lab)} is incomplete ({escape(r.status)}'
         f"{': ' + escape(r.error) if r.error else ''}); it is reported up to t = {r.t_end:g} s, where its log ends.</div>"
-        for r, lab in zip(runs, labels)
+        for r, lab in zip(runs, labels, strict=True)
         if r.truncated
     )
     figs = "".join(
@@ -134,7 +134,7 @@ def write_html(
         for spec in FIGURES
         if spec.name in images
     )
-    meta = "".join(_run_meta(r, lab) for r, lab in zip(runs, labels))
+    meta = "".join(_run_meta(r, lab) for r, lab in zip(runs, labels, strict=True))
     doc = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width,initial-scale=1">
 <title>{escape(title)}</title><style>{_CSS}</style></head>

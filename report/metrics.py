@@ -6,6 +6,7 @@ import math
 from typing import Any
 
 import numpy as np
+
 from nmpc import NmpcError
 from nmpc.data.runlog import EVENT_SOLVER_FALLBACK, RunEvent, RunLog
 from nmpc.workflows.schema import Workflow, WorkflowError, parse_workflow

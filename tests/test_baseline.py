@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from nmpc import NmpcError
 from nmpc.controller import geometry as G
 from nmpc.controller.baseline import (
@@ -30,7 +31,9 @@ def ctrl(wf) -> JacobianController:
 
 @pytest.fixture(scope="module")
 def q_start(wf, ctrl) -> np.ndarray:
-    return G.inverse_kinematics(wf.path.waypoints[0], np.deg2rad([0, 60, -90, -30]), ctrl.arm, ctrl.obstacles, 0.05)
+    return G.inverse_kinematics(
+        wf.path.waypoints[0], np.deg2rad([0, 60, -90, -30]), ctrl.arm, ctrl.obstacles, 0.05
+    )
 
 
 def _postures(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -52,7 +55,9 @@ def test_newton_pseudo_inverse_step_lands_on_the_aim_point(ctrl, rng) -> None:
         ee = G.end_effector(q, ctrl.arm)
         aim = ee + rng.normal(0.0, 0.03, 3)
         dq = ctrl.task_increment(q, aim)
-        assert np.linalg.norm(G.end_effector(q + dq, ctrl.arm) - aim) < 1e-6 * max(1.0, np.linalg.norm(aim - ee))
+        assert np.linalg.norm(G.end_effector(q + dq, ctrl.arm) - aim) < 1e-6 * max(
+            1.0, np.linalg.norm(aim - ee)
+        )
         # a single undamped pseudo-inverse step already reduces the error
         _, J = G.end_effector_jac(q, ctrl.arm)
         one = np.linalg.pinv(J) @ (aim - ee)
@@ -67,7 +72,9 @@ def test_null_space_motion_leaves_the_end_effector_still_to_first_order(ctrl, q_
     N = np.eye(4) - damped_pinv(J) @ J
     assert np.abs(J @ N).max() < 1e-10
     for eps in (1e-3, 1e-4):  # finite-difference end-effector velocity along the null motion
-        v = (G.end_effector(q + eps * dqn, ctrl.arm) - G.end_effector(q - eps * dqn, ctrl.arm)) / (2 * eps)
+        v = (G.end_effector(q + eps * dqn, ctrl.arm) - G.end_effector(q - eps * dqn, ctrl.arm)) / (
+            2 * eps
+        )
         assert np.linalg.norm(v) < 1e-6 * np.linalg.norm(dqn) + 1e-3 * eps
 
 
@@ -76,8 +83,16 @@ def test_clearance_potential_gradient_vs_finite_differences(ctrl, q_start, rng) 
     for q in [q_start, *(q_start + rng.normal(0, 0.1, (4, 4)))]:
         _, grad = clearance_potential(q, ctrl.obstacles, ctrl.arm, d_act)
         h = 1e-6
-        fd = np.array([(clearance_potential(q + h * e, ctrl.obstacles, ctrl.arm, d_act)[0]
-                        - clearance_potential(q - h * e, ctrl.obstacles, ctrl.arm, d_act)[0]) / (2 * h) for e in np.eye(4)])
+        fd = np.array(
+            [
+                (
+                    clearance_potential(q + h * e, ctrl.obstacles, ctrl.arm, d_act)[0]
+                    - clearance_potential(q - h * e, ctrl.obstacles, ctrl.arm, d_act)[0]
+                )
+                / (2 * h)
+                for e in np.eye(4)
+            ]
+        )
         assert np.allclose(grad, fd, atol=1e-7)
 
 
@@ -147,7 +162,9 @@ def test_closed_loop_tracks_the_paper_path_from_an_offset_start(wf, q_start) -> 
         for k in range(30):
             t = k * wf.Ts
             res = ctrl.step(t, m.q, m.dq)
-            assert res.status == "ok" and res.V.shape == (4,) and np.abs(res.V).max() <= wf.plant.V_max
+            assert (
+                res.status == "ok" and res.V.shape == (4,) and np.abs(res.V).max() <= wf.plant.V_max
+            )
             errs.append(np.linalg.norm(m.ee - path.reference(t)))
             m = plant.step(res.V, wf.Ts)
             clear.append(ctrl.min_clearance(m.q))

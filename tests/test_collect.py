@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.optimize import least_squares
+from typer.testing import CliRunner
+
 from nmpc import __version__
 from nmpc.cli.main import app
 from nmpc.data.collect import collect
 from nmpc.data.dataset import read_dataset
 from nmpc.workflows.schema import builtin_workflow, parse_workflow
-from scipy.optimize import least_squares
-from typer.testing import CliRunner
 
 
 def _workflow(**collect_over):
@@ -130,7 +131,9 @@ def _path_postures(wf) -> np.ndarray:
         for p in pts:
             res = least_squares(
                 lambda q, p=p, phi=phi: np.r_[_fk(q) - p, q[1] + q[2] + q[3] - phi],
-                guess, xtol=1e-12, ftol=1e-12,
+                guess,
+                xtol=1e-12,
+                ftol=1e-12,
             )
             assert np.linalg.norm(_fk(res.x) - p) < 1e-6 and res.x[2] < 0  # reached, elbow up
             sols.append(res.x)
@@ -155,7 +158,9 @@ def test_coverage_of_the_paper_path(tmp_path, arm):
     for j in range(4):
         edges = np.arange(lo[j], hi[j] + np.radians(5.0), np.radians(5.0))
         counts, _ = np.histogram(q[:, j], bins=edges)
-        assert np.all(counts >= 20), f"joint {j + 1}: sparse bins {np.degrees(edges[:-1][counts < 20])}"
+        assert np.all(counts >= 20), (
+            f"joint {j + 1}: sparse bins {np.degrees(edges[:-1][counts < 20])}"
+        )
     # joint-space neighbours of the postures themselves (not only the marginals)
     nearest = np.array([np.min(np.linalg.norm(q - p, axis=1)) for p in need])
     assert np.mean(nearest < 0.35) > 0.9, np.percentile(nearest, [50, 90, 100])

@@ -8,8 +8,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from nmpc.cli.main import app
 from typer.testing import CliRunner
+
+from nmpc.cli.main import app
 
 runner = CliRunner()
 
@@ -44,7 +45,10 @@ def _error(result, *needles: str) -> str:
         ("Ts = 0\n", ("Ts",)),
         ("Ts = -0.5\n", ("Ts",)),
         ("[collect]\nepisodes = 0\n", ("collect.episodes",)),
-        ("[collect]\nq_low_deg = [0, 0, 0, 0]\nq_high_deg = [10, 10, 10, 10]\n", ("edge_margin_deg",)),
+        (
+            "[collect]\nq_low_deg = [0, 0, 0, 0]\nq_high_deg = [10, 10, 10, 10]\n",
+            ("edge_margin_deg",),
+        ),
     ],
 )
 def test_bad_workflow(tmp_path, text, needles):
@@ -56,7 +60,9 @@ def test_bad_workflow(tmp_path, text, needles):
 
 
 def test_missing_workflow(tmp_path):
-    res = runner.invoke(app, ["collect", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "d.parquet")])
+    res = runner.invoke(
+        app, ["collect", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "d.parquet")]
+    )
     _error(res, "not found")
 
 
@@ -74,14 +80,18 @@ def test_unwritable_output_directory(tmp_path):
     wf = _toml(tmp_path, "[collect]\nepisodes = 1\nsteps_per_episode = 2\n")
     blocker = tmp_path / "file"
     blocker.write_text("a file where a directory should be")
-    res = runner.invoke(app, ["collect", str(wf), "--out", str(blocker / "sub" / "d.parquet"), "--quiet"])
+    res = runner.invoke(
+        app, ["collect", str(wf), "--out", str(blocker / "sub" / "d.parquet"), "--quiet"]
+    )
     _error(res, "cannot create output directory")
     assert _files(tmp_path) == {"wf.toml", "file"}
 
 
 def test_negative_seed_is_a_usage_error(tmp_path):
     wf = _toml(tmp_path, "")
-    res = runner.invoke(app, ["collect", str(wf), "--seed", "-1", "--out", str(tmp_path / "d.parquet")])
+    res = runner.invoke(
+        app, ["collect", str(wf), "--seed", "-1", "--out", str(tmp_path / "d.parquet")]
+    )
     assert res.exit_code == 2
     assert _files(tmp_path) == {"wf.toml"}
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from nmpc.data.collect import ExcitationPolicy, Supervisor
 from nmpc.workflows.schema import CollectConfig
 

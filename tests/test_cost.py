@@ -13,7 +13,9 @@ from nmpc.controller.geometry import Arm, Spheres, clearances, end_effector
 from nmpc.controller.predictors import LinearToyPredictor
 from nmpc.workflows.schema import ControllerConfig
 
-OBS = Spheres(np.array([[0.35, -0.1, 0.6], [0.5, 0.2, 0.2], [0.1, 0.3, 0.5]]), np.array([0.08, 0.06, 0.07]))
+OBS = Spheres(
+    np.array([[0.35, -0.1, 0.6], [0.5, 0.2, 0.2], [0.1, 0.3, 0.5]]), np.array([0.08, 0.06, 0.07])
+)
 
 
 def _setup(Np: int, Nc: int, rng: np.random.Generator, **kw):
@@ -56,13 +58,17 @@ def test_value_matches_eq10(rng: np.random.Generator) -> None:
         total += cfg.R * (math.exp(-DO) - math.exp(-1.2)) / (1.0 - math.exp(-1.2))
     assert ev.f == pytest.approx(total, rel=1e-5)  # soft-min bias <= log(15)/1e6 m
     dq_max = math.radians(cfg.dq_max_deg_s)
-    assert np.allclose(ev.g[:20], dq_max - dq.ravel()) and np.allclose(ev.g[20:40], dq_max + dq.ravel())
+    assert np.allclose(ev.g[:20], dq_max - dq.ravel()) and np.allclose(
+        ev.g[20:40], dq_max + dq.ravel()
+    )
     d = clearances(q, OBS, Arm())
     assert np.allclose(ev.g[40:], d.ravel() - cfg.min_clearance)
     assert ev.g.size == cost.n_constraints(5)
 
 
-def test_softmin_is_below_the_true_min_by_at_most_log_n_over_kappa(rng: np.random.Generator) -> None:
+def test_softmin_is_below_the_true_min_by_at_most_log_n_over_kappa(
+    rng: np.random.Generator,
+) -> None:
     _, cost, f, _ = _setup(5, 1, rng, softmin_sharpness=50.0)
     ev, q, _ = f(rng.uniform(-5, 5, 4))
     sm = -np.log(np.exp(-50.0 * clearances(q, OBS, Arm()).reshape(5, -1)).sum(axis=1)) / 50.0
@@ -100,4 +106,6 @@ def test_no_obstacles_and_soft_clearance(rng: np.random.Generator) -> None:
     assert np.all(np.isinf(ev.D_O))
     # only the constant obstacle offset -R e^{-DOmax}/(1 - e^{-DOmax}) per step remains (+ delta term)
     const = -3 * cfg.R * math.exp(-1.2) / (1 - math.exp(-1.2))
-    assert ev.f == pytest.approx(const + 3 * (math.exp(cfg.smooth_delta) - 1) / (math.exp(2.4) - 1), abs=1e-12)
+    assert ev.f == pytest.approx(
+        const + 3 * (math.exp(cfg.smooth_delta) - 1) / (math.exp(2.4) - 1), abs=1e-12
+    )

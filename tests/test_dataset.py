@@ -8,6 +8,7 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
+
 from nmpc import NmpcError, __version__
 from nmpc.data.artefact import ArtefactError
 from nmpc.data.dataset import (
@@ -40,7 +41,7 @@ def _batch(rng: np.random.Generator, episodes: int = 2, steps: int = 5) -> Trans
 
 
 def _write(tr, path, **kw):
-    args = dict(workflow_json='{"name":"t"}', seed=7, fmu_sha256="f" * 64)
+    args = {"workflow_json": '{"name":"t"}', "seed": 7, "fmu_sha256": "f" * 64}
     args.update(kw)
     return write_dataset(tr, path, **args)
 
@@ -48,9 +49,11 @@ def _write(tr, path, **kw):
 def test_declared_columns_and_units():
     expected = (
         ["episode", "k", "t"]
-        + [f"q{i}" for i in range(1, 5)] + [f"dq{i}" for i in range(1, 5)]
+        + [f"q{i}" for i in range(1, 5)]
+        + [f"dq{i}" for i in range(1, 5)]
         + [f"V{i}" for i in range(1, 5)]
-        + [f"q{i}_next" for i in range(1, 5)] + [f"dq{i}_next" for i in range(1, 5)]
+        + [f"q{i}_next" for i in range(1, 5)]
+        + [f"dq{i}_next" for i in range(1, 5)]
         + ["payload_mass"]
     )
     assert list(COLUMNS) == expected
@@ -133,13 +136,29 @@ def test_bad_frames_are_refused_without_a_file(tmp_path, rng, mutate, match):
 
 def test_transitions_shape_checks():
     with pytest.raises(NmpcError, match="q"):
-        Transitions(episode=[0], k=[0], t=[0.0], q=np.zeros((1, 3)), dq=np.zeros((1, 4)),
-                    V=np.zeros((1, 4)), q_next=np.zeros((1, 4)), dq_next=np.zeros((1, 4)),
-                    payload_mass=[0.0])
+        Transitions(
+            episode=[0],
+            k=[0],
+            t=[0.0],
+            q=np.zeros((1, 3)),
+            dq=np.zeros((1, 4)),
+            V=np.zeros((1, 4)),
+            q_next=np.zeros((1, 4)),
+            dq_next=np.zeros((1, 4)),
+            payload_mass=[0.0],
+        )
     with pytest.raises(NmpcError, match="rows"):
-        Transitions(episode=[0, 1], k=[0], t=[0.0], q=np.zeros((1, 4)), dq=np.zeros((1, 4)),
-                    V=np.zeros((1, 4)), q_next=np.zeros((1, 4)), dq_next=np.zeros((1, 4)),
-                    payload_mass=[0.0])
+        Transitions(
+            episode=[0, 1],
+            k=[0],
+            t=[0.0],
+            q=np.zeros((1, 4)),
+            dq=np.zeros((1, 4)),
+            V=np.zeros((1, 4)),
+            q_next=np.zeros((1, 4)),
+            dq_next=np.zeros((1, 4)),
+            payload_mass=[0.0],
+        )
 
 
 def test_read_errors(tmp_path, rng):

@@ -25,8 +25,14 @@ def _random_model(cfg: ModelConfig, seed: int, Ts: float = 0.5) -> NeuralModel:
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     no = 2 if cfg.predict_velocity else 1
-    m = NeuralModel(cfg, Ts, rng.normal(size=(4, 9)) * 0.3, rng.uniform(0.5, 2.0, (4, 9)),
-                    rng.normal(size=(4, no)) * 0.01, rng.uniform(0.01, 0.1, (4, no)))
+    m = NeuralModel(
+        cfg,
+        Ts,
+        rng.normal(size=(4, 9)) * 0.3,
+        rng.uniform(0.5, 2.0, (4, 9)),
+        rng.normal(size=(4, no)) * 0.01,
+        rng.uniform(0.01, 0.1, (4, no)),
+    )
     with torch.no_grad():
         for p in m.parameters():
             p.normal_(0.0, 0.7)
@@ -55,7 +61,9 @@ def test_step_and_rollout_match_torch(ci: int, rng: np.random.Generator) -> None
     # recursive rollout
     q0, dq0, Vs = _inputs(rng, 6)
     with torch.no_grad():
-        rq, rdq = m.rollout(torch.as_tensor(q0[None]), torch.as_tensor(dq0[None]), torch.as_tensor(Vs[None]))
+        rq, rdq = m.rollout(
+            torch.as_tensor(q0[None]), torch.as_tensor(dq0[None]), torch.as_tensor(Vs[None])
+        )
     oq, odq = fp.rollout(q0, dq0, Vs)
     np.testing.assert_allclose(oq, rq[0].numpy(), rtol=0, atol=1e-12)
     np.testing.assert_allclose(odq, rdq[0].numpy(), rtol=0, atol=1e-12)
@@ -70,13 +78,15 @@ def test_jacobians_match_autograd(ci: int, rng: np.random.Generator) -> None:
 
     def f(V: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
         q, dq = m.rollout(x0[None, :4], x0[None, 4:], V[None])
-        return torch.cat([q[0], dq[0]], dim=1)          # (Np, 8)
+        return torch.cat([q[0], dq[0]], dim=1)  # (Np, 8)
 
     x0 = torch.as_tensor(np.concatenate([q0, dq0]))
     JV, Jx = torch.autograd.functional.jacobian(f, (torch.as_tensor(Vs), x0))
     out = fp.rollout_jac(q0, dq0, Vs, with_state=True)
     q, dq, dq_dV, ddq_dV, dq_dx0, ddq_dx0 = out
-    np.testing.assert_allclose(q, f(torch.as_tensor(Vs), x0).detach().numpy()[:, :4], atol=1e-12, rtol=0)
+    np.testing.assert_allclose(
+        q, f(torch.as_tensor(Vs), x0).detach().numpy()[:, :4], atol=1e-12, rtol=0
+    )
     np.testing.assert_allclose(dq_dV, JV[:, :4].numpy(), atol=1e-9, rtol=0)
     np.testing.assert_allclose(ddq_dV, JV[:, 4:].numpy(), atol=1e-9, rtol=0)
     np.testing.assert_allclose(dq_dx0, Jx[:, :4].numpy(), atol=1e-9, rtol=0)
@@ -89,7 +99,7 @@ def test_jacobians_match_autograd(ci: int, rng: np.random.Generator) -> None:
     assert a.shape == (5, 4, 5, 4) and b.shape == (5, 4, 5, 4)
     # causality: step j does not depend on later inputs
     for j in range(5):
-        assert np.all(dq_dV[j, :, j + 1:] == 0.0)
+        assert np.all(dq_dV[j, :, j + 1 :] == 0.0)
 
 
 @pytest.mark.parametrize("ci", [0, 2, 4])
@@ -106,7 +116,7 @@ def test_parameter_jacobian_matches_autograd(ci: int, rng: np.random.Generator) 
         xi = torch.as_tensor(x[i])
 
         def g(*flat: torch.Tensor) -> torch.Tensor:
-            return torch.func.functional_call(net, dict(zip(params, flat)), (xi,))
+            return torch.func.functional_call(net, dict(zip(params, flat, strict=True)), (xi,))
 
         Jt = torch.autograd.functional.jacobian(g, tuple(params.values()))
         Jt = torch.cat([j.reshape(7, p.n_out, -1) for j in Jt], dim=-1).numpy()

@@ -6,18 +6,40 @@ import zipfile
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from nmpc import NmpcError
 from nmpc.cli.main import app
 from nmpc.plant_fmu import build
-from typer.testing import CliRunner
 
 SPEC_NAMES = {
     "input": [f"V{i}" for i in range(1, 5)],
-    "output": [f"q{i}" for i in range(1, 5)] + [f"dq{i}" for i in range(1, 5)]
-    + [f"ddq{i}" for i in range(1, 5)] + ["ee_x", "ee_y", "ee_z"],
+    "output": [f"q{i}" for i in range(1, 5)]
+    + [f"dq{i}" for i in range(1, 5)]
+    + [f"ddq{i}" for i in range(1, 5)]
+    + ["ee_x", "ee_y", "ee_z"],
     "fixed": [f"q{i}_0" for i in range(1, 5)] + [f"dq{i}_0" for i in range(1, 5)] + ["solver_step"],
-    "tunable": ["payload_mass", "m2", "m3", "m4", "l2", "l3", "l4", "I1", "Ra", "KT", "KE",
-                "Jm", "Bm", "r", "Dv", "Dd", "friction_eps", "V_max", "g"],
+    "tunable": [
+        "payload_mass",
+        "m2",
+        "m3",
+        "m4",
+        "l2",
+        "l3",
+        "l4",
+        "I1",
+        "Ra",
+        "KT",
+        "KE",
+        "Jm",
+        "Bm",
+        "r",
+        "Dv",
+        "Dd",
+        "friction_eps",
+        "V_max",
+        "g",
+    ],
 }
 
 runner = CliRunner()
@@ -50,8 +72,13 @@ def test_model_description_has_exactly_the_spec_variables(fmu_path):
 
 def test_fmu_archive_layout(fmu_path):
     names = set(zipfile.ZipFile(fmu_path).namelist())
-    assert {"modelDescription.xml", "binaries/linux64/NmpcArm.so",
-            "sources/model.c", "sources/fmi2.c", "sources/model.h"} <= names
+    assert {
+        "modelDescription.xml",
+        "binaries/linux64/NmpcArm.so",
+        "sources/model.c",
+        "sources/fmi2.c",
+        "sources/model.h",
+    } <= names
 
 
 def test_libcosimpy_gives_the_same_trajectory(fmu_path, plant, rng):

@@ -12,13 +12,20 @@ from nmpc.controller import geometry as G
 
 def _dh(alpha: float, a: float, d: float, theta: float) -> np.ndarray:
     ct, st, ca, sa = np.cos(theta), np.sin(theta), np.cos(alpha), np.sin(alpha)
-    return np.array([[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st], [0, sa, ca, d], [0, 0, 0, 1]])
+    return np.array(
+        [
+            [ct, -st * ca, st * sa, a * ct],
+            [st, ct * ca, -ct * sa, a * st],
+            [0, sa, ca, d],
+            [0, 0, 0, 1],
+        ]
+    )
 
 
 def _dh_points(q: np.ndarray, arm: G.Arm) -> np.ndarray:
     T = np.eye(4)
     pts = []
-    for alpha, a, th in zip((np.pi / 2, 0, 0, 0), (0, arm.l2, arm.l3, arm.l4), q):
+    for alpha, a, th in zip((np.pi / 2, 0, 0, 0), (0, arm.l2, arm.l3, arm.l4), q, strict=True):
         T = T @ _dh(alpha, a, 0.0, th)
         pts.append(T[:3, 3].copy())
     return np.array(pts)

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_cost import _setup
 
 from nmpc.workflows.schema import ControllerConfig, WorkflowError, parse_workflow
 
-from test_cost import _setup
-
-LIMITS = dict(q_min_deg=(-60.0, -20.0, -160.0, -140.0), q_max_deg=(60.0, 130.0, 10.0, 70.0))
+LIMITS = {"q_min_deg": (-60.0, -20.0, -160.0, -140.0), "q_max_deg": (60.0, 130.0, 10.0, 70.0)}
 
 
 def test_rows_are_the_bounds_and_their_jacobian_is_exact(rng: np.random.Generator) -> None:

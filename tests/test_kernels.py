@@ -16,22 +16,34 @@ from nmpc.controller.nmpc import NMPC
 from nmpc.controller.path import PolylinePath
 from nmpc.workflows.schema import ControllerConfig
 
-pytestmark = pytest.mark.skipif(fastpred._kernels() is None, reason="numba not installed or switched off")
+pytestmark = pytest.mark.skipif(
+    fastpred._kernels() is None, reason="numba not installed or switched off"
+)
 
-OBS = Spheres(np.array([[0.35, -0.1, 0.6], [0.5, 0.2, 0.2], [0.1, 0.3, 0.5]]), np.array([0.08, 0.06, 0.07]))
+OBS = Spheres(
+    np.array([[0.35, -0.1, 0.6], [0.5, 0.2, 0.2], [0.1, 0.3, 0.5]]), np.array([0.08, 0.06, 0.07])
+)
 NO_OBS = Spheres(np.zeros((0, 3)), np.zeros(0))
 HORIZONS = [(1, 1), (5, 1), (5, 2), (5, 5), (10, 3)]
 
 
-def _params(rng: np.random.Generator, hidden=(10,), increment=True, velocity=False, Ts=0.5) -> NetParams:
+def _params(
+    rng: np.random.Generator, hidden=(10,), increment=True, velocity=False, Ts=0.5
+) -> NetParams:
     no = 2 if velocity else 1
     sizes = (9, *hidden, no)
-    ws = tuple(rng.normal(0, 0.5, (4, o, i)) for i, o in zip(sizes[:-1], sizes[1:]))
+    ws = tuple(rng.normal(0, 0.5, (4, o, i)) for i, o in zip(sizes[:-1], sizes[1:], strict=True))
     bs = tuple(rng.normal(0, 0.1, (4, o)) for o in sizes[1:])
     return NetParams(
-        weights=ws, biases=bs, x_mean=rng.normal(0, 0.1, (4, 9)), x_std=rng.uniform(0.5, 10.0, (4, 9)),
-        y_mean=rng.normal(0, 0.01, (4, no)), y_std=rng.uniform(0.01, 0.1, (4, no)), Ts=Ts,
-        increment=increment, predict_velocity=velocity,
+        weights=ws,
+        biases=bs,
+        x_mean=rng.normal(0, 0.1, (4, 9)),
+        x_std=rng.uniform(0.5, 10.0, (4, 9)),
+        y_mean=rng.normal(0, 0.01, (4, no)),
+        y_std=rng.uniform(0.01, 0.1, (4, no)),
+        Ts=Ts,
+        increment=increment,
+        predict_velocity=velocity,
     )
 
 
@@ -48,9 +60,13 @@ def _state(rng: np.random.Generator):
     return q0, rng.normal(0, 0.3, 4)
 
 
-@pytest.mark.parametrize("increment,velocity", [(True, False), (False, False), (True, True), (False, True)])
+@pytest.mark.parametrize(
+    "increment,velocity", [(True, False), (False, False), (True, True), (False, True)]
+)
 @pytest.mark.parametrize("Np", [1, 5, 10])
-def test_rollout_kernel_equals_numpy(rng: np.random.Generator, increment: bool, velocity: bool, Np: int) -> None:
+def test_rollout_kernel_equals_numpy(
+    rng: np.random.Generator, increment: bool, velocity: bool, Np: int
+) -> None:
     for _ in range(3):
         pred = FastPredictor(_params(rng, increment=increment, velocity=velocity))
         q0, dq0 = _state(rng)
@@ -60,7 +76,14 @@ def test_rollout_kernel_equals_numpy(rng: np.random.Generator, increment: bool, 
         ref_j = pred._rollout_jac_numpy(s, Vc)
         q, dq = pred.rollout(q0, dq0, V)
         jq, jdq, jQ, jD = pred.rollout_jac(q0, dq0, V)
-        for a, b in [(q, ref_q), (dq, ref_dq), (jq, ref_j[0]), (jdq, ref_j[1]), (jQ, ref_j[2]), (jD, ref_j[3])]:
+        for a, b in [
+            (q, ref_q),
+            (dq, ref_dq),
+            (jq, ref_j[0]),
+            (jdq, ref_j[1]),
+            (jQ, ref_j[2]),
+            (jD, ref_j[3]),
+        ]:
             assert _close(a, b)
 
 
@@ -101,7 +124,11 @@ CASES = [
 @pytest.mark.parametrize("Np,Nc", HORIZONS)
 def test_fused_evaluate_equals_numpy(rng: np.random.Generator, case: int, Np: int, Nc: int) -> None:
     c = CASES[case]
-    kw = {"q_min_deg": [-60.0, -20.0, -160.0, -140.0], "q_max_deg": [60.0, 130.0, 10.0, 70.0]} if c["qlim"] else {}
+    kw = (
+        {"q_min_deg": [-60.0, -20.0, -160.0, -140.0], "q_max_deg": [60.0, 130.0, 10.0, 70.0]}
+        if c["qlim"]
+        else {}
+    )
     cfg = ControllerConfig(Np=Np, Nc=Nc, Q=1.0, R=0.3, hard_clearance=c["hard_clearance"], **kw)
     cost = NmpcCost(cfg, Arm(), c["obs"])
     for variant in [(True, False), (False, False), (True, True)]:
@@ -137,7 +164,9 @@ def test_fused_outputs_are_new_arrays_and_follow_new_weights(rng: np.random.Gene
     ref = np.tile([0.5, 0.0, 0.4], (5, 1))
     a, _, _ = fused(q0, dq0, ref, np.zeros(8), True)
     b, _, _ = fused(q0, dq0, ref, np.ones(8), True)
-    assert a.grad is not b.grad and a.hess is not b.hess and a.jac_g is not b.jac_g and a.g is not b.g
+    assert (
+        a.grad is not b.grad and a.hess is not b.hess and a.jac_g is not b.jac_g and a.g is not b.g
+    )
     assert not np.array_equal(a.grad, b.grad)
     pred.set_params(_params(rng))  # the online learner swaps weights in place
     c, _, _ = fused(q0, dq0, ref, np.ones(8), True)
@@ -148,11 +177,23 @@ def test_fused_outputs_are_new_arrays_and_follow_new_weights(rng: np.random.Gene
 @pytest.mark.parametrize("solver", ["slsqp", "sqp"])
 def test_nmpc_steps_match_the_numpy_path(rng: np.random.Generator, solver: str) -> None:
     Ts = 0.5
-    cfg = ControllerConfig(Np=5, Nc=1, Q=1.0, R=0.02, hard_clearance=True, min_clearance=0.02, solver=solver,
-                           q_min_deg=[-60.0, -20.0, -160.0, -140.0], q_max_deg=[60.0, 130.0, 10.0, 70.0])
+    cfg = ControllerConfig(
+        Np=5,
+        Nc=1,
+        Q=1.0,
+        R=0.02,
+        hard_clearance=True,
+        min_clearance=0.02,
+        solver=solver,
+        q_min_deg=[-60.0, -20.0, -160.0, -140.0],
+        q_max_deg=[60.0, 130.0, 10.0, 70.0],
+    )
     path = PolylinePath([(0.5, -0.3, 0.5), (0.5, 0.3, 0.5)], closed=False, lap_time_s=25.0)
     p = _params(rng)
-    fast, ref = NMPC(cfg, path, OBS, FastPredictor(p), Ts), NMPC(cfg, path, OBS, FastPredictor(p), Ts)
+    fast, ref = (
+        NMPC(cfg, path, OBS, FastPredictor(p), Ts),
+        NMPC(cfg, path, OBS, FastPredictor(p), Ts),
+    )
     ref.use_kernels = False
     for k in range(5):
         q, dq = _state(rng)

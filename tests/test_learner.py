@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import torch
+from _model_data import make_dataset, small_workflow
 
 from nmpc.controller.learner import OnlineLearner
 from nmpc.controller.model import load_model
@@ -13,8 +13,6 @@ from nmpc.controller.train import train
 from nmpc.data.collect import collect_transitions
 from nmpc.data.types import Transitions
 from nmpc.workflows.schema import OnlineConfig
-
-from _model_data import make_dataset, small_workflow
 
 torch.set_num_threads(1)
 
@@ -59,7 +57,9 @@ def test_adapts_to_payload(pretrained, stream20: Transitions) -> None:
 def test_guard_never_emits_nan(pretrained, stream20: Transitions) -> None:
     L = OnlineLearner(pretrained, OnlineConfig(learning_rate=50.0, steps_per_update=3))
     for i in range(30):
-        r = L.update(stream20.q[i], stream20.dq[i], stream20.V[i], stream20.q_next[i], stream20.dq_next[i])
+        r = L.update(
+            stream20.q[i], stream20.dq[i], stream20.V[i], stream20.q_next[i], stream20.dq_next[i]
+        )
         assert r["loss_after"] <= r["loss_before"]
         assert np.isfinite(L.params.flat()).all()
     assert L.n_rejected > 0
@@ -69,7 +69,10 @@ def test_guard_never_emits_nan(pretrained, stream20: Transitions) -> None:
 
 def test_replay_and_lm_and_reset(pretrained, stream20: Transitions) -> None:
     replay, _ = collect_transitions(small_workflow(episodes=1, steps=60), seed=3)
-    for cfg in (OnlineConfig(replay=16), OnlineConfig(method="lm", learning_rate=0.5, steps_per_update=1)):
+    for cfg in (
+        OnlineConfig(replay=16),
+        OnlineConfig(method="lm", learning_rate=0.5, steps_per_update=1),
+    ):
         L = OnlineLearner(pretrained, cfg, replay=replay, seed=1)
         err = _prequential(L, stream20.select(np.arange(60)))
         assert np.sqrt((err[30:] ** 2).mean()) < np.sqrt((err[:5] ** 2).mean())
@@ -88,7 +91,9 @@ def test_loss_gradient_matches_jacobian(pretrained, rng: np.random.Generator) ->
 
 
 def test_output_layer_only_keeps_hidden_weights(pretrained, stream20: Transitions) -> None:
-    cfg = OnlineConfig(method="lm", learning_rate=1.0, steps_per_update=1, window=10, layers="output")
+    cfg = OnlineConfig(
+        method="lm", learning_rate=1.0, steps_per_update=1, window=10, layers="output"
+    )
     L = OnlineLearner(pretrained, cfg)
     err = _prequential(L, stream20.select(np.arange(60)))
     p0, p1 = pretrained.params(), L.params
@@ -100,7 +105,10 @@ def test_output_layer_only_keeps_hidden_weights(pretrained, stream20: Transition
 
 
 def _stream(tr: Transitions, learner: OnlineLearner) -> list[dict]:
-    return [learner.update(tr.q[i], tr.dq[i], tr.V[i], tr.q_next[i], tr.dq_next[i]) for i in range(len(tr))]
+    return [
+        learner.update(tr.q[i], tr.dq[i], tr.V[i], tr.q_next[i], tr.dq_next[i])
+        for i in range(len(tr))
+    ]
 
 
 def test_change_detection_triggers_on_payload_step_only(pretrained, stream20: Transitions) -> None:
@@ -129,23 +137,45 @@ def test_change_detection_off_and_guard_tolerance(pretrained, stream20: Transiti
 
 
 def test_bias_layer_only_changes_output_bias(pretrained, stream20: Transitions) -> None:
-    cfg = OnlineConfig(method="lm", learning_rate=1.0, steps_per_update=1, window=2, layers="bias",
-                       change_factor=0.0)
+    cfg = OnlineConfig(
+        method="lm",
+        learning_rate=1.0,
+        steps_per_update=1,
+        window=2,
+        layers="bias",
+        change_factor=0.0,
+    )
     L = OnlineLearner(pretrained, cfg)
     err = _prequential(L, stream20.select(np.arange(40)))
     p0, p1 = pretrained.params(), L.params
-    np.testing.assert_array_equal(p1.flat()[:, :-p0.biases[-1].shape[1]], p0.flat()[:, :-p0.biases[-1].shape[1]])
+    np.testing.assert_array_equal(
+        p1.flat()[:, : -p0.biases[-1].shape[1]], p0.flat()[:, : -p0.biases[-1].shape[1]]
+    )
     assert not np.array_equal(p1.biases[-1], p0.biases[-1])
     assert np.sqrt((err[10:] ** 2).mean()) < np.sqrt((err[:1] ** 2).mean())
 
 
 def test_bias_step_equals_the_general_gauss_newton_step(pretrained, stream20: Transitions) -> None:
-    cfg = OnlineConfig(method="lm", layers="bias", window=3, learning_rate=0.7, steps_per_update=2,
-                       damping=1e-3, change_factor=0.0, guard=False)
+    cfg = OnlineConfig(
+        method="lm",
+        layers="bias",
+        window=3,
+        learning_rate=0.7,
+        steps_per_update=2,
+        damping=1e-3,
+        change_factor=0.0,
+        guard=False,
+    )
     fast, general = OnlineLearner(pretrained, cfg), OnlineLearner(pretrained, cfg)
     general._cols_bias = general._cols_bias.copy()  # not the same object: takes the general path
     for i in range(6):
-        args = (stream20.q[i], stream20.dq[i], stream20.V[i], stream20.q_next[i], stream20.dq_next[i])
+        args = (
+            stream20.q[i],
+            stream20.dq[i],
+            stream20.V[i],
+            stream20.q_next[i],
+            stream20.dq_next[i],
+        )
         fast.update(*args)
         general.update(*args)
     np.testing.assert_allclose(fast.params.flat(), general.params.flat(), rtol=1e-12, atol=1e-14)

@@ -20,12 +20,20 @@ def _model(cfg: ModelConfig = ModelConfig(), Ts: float = 0.5) -> NeuralModel:
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     no = 2 if cfg.predict_velocity else 1
-    return NeuralModel(cfg, Ts, rng.normal(size=(4, 9)), rng.uniform(0.5, 2, (4, 9)),
-                       rng.normal(size=(4, no)) * 0.1, rng.uniform(0.1, 1, (4, no)))
+    return NeuralModel(
+        cfg,
+        Ts,
+        rng.normal(size=(4, 9)),
+        rng.uniform(0.5, 2, (4, 9)),
+        rng.normal(size=(4, no)) * 0.1,
+        rng.uniform(0.1, 1, (4, no)),
+    )
 
 
 @pytest.mark.parametrize("cfg", [ModelConfig(), ModelConfig(hidden=(6, 4), predict_velocity=True)])
-def test_round_trip_gives_identical_predictions(cfg: ModelConfig, tmp_path: Path, rng: np.random.Generator) -> None:
+def test_round_trip_gives_identical_predictions(
+    cfg: ModelConfig, tmp_path: Path, rng: np.random.Generator
+) -> None:
     m = _model(cfg)
     out = save_model(m, tmp_path / "m", {"note": "x"})
     m2 = load_model(out)
@@ -33,10 +41,11 @@ def test_round_trip_gives_identical_predictions(cfg: ModelConfig, tmp_path: Path
     with torch.no_grad():
         a = m(*(torch.as_tensor(z) for z in (q, dq, V)))
         b = m2(*(torch.as_tensor(z) for z in (q, dq, V)))
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         assert torch.equal(x, y)
-    np.testing.assert_array_equal(m.predictor().rollout(q[0], dq[0], V[:5])[0],
-                                  m2.predictor().rollout(q[0], dq[0], V[:5])[0])
+    np.testing.assert_array_equal(
+        m.predictor().rollout(q[0], dq[0], V[:5])[0], m2.predictor().rollout(q[0], dq[0], V[:5])[0]
+    )
     assert json.loads((out / "model.json").read_text())["note"] == "x"
 
 
@@ -47,11 +56,14 @@ def test_existing_output_needs_force(tmp_path: Path) -> None:
     save_model(_model(), tmp_path / "m", force=True)
 
 
-@pytest.mark.parametrize("key,value,msg", [
-    ("n_joints", 6, "6 joints"),
-    ("input_layout", ["q1", "q2"], "input layout"),
-    ("format", 99, "format"),
-])
+@pytest.mark.parametrize(
+    "key,value,msg",
+    [
+        ("n_joints", 6, "6 joints"),
+        ("input_layout", ["q1", "q2"], "input layout"),
+        ("format", 99, "format"),
+    ],
+)
 def test_foreign_model_is_refused(key: str, value: object, msg: str, tmp_path: Path) -> None:
     out = save_model(_model(), tmp_path / "m")
     doc = json.loads((out / "model.json").read_text())

@@ -16,7 +16,7 @@ def test_rectangle_length_speed_and_corners() -> None:
     assert p.length == pytest.approx(2.0)
     assert p.speed == pytest.approx(0.08)
     # corners at the times the constant-speed point reaches them
-    for s, corner in zip((0.0, 0.6, 1.0, 1.6, 2.0), RECT + [RECT[0]]):
+    for s, corner in zip((0.0, 0.6, 1.0, 1.6, 2.0), RECT + [RECT[0]], strict=True):
         assert np.allclose(p.reference(s / 0.08), corner)
     assert np.allclose(p.reference(25.0 + 3.0), p.reference(3.0))  # wraps after a lap
     assert np.allclose(p.reference(1.0), [0.5, -0.22, 0.5])

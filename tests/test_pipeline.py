@@ -64,8 +64,11 @@ class Fakes:
     def simulate(self, wf, model, scen, ctrl, out, seed=None, force=False, quiet=False):
         self.calls.append(f"simulate:{scen}:{ctrl}")
         with atomic_path(out, force=force) as tmp:
-            tmp.write_text(json.dumps({"rms_tracking_error_m": self.rms, "collision_count": 0,
-                                       "violation_count": 0}))
+            tmp.write_text(
+                json.dumps(
+                    {"rms_tracking_error_m": self.rms, "collision_count": 0, "violation_count": 0}
+                )
+            )
             if self.fail_on == f"{scen}:{ctrl}":
                 raise RuntimeError("simulated crash")
         return Path(out)
@@ -95,7 +98,8 @@ def test_second_run_does_no_stage_work(setup):
     wf = load_workflow(wf_file)
     first = run_pipeline(wf, out)
     assert set(first.ran) == {"collect", "train", "report"} | {
-        f"simulate:{s}:{c}" for s in ("nominal", "payload") for c in ("neuro", "oracle")}
+        f"simulate:{s}:{c}" for s in ("nominal", "payload") for c in ("neuro", "oracle")
+    }
     assert _last(out)["ran"] == first.ran
     n_calls = len(fakes.calls)
     second = run_pipeline(wf, out)
@@ -114,7 +118,8 @@ def test_controller_change_reruns_only_simulate_and_report(setup):
     again = run_pipeline(load_workflow(wf_file), out)
     assert "collect" not in again.ran and "train" not in again.ran
     assert {r for r in again.ran if r.startswith("simulate:")} == {
-        f"simulate:{s}:{c}" for s in ("nominal", "payload") for c in ("neuro", "oracle")}
+        f"simulate:{s}:{c}" for s in ("nominal", "payload") for c in ("neuro", "oracle")
+    }
     assert "report" in again.ran
 
 
@@ -157,7 +162,9 @@ def test_failed_check_exits_nonzero_and_names_it(setup):
 
 def test_only_requires_existing_upstream(setup):
     fakes, wf_file, out = setup
-    res = CliRunner().invoke(app, ["pipeline", str(wf_file), "--out", str(out), "--only", "simulate"])
+    res = CliRunner().invoke(
+        app, ["pipeline", str(wf_file), "--out", str(out), "--only", "simulate"]
+    )
     assert res.exit_code == 2
     assert "does not exist yet" in res.output
     res = CliRunner().invoke(app, ["pipeline", str(wf_file), "--out", str(out), "--only", "bogus"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from nmpc import NmpcError
 from nmpc.plant_fmu.plant import Plant
 
@@ -51,7 +52,7 @@ def test_get_set_and_serialize_state_round_trip_bit_exact(plant, rng):
     again = [p.step(V, 0.5) for V in Vs]
     p.set_state(p.deserialize_state(blob))
     third = [p.step(V, 0.5) for V in Vs]
-    for a, b, c in zip(first, again, third):
+    for a, b, c in zip(first, again, third, strict=True):
         assert a.t == b.t == c.t
         for f in ("q", "dq", "ddq", "ee"):
             assert getattr(a, f).tobytes() == getattr(b, f).tobytes() == getattr(c, f).tobytes()
@@ -91,7 +92,9 @@ def test_voltage_saturates_at_V_max(plant):
     a, b = plant(), plant()
     a.reset(Q0)
     b.reset(Q0)
-    assert a.step([100, -100, 30, -24], 0.5).q.tobytes() == b.step([24, -24, 24, -24], 0.5).q.tobytes()
+    assert (
+        a.step([100, -100, 30, -24], 0.5).q.tobytes() == b.step([24, -24, 24, -24], 0.5).q.tobytes()
+    )
 
 
 @pytest.mark.parametrize(
@@ -102,7 +105,10 @@ def test_voltage_saturates_at_V_max(plant):
         (lambda p: p.step([0, 0, 0, 0], -0.1), "dt must be finite and > 0"),
         (lambda p: p.step([0, 0, 0, 0], 0.0), "dt must be finite and > 0"),
         (lambda p: p.step([0, 0, 0], 0.5), "V must have 4 entries"),
-        (lambda p: p.set_params({"payload_mas": 1.0}), "unknown plant parameter.*valid: payload_mass"),
+        (
+            lambda p: p.set_params({"payload_mas": 1.0}),
+            "unknown plant parameter.*valid: payload_mass",
+        ),
         (lambda p: p.set_params({"m2": float("nan")}), "must be finite"),
         (lambda p: p.set_params({"Ra": -1.0}), "rejected"),
         (lambda p: p.reset([0, 0, 0, np.nan]), "q0 must be finite"),
@@ -120,7 +126,9 @@ def test_bad_input_is_one_line_nmpc_error(plant, call, match):
 
 
 def test_unknown_parameter_in_constructor(fmu_path):
-    with pytest.raises(NmpcError, match=r"unknown plant parameter\(s\) 'mass'; valid: payload_mass"):
+    with pytest.raises(
+        NmpcError, match=r"unknown plant parameter\(s\) 'mass'; valid: payload_mass"
+    ):
         Plant(fmu_path, params={"mass": 1.0})
 
 

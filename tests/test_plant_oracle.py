@@ -12,7 +12,7 @@ from scipy.integrate import solve_ivp
 
 pin = pytest.importorskip("pinocchio")
 
-from _pin_arm import PinArm
+from _pin_arm import PinArm  # noqa: E402 -- after the importorskip
 
 _V = ["V1", "V2", "V3", "V4"]
 _OUT = ["ddq1", "ddq2", "ddq3", "ddq4", "ee_x", "ee_y", "ee_z"]
@@ -29,7 +29,9 @@ def raw_fmu(fmu_path):
     tmp = tempfile.mkdtemp()
     with zipfile.ZipFile(fmu_path) as zf:
         zf.extractall(tmp)
-    fmu = FMU2Slave(guid=md.guid, unzipDirectory=tmp, modelIdentifier=md.coSimulation.modelIdentifier)
+    fmu = FMU2Slave(
+        guid=md.guid, unzipDirectory=tmp, modelIdentifier=md.coSimulation.modelIdentifier
+    )
     fmu.instantiate()
 
     def accel(q, dq, V, params):
@@ -53,8 +55,12 @@ def test_ddq_matches_pinocchio_for_random_states_inputs_payloads(raw_fmu, rng):
         q = rng.uniform(-np.pi, np.pi, 4)
         dq = rng.uniform(-7.0, 7.0, 4)
         V = rng.uniform(-30.0, 30.0, 4)  # beyond +-24 V: saturation is part of the model
-        params = {"payload_mass": float(rng.uniform(0.0, 20.0)), "l3": float(rng.uniform(0.2, 0.6)),
-                  "m4": float(rng.uniform(0.1, 1.0)), "I1": float(rng.uniform(0.0, 0.05))}
+        params = {
+            "payload_mass": float(rng.uniform(0.0, 20.0)),
+            "l3": float(rng.uniform(0.2, 0.6)),
+            "m4": float(rng.uniform(0.1, 1.0)),
+            "I1": float(rng.uniform(0.0, 0.05)),
+        }
         ddq, ee = raw_fmu(q, dq, V, params)
         arm = PinArm(**params)
         ref = arm.ddq(q, dq, V)
@@ -80,7 +86,7 @@ def test_trajectory_matches_ode_solve_of_pinocchio_dynamics(plant, rng, solver_s
     worst = 0.0
     x = np.concatenate([q0, dq0])
     Ts = 0.25
-    for k in range(8):  # 2 s
+    for _k in range(8):  # 2 s
         V = rng.uniform(-8.0, 8.0, 4)
         m = p.step(V, Ts)
 

@@ -13,12 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from nmpc.cli.main import app
 from nmpc.data.runlog import RunWriter
 from nmpc.report import make_report
 from nmpc.report.figures import FIGURES
 from nmpc.workflows.schema import builtin_workflow
-from typer.testing import CliRunner
 
 CHROMIUM = "/usr/bin/chromium"
 

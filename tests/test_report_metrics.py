@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+
 from nmpc.data.runlog import RunWriter, read_run
 from nmpc.report import compute_metrics
 from nmpc.workflows.schema import builtin_workflow
@@ -41,20 +42,20 @@ def _synthetic(rng: np.random.Generator) -> dict:
     mq = rng.standard_normal((m, 4))
     scale = np.where(tc < T_EV, 0.01, np.where(tc < T_EV + 5.0, 0.05, 0.005))
     pq = mq + scale[:, None] * rng.standard_normal((m, 4))
-    return dict(
-        t=t,
-        kc=kc,
-        tc=tc,
-        err=err,
-        dev=dev,
-        clr=clr,
-        dq=dq,
-        V=V,
-        solve=solve,
-        learn=learn,
-        mq=mq,
-        pq=pq,
-    )
+    return {
+        "t": t,
+        "kc": kc,
+        "tc": tc,
+        "err": err,
+        "dev": dev,
+        "clr": clr,
+        "dq": dq,
+        "V": V,
+        "solve": solve,
+        "learn": learn,
+        "mq": mq,
+        "pq": pq,
+    }
 
 
 def _write(path, a: dict) -> None:
@@ -110,7 +111,7 @@ def _oracle(a: dict, window_s: float = 2.0, ev_window_s: float = 5.0) -> dict:
     o["velocity_violation_count"] = sum(1 for row in a["dq"] if any(abs(v) > DQ_MAX for v in row))
     o["violation_count"] = o["voltage_violation_count"] + o["velocity_violation_count"]
     o["fallback_count"] = 1
-    steps = sorted(s + u for s, u in zip(a["solve"], a["learn"]))
+    steps = sorted(s + u for s, u in zip(a["solve"], a["learn"], strict=True))
     n = len(steps)
     o["runtime_median_s"] = (steps[n // 2] + steps[(n - 1) // 2]) / 2
     pos = 0.99 * (n - 1)  # linear interpolation between order statistics
@@ -118,7 +119,10 @@ def _oracle(a: dict, window_s: float = 2.0, ev_window_s: float = 5.0) -> dict:
     o["runtime_p99_s"] = steps[lo] + (pos - lo) * (steps[min(lo + 1, n - 1)] - steps[lo])
     o["runtime_max_s"] = steps[-1]
     o["runtime_fraction_under_Ts"] = sum(1 for s in steps if s < TS) / n
-    nn = [math.sqrt(sum((p - q) ** 2 for p, q in zip(pr, me))) for pr, me in zip(a["pq"], a["mq"])]
+    nn = [
+        math.sqrt(sum((p - q) ** 2 for p, q in zip(pr, me, strict=True)))
+        for pr, me in zip(a["pq"], a["mq"], strict=True)
+    ]
     o["nn_rms_error_rad"] = _rms(nn)
     o["nn_rms_error_per_joint_rad"] = [
         _rms(a["pq"][i][j] - a["mq"][i][j] for i in range(len(nn))) for j in range(4)
@@ -200,5 +204,5 @@ def test_truncated_run_metrics_cover_what_was_logged(tmp_path):
     m = compute_metrics(run)
     assert m["truncated"] and m["duration_s"] < T_END
     k = run.reference.t.size
-    kept = [e for e, t in zip(a["err"][:k], a["tc"][:k]) if t >= WARMUP]
+    kept = [e for e, t in zip(a["err"][:k], a["tc"][:k], strict=True) if t >= WARMUP]
     assert m["rms_tracking_error_m"] == pytest.approx(_rms(kept))

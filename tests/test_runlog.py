@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+
 from nmpc import NmpcError, __version__
 from nmpc.data.artefact import ArtefactError
 from nmpc.data.runlog import (
@@ -137,8 +138,8 @@ def test_messages_follow_schemas_and_scene_decodes(tmp_path, rng):
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
         enc = {ch.topic: summary.schemas[ch.schema_id].encoding for ch in summary.channels.values()}
-        assert enc == {**{t: "jsonschema" for t in TOPICS}, SCENE_TOPIC: "protobuf"}
-        for schema, channel, message in reader.iter_messages(topics=list(TOPICS)):
+        assert enc == {**dict.fromkeys(TOPICS, "jsonschema"), SCENE_TOPIC: "protobuf"}
+        for schema, _channel, message in reader.iter_messages(topics=list(TOPICS)):
             jsonschema.validate(json.loads(message.data), json.loads(schema.data))
             assert message.log_time == round(json.loads(message.data)["t"] * 1e9)
         ids: list[str] = []

@@ -76,14 +76,18 @@ def _with(wf, **changes):
 def test_check_task_refuses_a_colliding_start(wf) -> None:
     q0 = np.radians(wf.simulate.q0_deg)
     elbow = G.link_points(q0)[1] + 0.5 * (G.link_points(q0)[2] - G.link_points(q0)[1])
-    bad = _with(wf, obstacles=[*wf.model_dump()["obstacles"], {"center": elbow.tolist(), "radius": 0.05}])
+    bad = _with(
+        wf, obstacles=[*wf.model_dump()["obstacles"], {"center": elbow.tolist(), "radius": 0.05}]
+    )
     with pytest.raises(NmpcError, match="start posture .* collides with obstacle 4"):
         G.check_task(bad, q0)
 
 
 def test_check_task_refuses_unreachable_paths(wf) -> None:
     q0 = np.radians(wf.simulate.q0_deg)
-    far = _with(wf, path={**wf.model_dump()["path"], "waypoints": [[0.5, -0.3, 0.5], [1.3, 0.0, 0.2]]})
+    far = _with(
+        wf, path={**wf.model_dump()["path"], "waypoints": [[0.5, -0.3, 0.5], [1.3, 0.0, 0.2]]}
+    )
     with pytest.raises(NmpcError, match="beyond the reach"):
         G.check_task(far, q0)
     on_path = [{"center": [0.5, 0.0, 0.5], "radius": 0.03}]

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _model_data import make_dataset, small_workflow
 from typer.testing import CliRunner
 
 from nmpc import NmpcError
@@ -18,8 +19,6 @@ from nmpc.controller.train import train
 from nmpc.data.runlog import read_run
 from nmpc.workflows.schema import builtin_workflow, parse_workflow
 
-from _model_data import make_dataset, small_workflow
-
 torch.set_num_threads(1)
 runner = CliRunner()
 SHORT = 3.0  # simulated seconds per test run
@@ -28,7 +27,10 @@ SHORT = 3.0  # simulated seconds per test run
 def _short(wf, duration=SHORT, event_t=None):
     scen = {"nominal": {"duration_s": duration}}
     if event_t is not None:
-        scen["payload"] = {"duration_s": duration, "events": [{"t": event_t, "set": {"payload_mass": 20.0}}]}
+        scen["payload"] = {
+            "duration_s": duration,
+            "events": [{"t": event_t, "set": {"payload_mass": 20.0}}],
+        }
     data = wf.to_dict()
     data["scenarios"] = scen
     data["simulate"]["scenarios"] = list(scen)
@@ -38,7 +40,13 @@ def _short(wf, duration=SHORT, event_t=None):
 @pytest.fixture(scope="module")
 def model_dir(tmp_path_factory) -> Path:
     ds = make_dataset(tmp_path_factory.mktemp("d") / "ds.parquet", episodes=8, steps=80)
-    return train(ds, small_workflow(max_epochs=15), tmp_path_factory.mktemp("m") / "model", seed=0, quiet=True)
+    return train(
+        ds,
+        small_workflow(max_epochs=15),
+        tmp_path_factory.mktemp("m") / "model",
+        seed=0,
+        quiet=True,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -61,12 +69,16 @@ def test_run_logs_every_topic_at_its_rate(wf, model_dir, tmp_path):
     n_log = int(round(SHORT * wf.simulate.log_rate_hz)) + 1
     assert log.state.t.shape == (n_log,) and log.clearance.t.shape == (n_log,)
     assert np.allclose(np.diff(log.state.t), 1.0 / wf.simulate.log_rate_hz)
-    assert log.control.t.shape == (n_ctrl,) and np.allclose(log.control.t, np.arange(n_ctrl) * wf.Ts)
+    assert log.control.t.shape == (n_ctrl,) and np.allclose(
+        log.control.t, np.arange(n_ctrl) * wf.Ts
+    )
     assert log.model_error.t.shape == (n_ctrl,)
     assert np.all(np.abs(log.control.V) <= wf.controller.V_max + 1e-9)
     # the payload arrives at t = 1 s in the plant log, and is logged as an event
     pm = log.state.payload_mass
-    assert np.all(pm[log.state.t < 1.0 - 1e-9] == 0.0) and np.all(pm[log.state.t >= 1.0 - 1e-9] == 20.0)
+    assert np.all(pm[log.state.t < 1.0 - 1e-9] == 0.0) and np.all(
+        pm[log.state.t >= 1.0 - 1e-9] == 20.0
+    )
     kinds = [e.kind for e in log.events]
     assert "parameter_change" in kinds
     meta = log.metadata
@@ -119,7 +131,9 @@ def _invoke(*args):
 
 def test_cli_runs_and_summarises(wf, model_dir, tmp_path):
     wf_file = tmp_path / "short.toml"
-    wf_file.write_text('extends = "paper"\n[scenarios.nominal]\nduration_s = 1.0\n[simulate]\nscenarios = ["nominal"]\n')
+    wf_file.write_text(
+        'extends = "paper"\n[scenarios.nominal]\nduration_s = 1.0\n[simulate]\nscenarios = ["nominal"]\n'
+    )
     out = tmp_path / "cli.mcap"
     res = _invoke(wf_file, "--model", model_dir, "--controller", "frozen", "--out", out)
     assert res.exit_code == 0, res.output
@@ -135,7 +149,7 @@ def test_cli_runs_and_summarises(wf, model_dir, tmp_path):
         ("", ["--controller", "magic"], "unknown controller 'magic'"),
         ("Ts = 0.25\n", [], "trained for Ts = 0.5 s"),
         ("[[obstacles]]\ncenter = [0.5, -0.3, 0.5]\nradius = 0.05\n", [], "the path passes"),
-        ('[path]\nwaypoints = [[2.0, 0.0, 0.5], [0.5, 0.3, 0.5]]\n', [], "beyond the reach"),
+        ("[path]\nwaypoints = [[2.0, 0.0, 0.5], [0.5, 0.3, 0.5]]\n", [], "beyond the reach"),
         ("[simulate]\nq0_deg = [0, 0, 0, 0]\n", [], "from the first waypoint"),
     ],
 )

@@ -25,9 +25,14 @@ def test_qp_active_set_vs_scipy(rng: np.random.Generator) -> None:
         x0 = rng.normal(size=n) * 0.1
         b = A @ x0 + rng.uniform(0.0, 1.0, m)  # x0 feasible
         x, lam, ok = solve_qp(H, c, A, b, x0)
-        ref = minimize(lambda z: 0.5 * z @ H @ z + c @ z, x0, jac=lambda z: H @ z + c, method="SLSQP",
-                       constraints=[{"type": "ineq", "fun": lambda z: b - A @ z, "jac": lambda z: -A}],
-                       options={"ftol": 1e-14, "maxiter": 500})
+        ref = minimize(
+            lambda z: 0.5 * z @ H @ z + c @ z,
+            x0,
+            jac=lambda z: H @ z + c,
+            method="SLSQP",
+            constraints=[{"type": "ineq", "fun": lambda z: b - A @ z, "jac": lambda z: -A}],
+            options={"ftol": 1e-14, "maxiter": 500},
+        )
         assert ok
         assert np.all(A @ x <= b + 1e-9) and np.all(lam >= 0)
         assert np.allclose(x, ref.x, atol=1e-5)
@@ -60,7 +65,12 @@ class _MLP:
         n = V.shape[0]
         q, dq = np.array(q0, float), np.array(dq0, float)
         Sq, Sd = np.zeros((4, n, 4)), np.zeros((4, n, 4))
-        Q, D, dQ, dD = np.zeros((n, 4)), np.zeros((n, 4)), np.zeros((n, 4, n, 4)), np.zeros((n, 4, n, 4))
+        Q, D, dQ, dD = (
+            np.zeros((n, 4)),
+            np.zeros((n, 4)),
+            np.zeros((n, 4, n, 4)),
+            np.zeros((n, 4, n, 4)),
+        )
         for j in range(n):
             qn, dqn, J = self._f(q, dq, V[j])
             Sd_n = np.einsum("ik,klm->ilm", J[:, :4], Sq) + np.einsum("ik,klm->ilm", J[:, 4:8], Sd)
@@ -114,9 +124,13 @@ def _check_same_optimum(evaluate, lb, ub, u0):
     assert a.max_violation <= 1e-8 and b.max_violation <= 1e-6
     assert _kkt_residual(evaluate, a, lb, ub) <= 2e-5
     scale = abs(b.f) + 1e-3
-    a2 = solve_sqp(evaluate, b.u, lb, ub, max_iter=100, tol=1e-12)  # SQP reaches SLSQP's optimum ...
+    a2 = solve_sqp(
+        evaluate, b.u, lb, ub, max_iter=100, tol=1e-12
+    )  # SQP reaches SLSQP's optimum ...
     assert a2.f <= b.f + 1e-6 * scale and a2.max_violation <= 1e-8
-    b2 = solve_slsqp(evaluate, a.u, lb, ub, max_iter=300, tol=1e-14)  # ... and SLSQP cannot improve SQP's
+    b2 = solve_slsqp(
+        evaluate, a.u, lb, ub, max_iter=300, tol=1e-14
+    )  # ... and SLSQP cannot improve SQP's
     assert b2.f >= a.f - 1e-6 * (abs(a.f) + 1e-3)
     return a, b2
 
@@ -127,7 +141,9 @@ def test_sqp_matches_slsqp_linear_toy(Nc: int, rng: np.random.Generator) -> None
     q_start = np.radians(wf.simulate.q0_deg)
     for _ in range(4):
         cfg = ControllerConfig(Np=5, Nc=Nc, Q=1.0, R=0.2)
-        pred = LinearToyPredictor(0.5, gain=rng.uniform(0.2, 0.35, 4), tau=rng.uniform(0.02, 0.1, 4))
+        pred = LinearToyPredictor(
+            0.5, gain=rng.uniform(0.2, 0.35, 4), tau=rng.uniform(0.02, 0.1, 4)
+        )
         q0 = q_start + rng.normal(0, 0.05, 4)
         evaluate, lb, ub = _problem(pred, cfg, q0, rng.normal(0, 0.1, 4), t0=rng.uniform(0, 3))
         a, b = _check_same_optimum(evaluate, lb, ub, rng.uniform(-1, 1, 4 * Nc))
@@ -141,7 +157,9 @@ def test_sqp_matches_slsqp_random_mlp(rng: np.random.Generator) -> None:
     for _ in range(4):
         cfg = ControllerConfig(Np=5, Nc=1, Q=1.0, R=0.2)
         pred = _MLP(0.5, rng)
-        evaluate, lb, ub = _problem(pred, cfg, q_start + rng.normal(0, 0.05, 4), np.zeros(4), t0=rng.uniform(0, 3))
+        evaluate, lb, ub = _problem(
+            pred, cfg, q_start + rng.normal(0, 0.05, 4), np.zeros(4), t0=rng.uniform(0, 3)
+        )
         _check_same_optimum(evaluate, lb, ub, np.zeros(4))
 
 
@@ -152,7 +170,12 @@ class _QuadEval:
         self.P, self.q, self.C, self.d = P, q, C, d
 
     def __call__(self, u, jac):
-        ev = CostEval(f=float(0.5 * u @ self.P @ u + self.q @ u), g=self.C @ u + self.d, D_P=np.zeros(1), D_O=np.zeros(1))
+        ev = CostEval(
+            f=float(0.5 * u @ self.P @ u + self.q @ u),
+            g=self.C @ u + self.d,
+            D_P=np.zeros(1),
+            D_O=np.zeros(1),
+        )
         if jac:
             ev.grad, ev.hess, ev.jac_g = self.P @ u + self.q, self.P.copy(), self.C.copy()
         return ev
@@ -168,15 +191,25 @@ def test_sqp_convex_quadratic_known_optimum(rng: np.random.Generator) -> None:
             d = rng.uniform(0.5, 3.0, m)  # u = 0 strictly feasible
             lb, ub = np.full(n, -2.0), np.full(n, 2.0)
             f = _QuadEval(P, q, C, d)
-            ref = minimize(lambda u: 0.5 * u @ P @ u + q @ u, np.zeros(n), jac=lambda u: P @ u + q, hess=lambda u: P,
-                           method="trust-constr", bounds=list(zip(lb, ub)),
-                           constraints=[LinearConstraint(C, -d, np.inf)], options={"gtol": 1e-12, "xtol": 1e-14,
-                                                                                   "maxiter": 5000})
+            ref = minimize(
+                lambda u: 0.5 * u @ P @ u + q @ u,
+                np.zeros(n),
+                jac=lambda u: P @ u + q,
+                hess=lambda u: P,
+                method="trust-constr",
+                bounds=list(zip(lb, ub, strict=True)),
+                constraints=[LinearConstraint(C, -d, np.inf)],
+                options={"gtol": 1e-12, "xtol": 1e-14, "maxiter": 5000},
+            )
             res = solve_sqp(f, rng.uniform(-1, 1, n), lb, ub, max_iter=20, tol=1e-12)
-            assert res.converged and res.iterations <= 4  # exact Hessian: one QP step, then the check
+            assert (
+                res.converged and res.iterations <= 4
+            )  # exact Hessian: one QP step, then the check
             assert res.max_violation <= 1e-8
             assert res.f <= ref.fun + 1e-7 * (1 + abs(ref.fun))
-            assert np.allclose(res.u, ref.x, atol=1e-3)  # the interior-point reference is the looser one
+            assert np.allclose(
+                res.u, ref.x, atol=1e-3
+            )  # the interior-point reference is the looser one
             assert _kkt_residual(f, res, lb, ub) <= 1e-8
 
 

@@ -10,13 +10,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from _model_data import make_dataset, small_workflow
 from typer.testing import CliRunner
 
 from nmpc.cli.main import app
 from nmpc.controller.model import load_model, read_model_meta
 from nmpc.controller.train import train
-
-from _model_data import make_dataset, small_workflow
 
 torch.set_num_threads(1)
 runner = CliRunner()
@@ -29,7 +28,9 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def trained(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return train(dataset, small_workflow(), tmp_path_factory.mktemp("m") / "model", seed=3, quiet=True)
+    return train(
+        dataset, small_workflow(), tmp_path_factory.mktemp("m") / "model", seed=3, quiet=True
+    )
 
 
 def test_training_beats_trivial_baselines(trained: Path) -> None:
@@ -41,7 +42,10 @@ def test_training_beats_trivial_baselines(trained: Path) -> None:
         assert np.all(r["model"] < 0.1 * r["hold"]), (key, r)
         assert np.all(r["model"] < 0.1 * r["velocity"]), (key, r)
     # held-out episodes really are held out
-    assert meta["dataset"]["val_rows"] > 0 and meta["dataset"]["train_rows"] > meta["dataset"]["val_rows"]
+    assert (
+        meta["dataset"]["val_rows"] > 0
+        and meta["dataset"]["train_rows"] > meta["dataset"]["val_rows"]
+    )
     assert meta["seed"] == 3 and len(meta["dataset"]["sha256"]) == 64
 
 
@@ -62,7 +66,9 @@ def test_metrics_recomputed_from_loaded_model(trained: Path, dataset: Path) -> N
 @pytest.mark.parametrize("opt", ["adam", "lbfgs"])
 def test_torch_optimisers_learn(opt: str, dataset: Path, tmp_path: Path) -> None:
     wf = small_workflow(max_epochs=8)
-    wf = wf.model_copy(update={"train": wf.train.model_copy(update={"optimizer": opt, "batch_size": 64})})
+    wf = wf.model_copy(
+        update={"train": wf.train.model_copy(update={"optimizer": opt, "batch_size": 64})}
+    )
     meta = read_model_meta(train(dataset, wf, tmp_path / opt, quiet=True))
     r = meta["metrics"]["one_step_rmse"]
     assert np.all(np.asarray(r["model"]) < 0.5 * np.asarray(r["hold"]))
@@ -80,13 +86,19 @@ def test_cli_train_writes_model_and_refuses_overwrite(dataset: Path, tmp_path: P
     cfg = tmp_path / "wf.toml"
     cfg.write_text('extends = "paper"\n[train]\nmax_epochs = 2\n', encoding="utf-8")
     out = tmp_path / "models" / "m"
-    r = runner.invoke(app, ["train", str(dataset), "--config", str(cfg), "--out", str(out), "--quiet"])
+    r = runner.invoke(
+        app, ["train", str(dataset), "--config", str(cfg), "--out", str(out), "--quiet"]
+    )
     assert r.exit_code == 0, r.output
     assert (out / "model.json").is_file() and (out / "weights.safetensors").is_file()
-    r = runner.invoke(app, ["train", str(dataset), "--config", str(cfg), "--out", str(out), "--quiet"])
+    r = runner.invoke(
+        app, ["train", str(dataset), "--config", str(cfg), "--out", str(out), "--quiet"]
+    )
     assert r.exit_code == 2 and "exists" in r.stderr and "--force" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
-    r = runner.invoke(app, ["train", str(dataset), "--config", str(cfg), "--out", str(out), "--force"])
+    r = runner.invoke(
+        app, ["train", str(dataset), "--config", str(cfg), "--out", str(out), "--force"]
+    )
     assert r.exit_code == 0, r.output
     assert "5-step" in r.stdout
 
@@ -101,12 +113,17 @@ def test_cli_bad_datasets(dataset: Path, tmp_path: Path) -> None:
     cases = {
         "missing": (tmp_path / "nope.parquet", "not found"),
         "empty": (_write_table(tmp_path / "empty.parquet", table.slice(0, 0)), "no rows"),
-        "columns": (_write_table(tmp_path / "cols.parquet", table.drop_columns(["dq3"])), "missing ['dq3']"),
+        "columns": (
+            _write_table(tmp_path / "cols.parquet", table.drop_columns(["dq3"])),
+            "missing ['dq3']",
+        ),
         "garbage": (tmp_path / "junk.parquet", "Parquet"),
     }
     cases["garbage"][0].write_bytes(b"not a parquet file at all")
     for name, (path, msg) in cases.items():
-        r = runner.invoke(app, ["train", str(path), "--out", str(tmp_path / f"m_{name}"), "--quiet"])
+        r = runner.invoke(
+            app, ["train", str(path), "--out", str(tmp_path / f"m_{name}"), "--quiet"]
+        )
         assert r.exit_code == 2, (name, r.output)
         assert r.stderr.startswith("error: ") and msg in r.stderr, (name, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1
@@ -117,8 +134,12 @@ def test_nan_rows_are_dropped_with_count(dataset: Path, tmp_path: Path) -> None:
     table = pq.read_table(dataset)
     q2 = table.column("q2").to_numpy().copy()
     q2[[3, 10, 11]] = np.nan
-    bad = _write_table(tmp_path / "nan.parquet",
-                       table.set_column(table.schema.get_field_index("q2"), table.schema.field("q2"), pa.array(q2)))
+    bad = _write_table(
+        tmp_path / "nan.parquet",
+        table.set_column(
+            table.schema.get_field_index("q2"), table.schema.field("q2"), pa.array(q2)
+        ),
+    )
     cfg = tmp_path / "wf.toml"
     cfg.write_text('extends = "paper"\n[train]\nmax_epochs = 1\n', encoding="utf-8")
     out = tmp_path / "m"

@@ -6,8 +6,9 @@ import re
 import typing
 from pathlib import Path
 
-from nmpc.workflows.schema import Workflow
 from pydantic import BaseModel
+
+from nmpc.workflows.schema import Workflow
 
 README = Path(__file__).resolve().parents[1] / "workflows" / "README.md"
 

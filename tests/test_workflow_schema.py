@@ -1,6 +1,12 @@
 import pytest
 
-from nmpc.workflows import WorkflowError, builtin_workflow, builtin_workflow_names, load_workflow, parse_workflow
+from nmpc.workflows import (
+    WorkflowError,
+    builtin_workflow,
+    builtin_workflow_names,
+    load_workflow,
+    parse_workflow,
+)
 
 
 def test_builtin_paper_matches_spec():
@@ -55,5 +61,8 @@ def test_extends_overrides_only_what_differs(tmp_path):
 def test_smoke_workflow_is_small_version_of_paper():
     smoke, paper = builtin_workflow("smoke"), builtin_workflow("paper")
     assert smoke.obstacles == paper.obstacles and smoke.path == paper.path
-    assert smoke.collect.episodes * smoke.collect.steps_per_episode < paper.collect.episodes * paper.collect.steps_per_episode
+    assert (
+        smoke.collect.episodes * smoke.collect.steps_per_episode
+        < paper.collect.episodes * paper.collect.steps_per_episode
+    )
     assert all(s.duration_s <= 10.0 for s in smoke.scenarios.values())

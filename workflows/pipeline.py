@@ -95,9 +95,20 @@ def artefact_keys(wf: Workflow, fmu_sha256: str, seed: int) -> dict[str, str]:
             model_key = None if ctrl in _MODEL_FREE else keys["train"]
             online = wf.online if ctrl == "neuro" else None
             keys[f"simulate:{scen}:{ctrl}"] = _key(
-                "simulate", ctrl, wf.Ts, wf.plant, wf.controller, online, wf.path,
-                list(wf.obstacles), wf.scenarios[scen], wf.simulate.log_rate_hz,
-                wf.simulate.q0_deg, seed, fmu_sha256, model_key,
+                "simulate",
+                ctrl,
+                wf.Ts,
+                wf.plant,
+                wf.controller,
+                online,
+                wf.path,
+                list(wf.obstacles),
+                wf.scenarios[scen],
+                wf.simulate.log_rate_hz,
+                wf.simulate.q0_deg,
+                seed,
+                fmu_sha256,
+                model_key,
             )
     run_keys = [keys[k] for k in sorted(keys) if k.startswith("simulate:")]
     keys["report"] = _key("report", wf.report, wf.simulate.warmup_s, run_keys)
@@ -228,7 +239,9 @@ def run_pipeline(
     only_set = set(only) if only else set(STAGES)
     unknown = only_set - set(STAGES)
     if unknown:
-        raise NmpcError(f"unknown stage(s) {', '.join(sorted(unknown))} (stages: {', '.join(STAGES)})")
+        raise NmpcError(
+            f"unknown stage(s) {', '.join(sorted(unknown))} (stages: {', '.join(STAGES)})"
+        )
     for ctrl in wf.simulate.controllers:
         if ctrl not in CONTROLLERS:
             raise NmpcError(f"unknown controller {ctrl!r}")
@@ -248,7 +261,10 @@ def run_pipeline(
 
     ds_path = out_dir / "datasets" / f"{keys['collect']}.parquet"
     ds = ctx.run_or_reuse(
-        "collect", "collect", ds_path, [fmu_sha],
+        "collect",
+        "collect",
+        ds_path,
+        [fmu_sha],
         lambda: collect(wf, ds_path, seed=seed, force=True, quiet=quiet),
     )
     model_dir = out_dir / "models" / keys["train"]
@@ -256,7 +272,10 @@ def run_pipeline(
     model: Path | None = None
     if needs_model:
         model = ctx.run_or_reuse(
-            "train", "train", model_dir, [keys["collect"]],
+            "train",
+            "train",
+            model_dir,
+            [keys["collect"]],
             lambda: train(ds, wf, model_dir, seed=seed, force=True, quiet=quiet),
         )
     runs: dict[str, Path] = {}
@@ -268,15 +287,24 @@ def run_pipeline(
 
             def _sim(scen: str = scen, ctrl: str = ctrl, run_path: Path = run_path) -> Path:
                 return simulate(
-                    wf, None if ctrl in _MODEL_FREE else model, scen, ctrl, run_path,
-                    seed=seed, force=True, quiet=quiet,
+                    wf,
+                    None if ctrl in _MODEL_FREE else model,
+                    scen,
+                    ctrl,
+                    run_path,
+                    seed=seed,
+                    force=True,
+                    quiet=quiet,
                 )
 
             runs[f"{scen}/{ctrl}"] = ctx.run_or_reuse(name, "simulate", run_path, inputs, _sim)
     report_dir = out_dir / "report"
     run_keys = [keys[k] for k in sorted(keys) if k.startswith("simulate:")]
     ctx.run_or_reuse(
-        "report", "report", report_dir, run_keys,
+        "report",
+        "report",
+        report_dir,
+        run_keys,
         lambda: make_report(list(runs.values()), report_dir, formats=wf.report.formats, force=True),
     )
     run_metrics = {}

@@ -15,13 +15,13 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic_core import to_jsonable_python
+import tomllib
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import to_jsonable_python
 
 from nmpc import NmpcError
 
@@ -103,11 +103,11 @@ class CollectConfig(_Section):
         (60.0, 130.0, 10.0, 70.0), description="upper edge of the safe joint box [deg]"
     )
     edge_margin_deg: float = Field(
-        10.0, ge=0.0, description="inner margin of the box: start postures and targets stay inside it [deg]"
+        10.0,
+        ge=0.0,
+        description="inner margin of the box: start postures and targets stay inside it [deg]",
     )
-    dq_max_deg_s: float = Field(
-        350.0, gt=0.0, description="supervisor speed limit [deg/s]"
-    )
+    dq_max_deg_s: float = Field(350.0, gt=0.0, description="supervisor speed limit [deg/s]")
     step_amplitude_V: float = Field(
         6.0, ge=0.0, description="amplitude of the pseudo-random voltage steps at full activity [V]"
     )
@@ -118,7 +118,9 @@ class CollectConfig(_Section):
         0.3, ge=0.0, le=1.0, description="probability that a random step keeps its last value [-]"
     )
     target_walk_deg: float = Field(
-        8.0, ge=0.0, description="std of the per-step random walk of joint targets at full activity [deg]"
+        8.0,
+        ge=0.0,
+        description="std of the per-step random walk of joint targets at full activity [deg]",
     )
     target_gain_V_per_rad: float = Field(
         3.0, ge=0.0, description="proportional gain towards the walking target [V/rad]"
@@ -127,8 +129,8 @@ class CollectConfig(_Section):
     payload_max_kg: float = Field(20.0, ge=0.0, description="max random payload [kg]")
 
     @model_validator(mode="after")
-    def _box(self) -> "CollectConfig":
-        for i, (lo, hi) in enumerate(zip(self.q_low_deg, self.q_high_deg), start=1):
+    def _box(self) -> CollectConfig:
+        for i, (lo, hi) in enumerate(zip(self.q_low_deg, self.q_high_deg, strict=True), start=1):
             if hi - lo <= 2.0 * self.edge_margin_deg:
                 raise ValueError(
                     f"joint {i}: q_high_deg - q_low_deg must exceed 2 * edge_margin_deg"
@@ -174,7 +176,9 @@ class OnlineConfig(_Section):
     steps_per_update: int = Field(3, ge=0, description="gradient steps per control step [-]")
     replay: int = Field(0, ge=0, description="offline samples mixed into each update [-]")
     guard: bool = Field(True, description="reject an update that worsens the window loss")
-    method: Literal["gd", "lm"] = Field("gd", description="gradient descent or damped Gauss-Newton steps")
+    method: Literal["gd", "lm"] = Field(
+        "gd", description="gradient descent or damped Gauss-Newton steps"
+    )
     damping: float = Field(1e-2, gt=0.0, description="Gauss-Newton damping per sample ('lm') [-]")
     layers: Literal["all", "output", "bias"] = Field(
         "all", description="train every layer, only the linear output layer, or only its bias"
@@ -183,12 +187,22 @@ class OnlineConfig(_Section):
         0.0, ge=0.0, description="relative growth of the window loss the guard still accepts [-]"
     )
     change_factor: float = Field(
-        10.0, ge=0.0, description="change detected when the newest one-step error exceeds this times the window's level (0: off) [-]"
+        10.0,
+        ge=0.0,
+        description="change detected when the newest one-step error exceeds this times the window's level (0: off) [-]",
     )
-    change_min_deg: float = Field(2.0, ge=0.0, description="smallest one-step error that counts as a change [deg]")
-    change_boost_updates: int = Field(10, ge=0, description="updates with the change step rule after a change [-]")
-    change_method: Literal["gd", "lm"] = Field("lm", description="step rule during the boost after a change")
-    change_layers: Literal["all", "output", "bias"] = Field("output", description="layers trained during the boost")
+    change_min_deg: float = Field(
+        2.0, ge=0.0, description="smallest one-step error that counts as a change [deg]"
+    )
+    change_boost_updates: int = Field(
+        10, ge=0, description="updates with the change step rule after a change [-]"
+    )
+    change_method: Literal["gd", "lm"] = Field(
+        "lm", description="step rule during the boost after a change"
+    )
+    change_layers: Literal["all", "output", "bias"] = Field(
+        "output", description="layers trained during the boost"
+    )
     change_learning_rate: float = Field(1.0, gt=0.0, description="step size during the boost [-]")
 
 
@@ -212,10 +226,12 @@ class ControllerConfig(_Section):
     min_clearance: float = Field(0.02, ge=0.0, description="hard clearance bound [m]")
     V_max: float = Field(24.0, gt=0.0, description="input bound eq. 12 [V]")
     q_min_deg: tuple[float, float, float, float] | None = Field(
-        None, description="lower joint-position bound on the predictions (eq. 9) [deg]; None: unbounded"
+        None,
+        description="lower joint-position bound on the predictions (eq. 9) [deg]; None: unbounded",
     )
     q_max_deg: tuple[float, float, float, float] | None = Field(
-        None, description="upper joint-position bound on the predictions (eq. 9) [deg]; None: unbounded"
+        None,
+        description="upper joint-position bound on the predictions (eq. 9) [deg]; None: unbounded",
     )
     dq_max_deg_s: float = Field(400.0, gt=0.0, description="velocity bound eq. 13 [deg/s]")
     solver: Literal["sqp", "slsqp"] = Field("sqp", description="dedicated SQP or scipy SLSQP")
@@ -223,7 +239,7 @@ class ControllerConfig(_Section):
     tol: float = Field(1e-8, gt=0.0)
 
     @model_validator(mode="after")
-    def _ranges(self) -> "ControllerConfig":
+    def _ranges(self) -> ControllerConfig:
         if self.Nc > self.Np:
             raise ValueError("Nc must not exceed Np")
         if self.DP_max <= self.DP_min:
@@ -232,7 +248,9 @@ class ControllerConfig(_Section):
             raise ValueError("DO_max must exceed DO_min")
         if (self.q_min_deg is None) != (self.q_max_deg is None):
             raise ValueError("q_min_deg and q_max_deg must be given together")
-        if self.q_min_deg is not None and any(lo >= hi for lo, hi in zip(self.q_min_deg, self.q_max_deg)):
+        if self.q_min_deg is not None and any(
+            lo >= hi for lo, hi in zip(self.q_min_deg, self.q_max_deg, strict=True)
+        ):
             raise ValueError("q_min_deg must be below q_max_deg for every joint")
         return self
 
@@ -272,7 +290,9 @@ class Event(_Section):
         known = set(PlantConfig.model_fields) - {"solver_step"}
         for k, val in v.items():
             if k not in known:
-                raise ValueError(f"unknown plant parameter {k!r} (tunable: {', '.join(sorted(known))})")
+                raise ValueError(
+                    f"unknown plant parameter {k!r} (tunable: {', '.join(sorted(known))})"
+                )
             if not math.isfinite(val):
                 raise ValueError(f"value of {k!r} must be finite")
         return v
@@ -292,7 +312,9 @@ class SimulateConfig(_Section):
         None, description="start posture [deg]; None: inverse kinematics onto the first waypoint"
     )
     scenarios: tuple[str, ...] = Field(("nominal",), description="run by the pipeline")
-    controllers: tuple[str, ...] = Field(("neuro", "frozen", "oracle"), description="run by the pipeline")
+    controllers: tuple[str, ...] = Field(
+        ("neuro", "frozen", "oracle"), description="run by the pipeline"
+    )
     warmup_s: float = Field(2.0, ge=0.0, description="excluded from error metrics [s]")
 
     @field_validator("controllers")
@@ -341,7 +363,7 @@ class Workflow(_Section):
     checks: ChecksConfig = ChecksConfig()
 
     @model_validator(mode="after")
-    def _consistent(self) -> "Workflow":
+    def _consistent(self) -> Workflow:
         if self.plant.solver_step > self.Ts:
             raise ValueError("plant.solver_step must not exceed Ts")
         for s in self.simulate.scenarios:
@@ -409,7 +431,9 @@ def _read_toml(path: Path | Any, source: str) -> dict[str, Any]:
         raise WorkflowError(f"{source}: cannot read: {err}") from None
 
 
-def _resolve_raw(data: dict[str, Any], here: Path | None, source: str, depth: int = 0) -> dict[str, Any]:
+def _resolve_raw(
+    data: dict[str, Any], here: Path | None, source: str, depth: int = 0
+) -> dict[str, Any]:
     """Apply ``extends = "NAME_OR_PATH"``: the named workflow (built-in name, or a path
     relative to the extending file) is loaded first and this file's keys override it."""
     base_ref = data.pop("extends", None)
