@@ -66,9 +66,11 @@ def simulate(
 
     wf = load_workflow(workflow)
     out = out or Path("data") / "runs" / f"{wf.name}-{scenario}-{controller}.mcap"
-    preflight(wf, model, scenario, controller, out, force)  # refuse bad input before any output
+    setup = preflight(wf, model, scenario, controller, out, force)  # refuse bad input first
     if quiet:
-        path = run(wf, model, scenario, controller, out, seed=seed, force=force, quiet=True)
+        path = run(
+            wf, model, scenario, controller, out, seed=seed, force=force, quiet=True, setup=setup
+        )
     else:
         with Progress(
             TextColumn("[bold]simulate[/bold] {task.description}"),
@@ -87,6 +89,7 @@ def simulate(
                 seed=seed,
                 force=force,
                 progress=lambda t, _total: bar.update(task, completed=t),
+                setup=setup,
             )
         metrics = compute_metrics(read_run(path))
         console.print(_summary_table(metrics, f"{wf.name} / {scenario} / {controller}"))

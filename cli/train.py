@@ -27,7 +27,7 @@ def _train(
         None, "--out", "-o", help="Model directory to write [default: data/models/NAME]."
     ),
     seed: int | None = typer.Option(
-        None, "--seed", min=0, help="Seed [default: the workflow's [train] seed]."
+        None, "--seed", min=0, help="Seed [default: the workflow's seed]."
     ),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing model directory."),
     onnx: bool = typer.Option(

@@ -57,7 +57,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -71,6 +71,11 @@ from nmpc.controller.geometry import (
     end_effector_jac,
     link_points_jac,
 )
+from nmpc.controller.kinds import ControlStep
+from nmpc.controller.path import Reference
+
+if TYPE_CHECKING:
+    from nmpc.workflows.schema import Workflow
 
 __all__ = [
     "BaselineGains",
@@ -125,8 +130,8 @@ class BaselineGains:
                 raise NmpcError(f"baseline {name} must be finite and >= 0")
 
 
-@dataclass
-class BaselineResult:
+@dataclass(kw_only=True)
+class BaselineResult(ControlStep):
     """One control step: the fields the closed loop reads, plus the baseline's internals.
 
     ``cost`` is the tracking term of eq. 10 at the aim point, 1 - 0 normalised
@@ -134,12 +139,6 @@ class BaselineResult:
     the baseline cannot fail, it saturates.
     """
 
-    V: np.ndarray  # (4,) [V]
-    cost: float
-    status: str
-    iterations: int
-    solve_time_s: float
-    predicted_q: np.ndarray | None = None
     dq_cmd: np.ndarray = field(default_factory=lambda: np.zeros(4))  # (4,) [rad/s]
     dq_null: np.ndarray = field(default_factory=lambda: np.zeros(4))  # (4,) [rad] over Ts
     aim: np.ndarray = field(default_factory=lambda: np.zeros(3))  # (3,) [m]
@@ -181,12 +180,12 @@ class JacobianController:
         Uses ``Ts``, ``plant`` (link lengths, motor constants, ``V_max``),
         ``controller`` (``link_radius``, ``V_max``, ``dq_max_deg_s``, eq. 10 ranges)
         and ``obstacles``.
-    path : reference path
-        Any object with ``reference(t)`` (or ``position(t)``) -> (3,) [m].
+    path : Reference
+        Anything with ``reference(t)`` -> (3,) [m].
     gains : BaselineGains, optional
     """
 
-    def __init__(self, wf: Any, path: Any, gains: BaselineGains | None = None) -> None:
+    def __init__(self, wf: Workflow, path: Reference, gains: BaselineGains | None = None) -> None:
         self.Ts = float(wf.Ts)
         self.gains = gains or BaselineGains()
         p = wf.plant
@@ -199,10 +198,9 @@ class JacobianController:
         self.dq_max = float(np.deg2rad(wf.controller.dq_max_deg_s))
         c = wf.controller
         self._Q, self._dp_min, self._dp_max = c.Q, c.DP_min, c.DP_max
-        ref = getattr(path, "reference", None) or getattr(path, "position", None)
-        if ref is None:
-            raise NmpcError("baseline: the path must provide reference(t) or position(t)")
-        self._ref = ref
+        if not isinstance(path, Reference):
+            raise NmpcError("baseline: the path must provide reference(t)")
+        self._ref = path.reference
         self.reset()
 
     def reset(self, *_: Any) -> None:

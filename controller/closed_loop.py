@@ -13,32 +13,41 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from nmpc import NmpcError, __version__
-from nmpc.workflows.schema import CONTROLLERS, Workflow
+from nmpc.controller.geometry import Arm, Spheres
+from nmpc.controller.kinds import ControllerKind, ControlStep, controller_kind
+from nmpc.controller.path import PolylinePath
+from nmpc.workflows.schema import ControllerConfig, Workflow
+
+if TYPE_CHECKING:
+    from nmpc.controller.model import NeuralModel
+    from nmpc.controller.predictors import Predictor
+    from nmpc.data.types import Transitions
+    from nmpc.plant_fmu.plant import Plant
 
 __all__ = [
     "ClosedLoopController",
+    "RunSetup",
     "check_task",
+    "controller_config",
     "preflight",
     "make_controller",
     "simulate",
     "start_posture",
 ]
 
-_MODEL_FREE = ("oracle", "jacobian")
-
 
 class ClosedLoopController:
     """A controller block of the loop: ``reset()``, ``step(t, q, dq) -> result``,
     ``observe(q, dq, V, q_next, dq_next) -> learn time [s]``.
 
-    ``result`` has ``V`` (4,), ``cost``, ``status``, ``iterations``,
-    ``solve_time_s`` and ``predicted_q`` (one-step prediction of q(k+1), or None).
+    ``result`` is a :class:`~nmpc.controller.kinds.ControlStep`.
     """
 
     def __init__(
@@ -51,7 +60,7 @@ class ClosedLoopController:
     def reset(self, q: np.ndarray, dq: np.ndarray) -> None:
         self.nmpc.reset()
 
-    def step(self, t: float, q: np.ndarray, dq: np.ndarray) -> Any:
+    def step(self, t: float, q: np.ndarray, dq: np.ndarray) -> ControlStep:
         if self._sync is not None:
             self._sync()
         return self.nmpc.step(t, q, dq)
@@ -91,27 +100,57 @@ def start_posture(wf: Workflow) -> np.ndarray:
     return geo.start_posture(wf)
 
 
-def make_controller(
-    kind: str, wf: Workflow, model_dir: Path | None, plant: Any, seed: int
-) -> tuple[ClosedLoopController, str | None]:
-    """Build the controller ``kind`` for ``wf``; returns it and the model sha256 (or None)."""
-    from nmpc.controller.nmpc import NMPC
-    from nmpc.controller.path import PolylinePath
+@dataclass(frozen=True)
+class RunSetup:
+    """What :func:`preflight` checked and :func:`simulate` runs with: the controller kind,
+    the start posture [rad], the arm the controller knows, the reference path, the
+    obstacles, and the loaded model and its ``model.json`` (None for a model-free kind)."""
 
-    if kind not in CONTROLLERS:
-        raise NmpcError(f"unknown controller {kind!r} (one of {', '.join(CONTROLLERS)})")
-    from nmpc.controller.geometry import Arm
+    kind: ControllerKind
+    q0: np.ndarray
+    arm: Arm
+    path: PolylinePath
+    obstacles: Spheres
+    model: NeuralModel | None
+    model_dir: Path | None
+    model_meta: dict[str, Any] | None
+
+
+def controller_config(
+    wf: Workflow, kind: ControllerKind, model_meta: dict[str, Any] | None
+) -> ControllerConfig:
+    """The NMPC settings of ``kind``: ``[controller]``, with the joint-position bounds (eq. 9)
+    defaulting to the box the model was trained on (``model.json`` ``joint_box_deg``) when
+    the workflow does not set them."""
+    cfg = wf.controller
+    if cfg.q_min_deg is None and model_meta is not None:
+        box = model_meta.get("joint_box_deg")
+        if box:
+            cfg = cfg.model_copy(
+                update={"q_min_deg": tuple(box["low"]), "q_max_deg": tuple(box["high"])}
+            )
+    if kind.knows_plant and kind.nmpc:
+        # the joint bounds mark where a learned model is valid; the true plant is valid
+        # everywhere, and bounding its exact (held-voltage) predictions makes the problem
+        # infeasible after the payload change
+        cfg = cfg.model_copy(update={"q_min_deg": None, "q_max_deg": None})
+    return cfg
+
+
+def make_controller(
+    setup: RunSetup, wf: Workflow, plant: Plant, seed: int
+) -> tuple[ClosedLoopController, str | None]:
+    """Build the controller of ``setup`` for ``wf``; returns it and the model sha256 (or None)."""
+    from nmpc.controller.nmpc import NMPC
     from nmpc.data.artefact import sha256_dir
 
-    path = PolylinePath.from_config(wf.path)
-    arm = Arm.from_config(
-        wf.plant, wf.controller.link_radius
-    )  # the controller knows the kinematics
-    if kind == "jacobian":
+    kind = setup.kind
+    cfg = controller_config(wf, kind, setup.model_meta)
+    if kind.name == "jacobian":
         from nmpc.controller.baseline import JacobianController
 
-        return ClosedLoopController(JacobianController(wf, path)), None
-    if kind == "oracle":
+        return ClosedLoopController(JacobianController(wf, setup.path)), None
+    if kind.name == "oracle":
         from nmpc.controller.predictors import OraclePredictor
 
         oracle = OraclePredictor(
@@ -121,30 +160,25 @@ def make_controller(
             solver_step=wf.plant.solver_step,
             V_max=wf.controller.V_max,
         )
-        # the joint bounds mark where a learned model is valid; the true plant is valid
-        # everywhere, and bounding its exact (held-voltage) predictions makes the problem
-        # infeasible after the payload change
-        cfg = wf.controller.model_copy(update={"q_min_deg": None, "q_max_deg": None})
-        nmpc = NMPC(cfg, path, wf.obstacles, oracle, wf.Ts, arm=arm)
+        nmpc = NMPC(cfg, setup.path, setup.obstacles, oracle, wf.Ts, arm=setup.arm)
         return ClosedLoopController(nmpc, plant_sync=lambda: oracle.sync(plant)), None
-    if model_dir is None:
-        raise NmpcError(f"controller {kind!r} needs a trained model: pass --model DIR")
-    from nmpc.controller.model import load_model
-
-    model = load_model(model_dir, workflow=wf)
+    model, model_dir = setup.model, setup.model_dir
+    if model is None or model_dir is None:
+        raise NmpcError(f"controller {kind.name!r} needs a trained model: pass --model DIR")
     learner = None
-    if kind == "neuro" and wf.online.enabled:
+    predictor: Predictor
+    if kind.learns and wf.online.enabled:
         from nmpc.controller.learner import OnlineLearner
 
         learner = OnlineLearner(model, wf.online, replay=_replay_data(wf, model_dir), seed=seed)
         predictor = learner.predictor
     else:
         predictor = model.predictor()
-    nmpc = NMPC(wf.controller, path, wf.obstacles, predictor, wf.Ts, arm=arm)
+    nmpc = NMPC(cfg, setup.path, setup.obstacles, predictor, wf.Ts, arm=setup.arm)
     return ClosedLoopController(nmpc, learner), sha256_dir(model_dir)
 
 
-def _replay_data(wf: Workflow, model_dir: Path) -> Any:
+def _replay_data(wf: Workflow, model_dir: Path) -> Transitions | None:
     """The offline transitions the model was trained on, when ``online.replay`` asks for them."""
     if wf.online.replay == 0:
         return None
@@ -167,8 +201,8 @@ def preflight(
     controller: str,
     out: str | Path,
     force: bool = False,
-) -> np.ndarray:
-    """Every check that can fail before a run, in one place; returns the start posture [rad].
+) -> RunSetup:
+    """Every check that can fail before a run, in one place; returns the run's set-up.
 
     Unknown scenario or controller, a missing or incompatible model, an existing
     output without ``force``, an unreachable path, a path through an obstacle, a
@@ -177,18 +211,31 @@ def preflight(
     from nmpc.data.artefact import check_output
 
     wf.scenario(scenario)
-    if controller not in CONTROLLERS:
-        raise NmpcError(f"unknown controller {controller!r} (one of {', '.join(CONTROLLERS)})")
-    if controller not in _MODEL_FREE:
-        if model_dir is None:
+    kind = controller_kind(controller)
+    model, meta = None, None
+    mdir = Path(model_dir) if model_dir is not None else None
+    if kind.needs_model:
+        if mdir is None:
             raise NmpcError(f"controller {controller!r} needs a trained model: pass --model DIR")
-        from nmpc.controller.model import load_model
+        from nmpc.controller.model import load_model, read_model_meta
 
-        load_model(model_dir, workflow=wf)  # small nets: loading is the compatibility check
+        model = load_model(mdir, workflow=wf)  # small nets: loading is the compatibility check
+        meta = read_model_meta(mdir)
     check_output(out, force)
     q0 = start_posture(wf)
     check_task(wf, q0)
-    return q0
+    return RunSetup(
+        kind=kind,
+        q0=q0,
+        arm=Arm.from_config(
+            wf.plant, wf.controller.link_radius
+        ),  # the controller knows the kinematics
+        path=PolylinePath.from_config(wf.path),
+        obstacles=Spheres.from_config(wf.obstacles),
+        model=model,
+        model_dir=mdir if kind.needs_model else None,
+        model_meta=meta,
+    )
 
 
 def simulate(
@@ -202,6 +249,7 @@ def simulate(
     force: bool = False,
     quiet: bool = False,
     progress: Callable[[float, float], None] | None = None,
+    setup: RunSetup | None = None,
 ) -> Path:
     """Run ``scenario`` of ``wf`` in closed loop with ``controller``; write the MCAP log ``out``.
 
@@ -210,23 +258,23 @@ def simulate(
     path). A solver failure never stops the run: the controller falls back to a
     safe input, which is counted and logged as an event. If anything else
     fails mid-run, the log written so far stays readable (``*.partial.mcap``).
+    ``setup``: the result of :func:`preflight` for the same arguments, when the caller
+    already ran it (the checks are not repeated).
     """
     from nmpc.controller import geometry as geo
-    from nmpc.controller.path import PolylinePath
-    from nmpc.data.runlog import RunWriter
+    from nmpc.data.runlog import RunWriter, StaticScene
     from nmpc.plant_fmu.plant import Plant
 
     scen = wf.scenario(scenario)
-    q0 = preflight(wf, model_dir, scenario, controller, out, force)
+    if setup is None:
+        setup = preflight(wf, model_dir, scenario, controller, out, force)
     seed = wf.seed if seed is None else seed
 
     Ts = wf.Ts
     n_sub = max(1, int(round(Ts * wf.simulate.log_rate_hz)))
     dt_sub = Ts / n_sub
     n_steps = int(math.floor(scen.duration_s / Ts + 1e-9))
-    arm = geo.Arm.from_config(wf.plant, wf.controller.link_radius)
-    spheres = geo.Spheres.from_config(wf.obstacles)
-    ref_path = PolylinePath.from_config(wf.path)
+    arm, spheres, ref_path = setup.arm, setup.obstacles, setup.path
     base = np.zeros((1, 3))  # link 1 has zero length: base and shoulder coincide
     events = sorted(scen.events, key=lambda e: e.t)
 
@@ -238,10 +286,8 @@ def simulate(
         threadpool_limits(limits=1, user_api="blas"),
         Plant(params=wf.plant.fmu_parameters(), solver_step=wf.plant.solver_step) as plant,
     ):
-        meas = plant.reset(q0, np.zeros(4))
-        ctrl, model_sha = make_controller(
-            controller, wf, Path(model_dir) if model_dir else None, plant, seed
-        )
+        meas = plant.reset(setup.q0, np.zeros(4))
+        ctrl, model_sha = make_controller(setup, wf, plant, seed)
         ctrl.reset(meas.q, meas.dq)
         metadata = {
             "workflow": wf.to_json(),
@@ -257,7 +303,10 @@ def simulate(
         }
         payload = wf.plant.payload_mass
         next_event = 0
-        with RunWriter(out, metadata, force=force) as log:  # an exception keeps NAME.partial.mcap
+        scene = StaticScene(spheres.centers, spheres.radii, ref_path.waypoints, ref_path.closed)
+        with RunWriter(
+            out, metadata, force=force, scene=scene
+        ) as log:  # an exception keeps NAME.partial.mcap
 
             def _log_plant(m: Any) -> None:
                 links = np.vstack([base, geo.link_points(m.q, arm)])
@@ -285,13 +334,13 @@ def simulate(
                 q, dq = meas.q.copy(), meas.dq.copy()
                 res = ctrl.step(t, q, dq)
                 V = np.asarray(res.V, dtype=float)
-                if getattr(res, "fallback", res.status != "ok"):
+                if res.fallback:
                     log.event(
                         t,
                         "solver_fallback",
                         {
                             "status": str(res.status),
-                            "solver_status": str(getattr(res, "solver_status", "")),
+                            "solver_status": res.solver_status,
                         },
                     )
                 ref = ref_path.reference(t)
@@ -322,4 +371,4 @@ def simulate(
             log.reference(
                 meas.t, ref, float(np.linalg.norm(meas.ee - ref)), float(ref_path.distance(meas.ee))
             )
-    return out
+    return Path(out)

@@ -33,12 +33,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from nmpc import NmpcError
 from nmpc.controller import fastpred
 from nmpc.controller.geometry import Arm, Spheres
+
+if TYPE_CHECKING:
+    from nmpc.controller.predictors import Predictor
+    from nmpc.workflows.schema import ControllerConfig
 
 __all__ = ["CostEval", "NmpcCost"]
 
@@ -57,6 +62,12 @@ class CostEval:
     hess: np.ndarray | None = None
     jac_g: np.ndarray | None = None
 
+    def derivatives(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(grad, hess, jac_g)``; a :class:`~nmpc.NmpcError` if evaluated without them."""
+        if self.grad is None or self.hess is None or self.jac_g is None:
+            raise NmpcError("cost evaluated without derivatives")
+        return self.grad, self.hess, self.jac_g
+
 
 class NmpcCost:
     """Cost eq. 10 and constraints of the NMPC for fixed weights, arm and obstacles.
@@ -66,20 +77,20 @@ class NmpcCost:
     ``dq_max_deg_s``).
     """
 
-    def __init__(self, cfg: object, arm: Arm, obstacles: Spheres):
+    def __init__(self, cfg: ControllerConfig, arm: Arm, obstacles: Spheres):
         self.cfg = cfg
         self.arm = arm
         self.obstacles = obstacles
         c = cfg
-        self._cP = c.Q / (math.exp(c.DP_max) - math.exp(c.DP_min))  # type: ignore[attr-defined]
-        self._eP0 = math.exp(c.DP_min)  # type: ignore[attr-defined]
-        self._cR = c.R / (math.exp(-c.DO_min) - math.exp(-c.DO_max))  # type: ignore[attr-defined]
-        self._eO0 = math.exp(-c.DO_max)  # type: ignore[attr-defined]
-        self._delta2 = float(c.smooth_delta) ** 2  # type: ignore[attr-defined]
-        self._kappa = float(getattr(c, "softmin_sharpness", 200.0))
-        self._dq_max = math.radians(c.dq_max_deg_s)  # type: ignore[attr-defined]
-        self._hard = bool(c.hard_clearance) and len(obstacles) > 0  # type: ignore[attr-defined]
-        self._dmin = float(c.min_clearance)  # type: ignore[attr-defined]
+        self._cP = c.Q / (math.exp(c.DP_max) - math.exp(c.DP_min))
+        self._eP0 = math.exp(c.DP_min)
+        self._cR = c.R / (math.exp(-c.DO_min) - math.exp(-c.DO_max))
+        self._eO0 = math.exp(-c.DO_max)
+        self._delta2 = float(c.smooth_delta) ** 2
+        self._kappa = float(c.softmin_sharpness)
+        self._dq_max = math.radians(c.dq_max_deg_s)
+        self._hard = bool(c.hard_clearance) and len(obstacles) > 0
+        self._dmin = float(c.min_clearance)
         if not (self._kappa > 0):
             raise NmpcError("softmin_sharpness must be positive")
         self._L = arm.lengths
@@ -89,7 +100,7 @@ class NmpcCost:
         self._rr = obstacles.radii + arm.link_radius
         # optional joint-position bounds (paper eq. 9's state bounds): the region where
         # the prediction model is valid; rows q_max - q >= 0 and q - q_min >= 0
-        qmin, qmax = getattr(cfg, "q_min_deg", None), getattr(cfg, "q_max_deg", None)
+        qmin, qmax = cfg.q_min_deg, cfg.q_max_deg
         self._q_lim = None
         if qmin is not None and qmax is not None:
             self._q_lim = (
@@ -97,9 +108,9 @@ class NmpcCost:
                 np.radians(np.asarray(qmax, dtype=float)),
             )
 
-        self._fused_ws: dict[tuple[int, ...], tuple] = {}  # scratch of fused() per shape
+        self._fused_ws: dict[tuple, tuple] = {}  # scratch of fused() per shape
 
-    def fused(self, predictor: object, Nc: int):
+    def fused(self, predictor: Predictor, Nc: int):
         """A compiled ``evaluate(q0, dq0, ref, u, jac) -> (CostEval, q, dq)`` for ``predictor``,
         or None (not a one-hidden-layer :class:`~nmpc.controller.fastpred.FastPredictor`, or
         numba unavailable).
@@ -109,8 +120,7 @@ class NmpcCost:
         The predictor's current weights are read at every call. ``q0``, ``dq0`` (4,) [rad,
         rad/s], ``ref`` (Np, 3) [m]; the returned arrays are new at every call.
         """
-        kp = getattr(predictor, "_kernel_params", None)
-        if kp is None or not isinstance(predictor, fastpred.FastPredictor):
+        if not isinstance(predictor, fastpred.FastPredictor) or predictor.kernel_params is None:
             return None
         k = fastpred._kernels()
         if k is None:
@@ -150,7 +160,9 @@ class NmpcCost:
         contig = np.ascontiguousarray
 
         def evaluate(q0: np.ndarray, dq0: np.ndarray, ref: np.ndarray, u: np.ndarray, jac: bool):
-            waT, wa, wo, bo, A, B, mode, _ = predictor._kernel_params  # type: ignore[attr-defined]
+            kp = predictor.kernel_params
+            assert kp is not None  # checked when fused() was built; set_params keeps the shape
+            waT, wa, wo, bo, A, B, mode, _ = kp
             Np = ref.shape[0]
             key = (Np, Nc, wa.shape[0], wo.shape[0])
             ws = cache.get(key)
@@ -217,7 +229,6 @@ class NmpcCost:
     ) -> CostEval:
         """Cost and constraints at predicted ``q``, ``dq`` (Np, 4), references ``ref`` (Np, 3) [m];
         with ``dq_du``/``ddq_du`` (Np, 4, nu) also their derivatives w.r.t. ``u``."""
-        jac = dq_du is not None
         obs = self.obstacles
         M = len(obs)
         Np = q.shape[0]
@@ -272,7 +283,7 @@ class NmpcCost:
             g[o : o + nv] = (self._q_lim[1] - q).reshape(-1)
             g[o + nv : o + 2 * nv] = (q - self._q_lim[0]).reshape(-1)
         out = CostEval(f=f, g=g, D_P=np.sqrt(n2), D_O=dmin)
-        if not jac:
+        if dq_du is None or ddq_du is None:
             return out
         nu = dq_du.shape[-1]
         # d(R, Z)/du of points 1..3 through the planar Jacobian: d R_k / d q_i = -(Z_k - Z_{i-1}),

@@ -42,11 +42,12 @@ def _kernels() -> ModuleType | None:
             _KERNELS = None
         else:
             try:
-                from nmpc.controller import _kernels as k
+                from nmpc.controller import _kernels
+
+                _KERNELS = _kernels
             except ImportError:
-                k = None
-            _KERNELS = k
-    return _KERNELS  # type: ignore[return-value]
+                _KERNELS = None
+    return _KERNELS if isinstance(_KERNELS, ModuleType) else None
 
 
 N_JOINTS = 4
@@ -254,6 +255,12 @@ class FastPredictor:
     def params(self) -> NetParams:
         return self._p
 
+    @property
+    def kernel_params(self) -> tuple | None:
+        """Arguments of the compiled kernels for the current weights (one hidden layer),
+        or None (other architectures: the numpy path)."""
+        return self._kernel_params
+
     def set_params(self, p: NetParams) -> None:
         """Use new weights (folds the normalisation again; a few microseconds)."""
         self._p = p
@@ -360,7 +367,8 @@ class FastPredictor:
     def _rollout_kernel(
         self, k: ModuleType, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray, jac: bool
     ):
-        waT, wa, wo, bo, A, B, mode, Ts = self._kernel_params  # type: ignore[misc]
+        assert self._kernel_params is not None
+        waT, wa, wo, bo, A, B, mode, Ts = self._kernel_params
         npred = V.shape[0]
         q, dq = np.empty((npred, 4)), np.empty((npred, 4))
         shape = (npred, 4, 4 * npred) if jac else (1, 4, 4 * npred)

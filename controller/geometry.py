@@ -13,11 +13,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.optimize import minimize
 
 from nmpc import NmpcError
+
+if TYPE_CHECKING:
+    from nmpc.workflows.schema import Obstacle, PlantConfig, Workflow
 
 __all__ = [
     "Arm",
@@ -59,9 +63,9 @@ class Arm:
         return self.l2 + self.l3 + self.l4
 
     @classmethod
-    def from_config(cls, plant: object, link_radius: float) -> Arm:
+    def from_config(cls, plant: PlantConfig, link_radius: float) -> Arm:
         """Lengths from a :class:`~nmpc.workflows.schema.PlantConfig` (kinematics only)."""
-        return cls(float(plant.l2), float(plant.l3), float(plant.l4), float(link_radius))  # type: ignore[attr-defined]
+        return cls(float(plant.l2), float(plant.l3), float(plant.l4), float(link_radius))
 
 
 @dataclass(frozen=True)
@@ -85,11 +89,11 @@ class Spheres:
         return int(self.radii.shape[0])
 
     @classmethod
-    def from_config(cls, obstacles: Sequence[object]) -> Spheres:
+    def from_config(cls, obstacles: Sequence[Obstacle]) -> Spheres:
         """From the workflow's ``[[obstacles]]`` entries (``center``, ``radius``)."""
         return cls(
-            np.array([o.center for o in obstacles], dtype=float).reshape(-1, 3),  # type: ignore[attr-defined]
-            np.array([o.radius for o in obstacles], dtype=float),  # type: ignore[attr-defined]
+            np.array([o.center for o in obstacles], dtype=float).reshape(-1, 3),
+            np.array([o.radius for o in obstacles], dtype=float),
         )
 
 
@@ -215,8 +219,8 @@ def min_clearance(q: np.ndarray, obstacles: Spheres, arm: Arm = Arm()) -> np.nda
 
 
 def inverse_kinematics(
-    target: Sequence[float],
-    q_pref: Sequence[float],
+    target: Sequence[float] | np.ndarray,
+    q_pref: Sequence[float] | np.ndarray,
     arm: Arm = Arm(),
     obstacles: Spheres | None = None,
     min_clearance_m: float = 0.0,
@@ -283,7 +287,7 @@ def inverse_kinematics(
             options={"maxiter": 300, "ftol": 1e-12},
         )
         q = res.x
-        ok = np.linalg.norm(end_effector(q, arm) - tgt) <= max(tol_m, 1e-6)
+        ok = bool(np.linalg.norm(end_effector(q, arm) - tgt) <= max(tol_m, 1e-6))
         if obstacles is not None and len(obstacles) > 0:
             ok = ok and bool(min_clearance(q, obstacles, arm) >= min_clearance_m - 1e-6)
         if ok:
@@ -312,7 +316,7 @@ class ArmGeometry:
 
     @classmethod
     def from_config(
-        cls, plant: object, link_radius: float, obstacles: Sequence[object]
+        cls, plant: PlantConfig, link_radius: float, obstacles: Sequence[Obstacle]
     ) -> ArmGeometry:
         """From ``PlantConfig`` (link lengths), the capsule radius [m] and ``[[obstacles]]``."""
         return cls(Arm.from_config(plant, link_radius), Spheres.from_config(list(obstacles)))
@@ -342,25 +346,25 @@ def _natural_preference(target: np.ndarray) -> np.ndarray:
     return pref
 
 
-def start_posture(wf: object) -> np.ndarray:
+def start_posture(wf: Workflow) -> np.ndarray:
     """The start posture (4,) [rad] of a workflow: end-effector on the first waypoint,
     closest to :data:`NATURAL_POSTURE_DEG` with clearance >= min_clearance + START_MARGIN_M.
     Raises :class:`NmpcError` when there is none."""
-    geom = ArmGeometry.from_config(wf.plant, wf.controller.link_radius, wf.obstacles)  # type: ignore[attr-defined]
-    target = np.asarray(wf.path.waypoints[0], dtype=float)  # type: ignore[attr-defined]
+    geom = ArmGeometry.from_config(wf.plant, wf.controller.link_radius, wf.obstacles)
+    target = np.asarray(wf.path.waypoints[0], dtype=float)
     try:
         return inverse_kinematics(
             target,
             _natural_preference(target),
             geom.arm,
             geom.obstacles,
-            float(wf.controller.min_clearance) + START_MARGIN_M,  # type: ignore[attr-defined]
+            float(wf.controller.min_clearance) + START_MARGIN_M,
         )
     except NmpcError as err:
         raise NmpcError(f"no collision-free start posture on the first waypoint: {err}") from None
 
 
-def check_task(wf: object, q0: np.ndarray, samples_per_m: float = 200.0) -> None:
+def check_task(wf: Workflow, q0: np.ndarray, samples_per_m: float = 200.0) -> None:
     """Checks before a run; :class:`NmpcError` with one line on the first failure.
 
     * every waypoint within reach l2+l3+l4 of the shoulder;
@@ -370,17 +374,17 @@ def check_task(wf: object, q0: np.ndarray, samples_per_m: float = 200.0) -> None
     """
     from nmpc.controller.path import PolylinePath
 
-    geom = ArmGeometry.from_config(wf.plant, wf.controller.link_radius, wf.obstacles)  # type: ignore[attr-defined]
+    geom = ArmGeometry.from_config(wf.plant, wf.controller.link_radius, wf.obstacles)
     arm, obs = geom.arm, geom.obstacles
-    dmin = float(wf.controller.min_clearance)  # type: ignore[attr-defined]
-    for i, w in enumerate(wf.path.waypoints):  # type: ignore[attr-defined]
+    dmin = float(wf.controller.min_clearance)
+    for i, w in enumerate(wf.path.waypoints):
         r = float(np.linalg.norm(w))
         if r > arm.reach:
             raise NmpcError(
                 f"path waypoint {i} {list(w)} is {r:.3f} m from the shoulder, beyond the reach "
                 f"l2+l3+l4 = {arm.reach:.3f} m"
             )
-    path = PolylinePath.from_config(wf.path)  # type: ignore[attr-defined]
+    path = PolylinePath.from_config(wf.path)
     if len(obs):
         pts = path.point_at(
             np.linspace(0.0, path.length, max(2, int(path.length * samples_per_m) + 1))
@@ -401,9 +405,9 @@ def check_task(wf: object, q0: np.ndarray, samples_per_m: float = 200.0) -> None
         raise NmpcError("start posture q0 must be 4 finite joint angles")
     if len(obs):
         d = geom.obstacle_distances(q0)
-        m = int(np.argmin(d))
-        if d[m] < dmin:
+        k_obs = int(np.argmin(d))
+        if d[k_obs] < dmin:
             raise NmpcError(
-                f"start posture {np.round(np.degrees(q0), 2).tolist()} deg collides with obstacle {m} "
-                f"(clearance {d[m]:.3f} m < min_clearance {dmin} m)"
+                f"start posture {np.round(np.degrees(q0), 2).tolist()} deg collides with obstacle {k_obs} "
+                f"(clearance {d[k_obs]:.3f} m < min_clearance {dmin} m)"
             )

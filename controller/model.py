@@ -86,6 +86,12 @@ class NeuralModel(nn.Module):
         Target statistics per net (default 0 / 1).
     """
 
+    x_mean: torch.Tensor  # buffers, registered in __init__
+    x_std: torch.Tensor
+    y_mean: torch.Tensor
+    y_std: torch.Tensor
+    nets: nn.ModuleList
+
     def __init__(
         self,
         cfg: ModelConfig,
@@ -178,7 +184,7 @@ class NeuralModel(nn.Module):
     def params(self) -> NetParams:
         """The weights as stacked float64 numpy arrays (a copy)."""
         ws, bs = [], []
-        linears = [[m for m in net.layers if isinstance(m, nn.Linear)] for net in self.nets]
+        linears = self._linears()
         for li in range(len(linears[0])):
             ws.append(
                 np.stack([lin[li].weight.detach().cpu().numpy() for lin in linears]).astype(
@@ -202,9 +208,17 @@ class NeuralModel(nn.Module):
             predict_velocity=self.cfg.predict_velocity,
         )
 
+    def _linears(self) -> list[list[nn.Linear]]:
+        """The ``nn.Linear`` layers of each joint's net, in order."""
+        return [[m for m in net.layers if isinstance(m, nn.Linear)] for net in self.joint_nets()]
+
+    def joint_nets(self) -> list[JointMLP]:
+        """The four per-joint nets."""
+        return [n for n in self.nets if isinstance(n, JointMLP)]
+
     def load_params(self, p: NetParams) -> None:
         """Copy stacked numpy weights (same architecture) into the nets."""
-        linears = [[m for m in net.layers if isinstance(m, nn.Linear)] for net in self.nets]
+        linears = self._linears()
         if len(p.weights) != len(linears[0]):
             raise ModelError("parameter set has a different number of layers")
         with torch.no_grad():

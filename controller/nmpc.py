@@ -22,20 +22,26 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from nmpc import NmpcError
 from nmpc.controller.cost import NmpcCost
 from nmpc.controller.geometry import Arm, Spheres, link_points
+from nmpc.controller.kinds import ControlStep
+from nmpc.controller.path import Reference
 from nmpc.controller.predictors import Predictor
 from nmpc.controller.solver import SolveResult, solve_slsqp, solve_sqp
+
+if TYPE_CHECKING:
+    from nmpc.workflows.schema import ControllerConfig, Obstacle
 
 __all__ = ["StepResult", "NMPC"]
 
 
-@dataclass
-class StepResult:
+@dataclass(kw_only=True)
+class StepResult(ControlStep):
     """What one control step decided and predicted.
 
     ``V`` (4,) [V] is applied now; ``status`` is ``"ok"`` (solution used, constraints
@@ -46,17 +52,9 @@ class StepResult:
     ``D_O`` (Np,) [m] are the horizon at the solution.
     """
 
-    V: np.ndarray
     V_seq: np.ndarray
-    cost: float
-    status: str
-    solver_status: str
-    iterations: int
-    solve_time_s: float
     converged: bool
-    fallback: bool
     max_violation: float
-    predicted_q: np.ndarray | None
     q_pred: np.ndarray | None
     dq_pred: np.ndarray | None
     ee_pred: np.ndarray | None
@@ -72,7 +70,7 @@ class NMPC:
     ----------
     cfg : ControllerConfig
         Horizons, weights, bounds, solver.
-    path : object with ``reference(t)`` (or ``position(t)``) -> (..., 3) [m]
+    path : Reference, i.e. anything with ``reference(t)`` -> (..., 3) [m]
         The moving reference point.
     obstacles : Spheres or sequence of workflow ``Obstacle`` entries
     predictor : Predictor
@@ -91,9 +89,9 @@ class NMPC:
 
     def __init__(
         self,
-        cfg: object,
-        path: object,
-        obstacles: Spheres | Sequence[object],
+        cfg: ControllerConfig,
+        path: Reference,
+        obstacles: Spheres | Sequence[Obstacle],
         predictor: Predictor,
         Ts: float,
         arm: Arm | None = None,
@@ -102,16 +100,18 @@ class NMPC:
             raise NmpcError("Ts must be a positive number of seconds")
         self.cfg = cfg
         self.Ts = float(Ts)
-        self.Np = int(cfg.Np)  # type: ignore[attr-defined]
-        self.Nc = int(cfg.Nc)  # type: ignore[attr-defined]
-        self.arm = arm if arm is not None else Arm(link_radius=float(cfg.link_radius))  # type: ignore[attr-defined]
+        self.Np = int(cfg.Np)
+        self.Nc = int(cfg.Nc)
+        self.arm = arm if arm is not None else Arm(link_radius=float(cfg.link_radius))
         self.obstacles = (
             obstacles if isinstance(obstacles, Spheres) else Spheres.from_config(list(obstacles))
         )
-        self._ref = getattr(path, "reference", None) or path.position
+        if not isinstance(path, Reference):
+            raise NmpcError("the path must provide reference(t)")
+        self._ref = path.reference
         self.path = path
         self.cost = NmpcCost(cfg, self.arm, self.obstacles)
-        vmax = float(cfg.V_max)  # type: ignore[attr-defined]
+        vmax = float(cfg.V_max)
         self.lb = np.full(4 * self.Nc, -vmax)
         self.ub = np.full(4 * self.Nc, vmax)
         self._hold = np.minimum(np.arange(self.Np), self.Nc - 1)
@@ -164,7 +164,7 @@ class NMPC:
         return np.concatenate([U[1:], U[-1:]]).ravel() if self.Nc > 1 else u.copy()
 
     def _damping(self, dq: np.ndarray) -> np.ndarray:
-        gain = float(self.cfg.V_max) / math.radians(float(self.cfg.dq_max_deg_s))  # type: ignore[attr-defined]
+        gain = float(self.cfg.V_max) / math.radians(float(self.cfg.dq_max_deg_s))
         return np.clip(-gain * dq, self.lb[:4], self.ub[:4])
 
     # -- the step --------------------------------------------------------------
@@ -194,7 +194,7 @@ class NMPC:
             return ev
 
         u0 = np.clip(self._shift(self._u_prev), self.lb, self.ub)
-        solver = solve_slsqp if getattr(self.cfg, "solver", "sqp") == "slsqp" else solve_sqp
+        solver = solve_slsqp if self.cfg.solver == "slsqp" else solve_sqp
         t0 = time.perf_counter()
         res: SolveResult | None = None
         reason = ""
@@ -206,7 +206,7 @@ class NMPC:
                 self.ub,
                 max_iter=int(self.cfg.max_iter),
                 tol=float(self.cfg.tol),
-            )  # type: ignore[attr-defined]
+            )
             if not (np.all(np.isfinite(res.u)) and math.isfinite(res.f)):
                 reason = "non_finite"
             elif res.status in ("qp_failed", "non_finite"):

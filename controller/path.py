@@ -5,12 +5,23 @@ geometry itself (independent of time). Lengths in metres, times in seconds."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
 from nmpc import NmpcError
 
-__all__ = ["PolylinePath", "Path"]
+if TYPE_CHECKING:
+    from nmpc.workflows.schema import PathConfig
+
+__all__ = ["PolylinePath", "Path", "Reference"]
+
+
+@runtime_checkable
+class Reference(Protocol):
+    """Anything the controllers track: a reference point ``reference(t)`` -> (..., 3) [m]."""
+
+    def reference(self, t: np.ndarray | float) -> np.ndarray: ...
 
 
 class PolylinePath:
@@ -40,9 +51,9 @@ class PolylinePath:
         self._cum = np.concatenate([[0.0], np.cumsum(seg_len)])
 
     @classmethod
-    def from_config(cls, cfg: object) -> PolylinePath:
+    def from_config(cls, cfg: PathConfig) -> PolylinePath:
         """From a :class:`~nmpc.workflows.schema.PathConfig`."""
-        return cls(cfg.waypoints, cfg.closed, cfg.lap_time_s)  # type: ignore[attr-defined]
+        return cls(cfg.waypoints, cfg.closed, cfg.lap_time_s)
 
     @property
     def length(self) -> float:

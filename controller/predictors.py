@@ -22,7 +22,10 @@ __all__ = ["Predictor", "LinearToyPredictor", "OraclePredictor"]
 class Predictor(Protocol):
     """What the NMPC needs from a prediction model."""
 
-    Ts: float
+    @property
+    def Ts(self) -> float:
+        """Sampling time of the predictions [s]."""
+        ...
 
     def rollout(
         self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray

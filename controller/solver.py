@@ -221,13 +221,12 @@ def solve_qp(
 # -- SQP --------------------------------------------------------------------------
 def _finite(ev: CostEval, jac: bool) -> bool:
     ok = bool(np.isfinite(ev.f) and np.isfinite(ev.g).all())
-    return ok and (
-        not jac
-        or bool(
-            np.isfinite(ev.grad).all()
-            and np.isfinite(ev.jac_g).all()
-            and np.isfinite(ev.hess).all()
-        )
+    if not (ok and jac):
+        return ok
+    if ev.grad is None or ev.hess is None or ev.jac_g is None:
+        return False
+    return bool(
+        np.isfinite(ev.grad).all() and np.isfinite(ev.jac_g).all() and np.isfinite(ev.hess).all()
     )
 
 
@@ -268,8 +267,9 @@ def solve_sqp(
     full_ok = False
     status, converged, it = "max_iter", False, 0
     for it in range(1, max_iter + 1):
-        g, J, grad = ev.g, ev.jac_g, ev.grad
-        T, G = _convexify(ev.hess + S)
+        g = ev.g
+        grad, hess, J = ev.derivatives()
+        T, G = _convexify(hess + S)
         A[:ng] = J
         b[:ng] = -g
         b[ng : ng + n] = lb - u
@@ -339,8 +339,9 @@ def solve_sqp(
             return SolveResult(un, float(evn.f), evn, "non_finite", it, False, np.inf)
         # structured SR1 update of the correction: B s = y on the Lagrangian's gradient
         s = un - u
-        y = (evn.grad - grad) - (evn.jac_g - J).T @ lam_g
-        r = y - evn.hess @ s - S @ s
+        grad_n, hess_n, J_n = evn.derivatives()
+        y = (grad_n - grad) - (J_n - J).T @ lam_g
+        r = y - hess_n @ s - S @ s
         den = float(r @ s)
         if abs(den) > 1e-8 * float(np.linalg.norm(r) * np.linalg.norm(s)) and den != 0.0:
             S += np.outer(r, r) / den

@@ -77,6 +77,19 @@ def load_transitions(path: str | Path) -> tuple[Transitions, str, int]:
     return ds.transitions() if not dropped else _frame_tr(frame), ds.sha256, dropped
 
 
+def joint_box(path: str | Path) -> dict[str, list[float]] | None:
+    """The joint box ``{"low": [...], "high": [...]}`` [deg] the dataset was collected in
+    (``[collect] q_low_deg / q_high_deg`` of its recorded workflow), or None if not recorded.
+    The NMPC bounds its predictions to it by default (the nets extrapolate outside it)."""
+    from nmpc.data.dataset import read_dataset_metadata
+
+    col = (read_dataset_metadata(path).get("workflow") or {}).get("collect") or {}
+    lo, hi = col.get("q_low_deg"), col.get("q_high_deg")
+    if not (isinstance(lo, list) and isinstance(hi, list) and len(lo) == len(hi) == 4):
+        return None
+    return {"low": [float(v) for v in lo], "high": [float(v) for v in hi]}
+
+
 def _frame_tr(frame: Any) -> Transitions:
     from nmpc.data.dataset import frame_to_transitions
 
@@ -304,7 +317,7 @@ def _fit_torch(
                 lo.backward()
                 return lo
 
-            opt.step(closure)
+            opt.step(closure)  # type: ignore[arg-type]  # LBFGS takes a closure returning the loss tensor
         with torch.no_grad():
             tl = float(loss_on(xt, tt))
             vl = float(loss_on(xv, tv))
@@ -384,13 +397,14 @@ def train(
 ) -> Path:
     """Train the model of ``workflow`` on ``dataset_path`` and write the artefact directory ``out``.
 
-    ``seed`` defaults to ``[train] seed``. Returns ``out``. Raises :class:`NmpcError`
+    ``seed`` defaults to the workflow's ``seed``. Returns ``out``. Raises :class:`NmpcError`
     for an unusable dataset or an existing ``out`` without ``force``.
     """
     check_output(out, force)
-    seed = workflow.train.seed if seed is None else int(seed)
+    seed = workflow.seed if seed is None else int(seed)
     t0 = time.perf_counter()
     tr, sha, dropped = load_transitions(dataset_path)
+    box = joint_box(dataset_path)
     m_train, m_val = split_by_episode(tr, workflow.train.val_fraction, seed)
     tr_train, tr_val = tr.select(m_train), tr.select(m_val)
     if len(tr_train) < 2:
@@ -414,6 +428,7 @@ def train(
             "val_rows": len(tr_val),
             "val_episodes": np.unique(tr_val.episode).tolist(),
         },
+        "joint_box_deg": box,
         "history": hist,
         "metrics": metrics,
         "train_time_s": time.perf_counter() - t0,

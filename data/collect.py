@@ -333,7 +333,7 @@ def collect_transitions(
     cfg = workflow.collect
     workers = min(workers, cfg.episodes)
     own = plant is None
-    if own:
+    if plant is None:
         from nmpc.plant_fmu.plant import Plant
 
         plant = Plant(params=_plant_params(workflow), solver_step=workflow.plant.solver_step)

@@ -288,6 +288,18 @@ def _decode_meta(raw: dict[bytes, bytes] | None) -> dict[str, Any]:
     return out
 
 
+def read_dataset_metadata(path: str | Path) -> dict[str, Any]:
+    """The ``nmpc.*`` file metadata of a dataset (footer only, no data pages read)."""
+    p = Path(path)
+    if not p.is_file():
+        raise DatasetError(f"dataset not found: {p}")
+    try:
+        raw = pq.read_schema(p).metadata
+    except (pa.ArrowException, OSError) as err:
+        raise DatasetError(f"{p}: cannot read Parquet: {' '.join(str(err).split())}") from None
+    return _decode_meta(raw)
+
+
 def data_section_sha256(path: str | Path) -> str:
     """sha256 of the bytes before the Parquet footer (the data pages)."""
     p = Path(path)

@@ -64,6 +64,7 @@ __all__ = [
     "ReferenceLog",
     "RunEvent",
     "RunLog",
+    "StaticScene",
     "RunLogError",
     "RunWriter",
     "StateLog",
@@ -239,6 +240,29 @@ def _meta_strings(metadata: dict[str, Any]) -> dict[str, str]:
     return out
 
 
+@dataclass(frozen=True)
+class StaticScene:
+    """What the Foxglove scene draws once at the start: spheres ``centers`` (M, 3) [m] and
+    ``radii`` (M,) [m], and the path through ``waypoints`` (N, 3) [m] (a loop if ``closed``)."""
+
+    centers: np.ndarray
+    radii: np.ndarray
+    waypoints: np.ndarray
+    closed: bool = True
+
+    @classmethod
+    def from_workflow_json(cls, wf: dict[str, Any]) -> StaticScene:
+        """From a resolved workflow dict (``obstacles``, ``path``)."""
+        obs = wf.get("obstacles", []) or []
+        path = wf.get("path", {}) or {}
+        return cls(
+            np.array([o["center"] for o in obs], dtype=float).reshape(-1, 3),
+            np.array([o["radius"] for o in obs], dtype=float),
+            np.array(path.get("waypoints") or [], dtype=float).reshape(-1, 3),
+            bool(path.get("closed", True)),
+        )
+
+
 class RunWriter:
     """Write one closed-loop run log (see the module docstring for the topics).
 
@@ -248,8 +272,8 @@ class RunWriter:
     metadata : the ``nmpc.run`` record; string values (dicts/lists are JSON-encoded,
         numbers turned into strings). Expected keys: ``workflow`` (resolved workflow
         JSON), ``scenario``, ``controller``, ``seed``, ``fmu_sha256``, ``model_sha256``;
-        ``package_version`` is added. The obstacles and path of the scene come from
-        ``workflow``.
+        ``package_version`` is added.
+    scene : the obstacles and path of the Foxglove scene; None: read from ``workflow``.
     force : overwrite an existing ``path``.
     flush_every_s : close the current chunk and flush the file at least this often
         [s of simulated time].
@@ -264,6 +288,7 @@ class RunWriter:
         metadata: dict[str, Any],
         force: bool = False,
         flush_every_s: float = 1.0,
+        scene: StaticScene | None = None,
     ) -> None:
         from mcap.writer import CompressionType, Writer
 
@@ -272,6 +297,14 @@ class RunWriter:
         self.path = check_output(path, force)
         self.partial = partial_path(self.path)
         self.metadata = _meta_strings(metadata)
+        if scene is None:
+            try:
+                scene = StaticScene.from_workflow_json(
+                    json.loads(self.metadata.get("workflow", "{}"))
+                )
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+                raise RunLogError(f"metadata 'workflow' has no readable scene: {err}") from None
+        self._static_scene = scene
         self._flush_every_ns = _ns(flush_every_s)
         self._last_flush_ns = 0
         self._t_end_ns = 0
@@ -431,11 +464,6 @@ class RunWriter:
         self._trace: list[list[float]] = []
         self._trace_id = 0
         self._last_arm_ns = -1
-        try:
-            wf = json.loads(self.metadata.get("workflow", "{}"))
-        except json.JSONDecodeError as err:
-            raise RunLogError(f"metadata 'workflow' is not JSON: {err}") from None
-        self._static_scene = (wf.get("obstacles", []) or [], wf.get("path", {}) or {})
         self._write_static_scene(0)
 
     def _put_scene(self, ns: int, entities: list) -> None:
@@ -466,22 +494,20 @@ class RunWriter:
         from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
         from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 
-        obstacles, path = self._static_scene
+        sc = self._static_scene
         spheres = [
             SpherePrimitive(
-                pose=Pose(position=Vector3(x=o["center"][0], y=o["center"][1], z=o["center"][2])),
-                size=Vector3(x=2 * o["radius"], y=2 * o["radius"], z=2 * o["radius"]),
+                pose=Pose(position=Vector3(x=float(c[0]), y=float(c[1]), z=float(c[2]))),
+                size=Vector3(x=2 * float(r), y=2 * float(r), z=2 * float(r)),
                 color=Color(r=0.85, g=0.2, b=0.2, a=0.6),
             )
-            for o in obstacles
+            for c, r in zip(sc.centers, sc.radii, strict=True)
         ]
         ents = [self._entity(ns, "obstacles", spheres=spheres)]
-        wps = path.get("waypoints") or []
+        wps = sc.waypoints.tolist()
         if wps:
             line = LinePrimitive(
-                type=LinePrimitive.LINE_LOOP
-                if path.get("closed", True)
-                else LinePrimitive.LINE_STRIP,
+                type=LinePrimitive.LINE_LOOP if sc.closed else LinePrimitive.LINE_STRIP,
                 thickness=0.005,
                 points=[Point3(x=p[0], y=p[1], z=p[2]) for p in wps],
                 color=Color(r=0.2, g=0.4, b=0.9, a=1.0),

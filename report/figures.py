@@ -21,7 +21,7 @@ from nmpc.report.metrics import run_workflow, scenario_events, step_times
 
 __all__ = ["FIGURES", "FigureSpec", "render_figures", "run_labels"]
 
-_STYLE = {
+_STYLE: Any = {  # matplotlib rc keys
     "font.size": 9,
     "axes.titlesize": 10,
     "axes.labelsize": 9,

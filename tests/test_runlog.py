@@ -278,3 +278,29 @@ def test_non_finite_values_are_strict_json_nulls(tmp_path):
     r = read_run(p)
     assert np.isnan(r.control.cost[0]) and np.isnan(r.clearance.min_clearance_m[0])
     assert r.clearance.per_obstacle_m.shape == (1, 0)
+
+
+def test_scene_from_objects_equals_scene_from_the_workflow(tmp_path, rng):
+    """The closed loop passes its obstacles and path as objects; the scene is the one the
+    workflow JSON describes, and a scene given as objects wins over the metadata."""
+    from mcap.reader import make_reader
+
+    from nmpc.controller.geometry import Spheres
+    from nmpc.controller.path import PolylinePath
+    from nmpc.data.runlog import StaticScene
+
+    wf = builtin_workflow("paper")
+    sph, path = Spheres.from_config(wf.obstacles), PolylinePath.from_config(wf.path)
+    a = _arrays(rng, 1.0)
+
+    def first_scene(p, **kw):
+        with RunWriter(p, _meta(), **kw) as log:
+            _write(log, a)
+        with open(p, "rb") as f:
+            return next(iter(make_reader(f).iter_messages(topics=[SCENE_TOPIC])))[2].data
+
+    from_json = first_scene(tmp_path / "a.mcap")
+    scene = StaticScene(sph.centers, sph.radii, path.waypoints, path.closed)
+    assert first_scene(tmp_path / "b.mcap", scene=scene) == from_json
+    other = StaticScene(sph.centers[:1], sph.radii[:1], path.waypoints, path.closed)
+    assert first_scene(tmp_path / "c.mcap", scene=other) != from_json

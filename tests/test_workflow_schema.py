@@ -66,3 +66,33 @@ def test_smoke_workflow_is_small_version_of_paper():
         < paper.collect.episodes * paper.collect.steps_per_episode
     )
     assert all(s.duration_s <= 10.0 for s in smoke.scenarios.values())
+
+
+def test_controller_voltage_bound_defaults_to_the_plant_and_may_not_exceed_it():
+    wf = parse_workflow({"plant": {"V_max": 12.0}})
+    assert wf.controller.V_max == 12.0
+    assert (
+        parse_workflow({"plant": {"V_max": 12.0}, "controller": {"V_max": 6.0}}).controller.V_max
+        == 6.0
+    )
+    with pytest.raises(WorkflowError, match="exceeds the plant's saturation"):
+        parse_workflow({"plant": {"V_max": 12.0}, "controller": {"V_max": 24.0}})
+
+
+def test_one_seed_field():
+    with pytest.raises(WorkflowError, match=r"train\.seed: unknown key"):
+        parse_workflow({"train": {"seed": 3}})
+
+
+def test_plant_defaults_are_the_fmu_table(fmu_path):
+    """PlantConfig's fields and defaults are the FMU's tunable parameters (plus the fixed
+    RK4 step); checked against the parameters a freshly built FMU reports."""
+    from nmpc.plant_fmu.plant import Plant
+    from nmpc.workflows.schema import PlantConfig
+
+    with Plant(fmu_path) as p:
+        fmu = p.get_params()
+    ours = PlantConfig().fmu_parameters()
+    assert set(ours) - {"solver_step"} == set(fmu) - {"solver_step"}
+    for k, v in fmu.items():
+        assert ours[k] == pytest.approx(v, rel=0, abs=0), k

@@ -24,8 +24,9 @@ from pathlib import Path
 from typing import Any
 
 from nmpc import NmpcError, __version__
+from nmpc.controller.kinds import KINDS, controller_kind
 from nmpc.data.artefact import atomic_path, ensure_dir, sha256_dir, sha256_file
-from nmpc.workflows.schema import CONTROLLERS, Workflow, section_hash
+from nmpc.workflows.schema import Workflow, section_hash
 
 __all__ = [
     "STAGES",
@@ -38,7 +39,6 @@ __all__ = [
 
 STAGES = ("collect", "train", "simulate", "report")
 _KEY_LEN = 16
-_MODEL_FREE = ("oracle", "jacobian")  # controllers that do not read the trained model
 
 
 @dataclass
@@ -92,8 +92,9 @@ def artefact_keys(wf: Workflow, fmu_sha256: str, seed: int) -> dict[str, str]:
     keys["train"] = _key("train", wf.Ts, wf.model, wf.train, seed, keys["collect"])
     for scen in wf.simulate.scenarios:
         for ctrl in wf.simulate.controllers:
-            model_key = None if ctrl in _MODEL_FREE else keys["train"]
-            online = wf.online if ctrl == "neuro" else None
+            kind = KINDS[ctrl]
+            model_key = keys["train"] if kind.needs_model else None
+            online = wf.online if kind.learns else None
             keys[f"simulate:{scen}:{ctrl}"] = _key(
                 "simulate",
                 ctrl,
@@ -243,8 +244,7 @@ def run_pipeline(
             f"unknown stage(s) {', '.join(sorted(unknown))} (stages: {', '.join(STAGES)})"
         )
     for ctrl in wf.simulate.controllers:
-        if ctrl not in CONTROLLERS:
-            raise NmpcError(f"unknown controller {ctrl!r}")
+        controller_kind(ctrl)  # the schema checks too; a one-line error either way
     out_dir = ensure_dir(out)
     seed = wf.seed if seed is None else seed
     fmu = ensure_fmu()
@@ -268,7 +268,7 @@ def run_pipeline(
         lambda: collect(wf, ds_path, seed=seed, force=True, quiet=quiet),
     )
     model_dir = out_dir / "models" / keys["train"]
-    needs_model = any(c not in _MODEL_FREE for c in wf.simulate.controllers)
+    needs_model = any(KINDS[c].needs_model for c in wf.simulate.controllers)
     model: Path | None = None
     if needs_model:
         model = ctx.run_or_reuse(
@@ -283,12 +283,13 @@ def run_pipeline(
         for ctrl in wf.simulate.controllers:
             name = f"simulate:{scen}:{ctrl}"
             run_path = out_dir / "runs" / f"{scen}-{ctrl}-{keys[name]}.mcap"
-            inputs = [fmu_sha] + ([keys["train"]] if ctrl not in _MODEL_FREE else [])
+            uses_model = KINDS[ctrl].needs_model
+            inputs = [fmu_sha] + ([keys["train"]] if uses_model else [])
 
             def _sim(scen: str = scen, ctrl: str = ctrl, run_path: Path = run_path) -> Path:
                 return simulate(
                     wf,
-                    None if ctrl in _MODEL_FREE else model,
+                    model if KINDS[ctrl].needs_model else None,
                     scen,
                     ctrl,
                     run_path,

@@ -24,6 +24,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from pydantic_core import to_jsonable_python
 
 from nmpc import NmpcError
+from nmpc.controller.kinds import CONTROLLERS
+from nmpc.plant_fmu.build import variables as fmu_variables
 
 __all__ = [
     "WorkflowError",
@@ -48,8 +50,6 @@ __all__ = [
     "section_hash",
 ]
 
-CONTROLLERS = ("neuro", "frozen", "oracle", "jacobian")
-
 
 class WorkflowError(NmpcError):
     """The workflow file is missing, malformed or invalid."""
@@ -59,29 +59,44 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class PlantConfig(_Section):
-    """Plant (FMU) parameters. Names are the FMU's tunable parameters; defaults are SPEC §1."""
+_FMU_PARAMS = {
+    v.name: v
+    for v in fmu_variables()
+    if (v.causality == "parameter" and v.variability == "tunable") or v.name == "solver_step"
+}
+"""The FMU's parameters (``plant_fmu/model.h``): the one place of their defaults and units."""
 
-    payload_mass: float = Field(0.0, ge=0.0, le=100.0, description="tip payload [kg]")
-    m2: float = Field(0.5, gt=0.0, description="mass of link 2 [kg]")
-    m3: float = Field(0.4, gt=0.0, description="mass of link 3 [kg]")
-    m4: float = Field(0.3, gt=0.0, description="mass of link 4 [kg]")
-    l2: float = Field(0.5, gt=0.0, description="length of link 2 [m]")
-    l3: float = Field(0.4, gt=0.0, description="length of link 3 [m]")
-    l4: float = Field(0.3, gt=0.0, description="length of link 4 [m]")
-    I1: float = Field(0.005, ge=0.0, description="inertia of link 1 about z0 [kg m^2]")
-    Ra: float = Field(0.25, gt=0.0, description="armature resistance [Ohm]")
-    KT: float = Field(0.0688, gt=0.0, description="motor torque constant [N m/A]")
-    KE: float = Field(0.0688, gt=0.0, description="back-EMF constant [V s/rad]")
-    Jm: float = Field(5e-5, ge=0.0, description="motor rotor inertia [kg m^2]")
-    Bm: float = Field(1e-4, ge=0.0, description="motor viscous damping [N m s/rad]")
-    r: float = Field(0.02, gt=0.0, le=1.0, description="gear ratio theta/theta_m [-]")
-    Dv: float = Field(0.2, ge=0.0, description="joint viscous friction [N m s/rad]")
-    Dd: float = Field(0.5, ge=0.0, description="joint Coulomb ('dynamic') friction [N m]")
-    friction_eps: float = Field(0.01, gt=0.0, description="tanh smoothing of sgn [rad/s]")
-    V_max: float = Field(24.0, gt=0.0, description="voltage saturation [V]")
-    g: float = Field(9.81, ge=0.0, description="gravity [m/s^2]")
-    solver_step: float = Field(1e-3, gt=0.0, le=0.01, description="FMU internal RK4 step [s]")
+
+def _fmu_field(name: str, **bounds: Any) -> Any:
+    """A ``[plant]`` field whose default, unit and description come from the FMU's table."""
+    v = _FMU_PARAMS[name]
+    return Field(v.start, description=f"{v.description} [{v.unit}]", **bounds)
+
+
+class PlantConfig(_Section):
+    """Plant (FMU) parameters. Names, defaults (SPEC §1) and units are the FMU's variable
+    table (``plant_fmu/model.h``); this class adds the admissible ranges."""
+
+    payload_mass: float = _fmu_field("payload_mass", ge=0.0, le=100.0)
+    m2: float = _fmu_field("m2", gt=0.0)
+    m3: float = _fmu_field("m3", gt=0.0)
+    m4: float = _fmu_field("m4", gt=0.0)
+    l2: float = _fmu_field("l2", gt=0.0)
+    l3: float = _fmu_field("l3", gt=0.0)
+    l4: float = _fmu_field("l4", gt=0.0)
+    I1: float = _fmu_field("I1", ge=0.0)
+    Ra: float = _fmu_field("Ra", gt=0.0)
+    KT: float = _fmu_field("KT", gt=0.0)
+    KE: float = _fmu_field("KE", gt=0.0)
+    Jm: float = _fmu_field("Jm", ge=0.0)
+    Bm: float = _fmu_field("Bm", ge=0.0)
+    r: float = _fmu_field("r", gt=0.0, le=1.0)
+    Dv: float = _fmu_field("Dv", ge=0.0)
+    Dd: float = _fmu_field("Dd", ge=0.0)
+    friction_eps: float = _fmu_field("friction_eps", gt=0.0)
+    V_max: float = _fmu_field("V_max", gt=0.0)
+    g: float = _fmu_field("g", ge=0.0)
+    solver_step: float = _fmu_field("solver_step", gt=0.0, le=0.01)
 
     def fmu_parameters(self) -> dict[str, float]:
         """All values as FMU parameter name -> value."""
@@ -155,7 +170,7 @@ class ModelConfig(_Section):
 
 
 class TrainConfig(_Section):
-    """Offline training (``nmpc train``)."""
+    """Offline training (``nmpc train``); the seed is the workflow's ``seed`` (or ``--seed``)."""
 
     optimizer: Literal["lm", "adam", "lbfgs"] = "lm"
     max_epochs: int = Field(200, ge=1)
@@ -164,7 +179,6 @@ class TrainConfig(_Section):
     learning_rate: float = Field(1e-2, gt=0.0, description="Adam/L-BFGS step size [-]")
     batch_size: int = Field(1024, ge=1, description="Adam mini-batch size [-]")
     lm_mu: float = Field(1e-3, gt=0.0, description="initial Levenberg-Marquardt damping [-]")
-    seed: int = Field(0, ge=0)
 
 
 class OnlineConfig(_Section):
@@ -234,7 +248,7 @@ class ControllerConfig(_Section):
         description="upper joint-position bound on the predictions (eq. 9) [deg]; None: unbounded",
     )
     dq_max_deg_s: float = Field(400.0, gt=0.0, description="velocity bound eq. 13 [deg/s]")
-    solver: Literal["sqp", "slsqp"] = Field("sqp", description="dedicated SQP or scipy SLSQP")
+    solver: Literal["sqp", "slsqp"] = Field("slsqp", description="scipy SLSQP or the dedicated SQP")
     max_iter: int = Field(50, ge=1)
     tol: float = Field(1e-8, gt=0.0)
 
@@ -248,8 +262,10 @@ class ControllerConfig(_Section):
             raise ValueError("DO_max must exceed DO_min")
         if (self.q_min_deg is None) != (self.q_max_deg is None):
             raise ValueError("q_min_deg and q_max_deg must be given together")
-        if self.q_min_deg is not None and any(
-            lo >= hi for lo, hi in zip(self.q_min_deg, self.q_max_deg, strict=True)
+        if (
+            self.q_min_deg is not None
+            and self.q_max_deg is not None
+            and any(lo >= hi for lo, hi in zip(self.q_min_deg, self.q_max_deg, strict=True))
         ):
             raise ValueError("q_min_deg must be below q_max_deg for every joint")
         return self
@@ -362,8 +378,26 @@ class Workflow(_Section):
     report: ReportConfig = ReportConfig()
     checks: ChecksConfig = ChecksConfig()
 
+    @model_validator(mode="before")
+    @classmethod
+    def _defaults_from_plant(cls, data: Any) -> Any:
+        """``[controller] V_max`` defaults to the plant's saturation ``[plant] V_max``."""
+        if isinstance(data, dict):
+            plant, ctrl = data.get("plant"), data.get("controller")
+            if isinstance(plant, dict) and "V_max" in plant:
+                if ctrl is None:
+                    data = {**data, "controller": {"V_max": plant["V_max"]}}
+                elif isinstance(ctrl, dict) and "V_max" not in ctrl:
+                    data = {**data, "controller": {**ctrl, "V_max": plant["V_max"]}}
+        return data
+
     @model_validator(mode="after")
     def _consistent(self) -> Workflow:
+        if self.controller.V_max > self.plant.V_max:
+            raise ValueError(
+                f"controller.V_max = {self.controller.V_max:g} V exceeds the plant's "
+                f"saturation plant.V_max = {self.plant.V_max:g} V"
+            )
         if self.plant.solver_step > self.Ts:
             raise ValueError("plant.solver_step must not exceed Ts")
         for s in self.simulate.scenarios:
