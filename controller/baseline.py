@@ -196,6 +196,8 @@ class JacobianController:
         self.Kv = (p.KE + p.Ra * (p.Bm + p.r**2 * p.Dv) / p.KT) / p.r
         self.V_max = float(min(p.V_max, wf.controller.V_max))
         self.dq_max = float(np.deg2rad(wf.controller.dq_max_deg_s))
+        lo, hi = wf.joint_limits_deg()
+        self.q_lo, self.q_hi = np.radians(np.asarray(lo)), np.radians(np.asarray(hi))
         c = wf.controller
         self._Q, self._dp_min, self._dp_max = c.Q, c.DP_min, c.DP_max
         if not isinstance(path, Reference):
@@ -270,6 +272,12 @@ class JacobianController:
         n = float(np.linalg.norm(dq))
         return dq * (cap / n) if n > cap else dq
 
+    def limit_joints(self, q: np.ndarray, dq_cmd: np.ndarray) -> np.ndarray:
+        """Clip ``dq_cmd`` (4,) [rad/s] so that ``q + dq_cmd Ts`` stays within the joint limits
+        (a joint outside them is commanded back towards them)."""
+        target = np.clip(q + dq_cmd * self.Ts, self.q_lo, self.q_hi)
+        return (target - q) / self.Ts
+
     def limit_velocity(self, dq_cmd: np.ndarray) -> np.ndarray:
         """Scale ``dq_cmd`` (4,) [rad/s] so that ``max |dq_i| <= dq_max``, direction kept."""
         m = float(np.max(np.abs(dq_cmd)))
@@ -287,7 +295,7 @@ class JacobianController:
         aim = self.aim_point(t, ee)
         d_task = self.task_increment(q, aim)
         d_null = self.null_increment(q)
-        dq_cmd = self.limit_velocity((d_task + d_null) / self.Ts)
+        dq_cmd = self.limit_velocity(self.limit_joints(q, (d_task + d_null) / self.Ts))
 
         dq_m = np.asarray(dq, dtype=float).reshape(4)
         e = np.zeros(4)

@@ -119,22 +119,17 @@ class RunSetup:
 def controller_config(
     wf: Workflow, kind: ControllerKind, model_meta: dict[str, Any] | None
 ) -> ControllerConfig:
-    """The NMPC settings of ``kind``: ``[controller]``, with the joint-position bounds (eq. 9)
-    defaulting to the box the model was trained on (``model.json`` ``joint_box_deg``) when
-    the workflow does not set them."""
+    """The NMPC settings of ``kind``: ``[controller]`` with the joint-position bounds (eq. 9)
+    that every controller honours. When the workflow does not set them: the box the model
+    was trained in (``model.json`` ``joint_box_deg``) for a kind with a model, the
+    workflow's joint limits (:meth:`~nmpc.workflows.schema.Workflow.joint_limits_deg`)
+    otherwise."""
     cfg = wf.controller
-    if cfg.q_min_deg is None and model_meta is not None:
-        box = model_meta.get("joint_box_deg")
-        if box:
-            cfg = cfg.model_copy(
-                update={"q_min_deg": tuple(box["low"]), "q_max_deg": tuple(box["high"])}
-            )
-    if kind.knows_plant and kind.nmpc:
-        # the joint bounds mark where a learned model is valid; the true plant is valid
-        # everywhere, and bounding its exact (held-voltage) predictions makes the problem
-        # infeasible after the payload change
-        cfg = cfg.model_copy(update={"q_min_deg": None, "q_max_deg": None})
-    return cfg
+    if cfg.q_min_deg is not None:
+        return cfg
+    box = (model_meta or {}).get("joint_box_deg") if kind.needs_model else None
+    lo, hi = (tuple(box["low"]), tuple(box["high"])) if box else wf.joint_limits_deg()
+    return cfg.model_copy(update={"q_min_deg": lo, "q_max_deg": hi})
 
 
 def make_controller(
@@ -262,7 +257,7 @@ def simulate(
     already ran it (the checks are not repeated).
     """
     from nmpc.controller import geometry as geo
-    from nmpc.data.runlog import RunWriter, StaticScene
+    from nmpc.data.runlog import EVENT_SAFETY_MARGIN, RunWriter, StaticScene
     from nmpc.plant_fmu.plant import Plant
 
     scen = wf.scenario(scenario)
@@ -329,11 +324,19 @@ def simulate(
 
             _apply_events(meas.t)
             _log_plant(meas)
+            tube_on = False
             for k in range(n_steps):
                 t = k * Ts
                 q, dq = meas.q.copy(), meas.dq.copy()
                 res = ctrl.step(t, q, dq)
                 V = np.asarray(res.V, dtype=float)
+                if (res.clearance_margin > 0.0) != tube_on:
+                    tube_on = res.clearance_margin > 0.0
+                    log.event(
+                        t,
+                        EVENT_SAFETY_MARGIN,
+                        {"engaged": tube_on, "margin_m": float(res.clearance_margin)},
+                    )
                 if res.fallback:
                     log.event(
                         t,

@@ -91,6 +91,7 @@ class NmpcCost:
         self._dq_max = math.radians(c.dq_max_deg_s)
         self._hard = bool(c.hard_clearance) and len(obstacles) > 0
         self._dmin = float(c.min_clearance)
+        self._dmin0 = self._dmin
         if not (self._kappa > 0):
             raise NmpcError("softmin_sharpness must be positive")
         self._L = arm.lengths
@@ -109,6 +110,21 @@ class NmpcCost:
             )
 
         self._fused_ws: dict[tuple, tuple] = {}  # scratch of fused() per shape
+
+    @property
+    def clearance_bound(self) -> float:
+        """The hard clearance bound in force: ``min_clearance`` + the margin [m]."""
+        return self._dmin
+
+    def set_clearance_margin(self, margin_m: float) -> None:
+        """Ask ``min_clearance + margin_m`` [m] of the predicted links from the next
+        evaluation on (the NMPC's safety tube); ``margin_m >= 0``."""
+        if not (math.isfinite(margin_m) and margin_m >= 0.0):
+            raise NmpcError(f"clearance margin must be finite and >= 0, got {margin_m}")
+        self._dmin = self._dmin0 + float(margin_m)
+        for key, val in self._fused_ws.items():
+            if key[0] == "consts":
+                val[0][8] = self._dmin  # the compiled evaluation reads the bound from cst[8]
 
     def fused(self, predictor: Predictor, Nc: int):
         """A compiled ``evaluate(q0, dq0, ref, u, jac) -> (CostEval, q, dq)`` for ``predictor``,

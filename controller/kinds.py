@@ -34,7 +34,8 @@ class ControlStep:
     ``status`` is ``"ok"``, ``"infeasible"`` or ``"fallback"``; ``solver_status`` says why
     (empty when nothing to say); ``fallback`` is set when a safe input replaced the
     controller's own; ``predicted_q`` (4,) [rad] is the one-step prediction of q(k+1),
-    or None for a controller that predicts nothing.
+    or None for a controller that predicts nothing; ``clearance_margin`` [m] is the extra
+    clearance the controller asked of its predictions at this step (the NMPC's safety tube).
     """
 
     V: np.ndarray
@@ -45,6 +46,7 @@ class ControlStep:
     solver_status: str = ""
     fallback: bool = False
     predicted_q: np.ndarray | None = None
+    clearance_margin: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -145,6 +145,32 @@ class NMPC:
         self._u_good: np.ndarray | None = None
         self.steps = 0
         self.fallbacks = 0
+        self._q_next_pred: np.ndarray | None = None
+        self._tube_errors: list[float] = []
+        self.clearance_margin = 0.0
+        self.cost.set_clearance_margin(0.0)
+
+    def _update_tube(self, q: np.ndarray) -> None:
+        """The safety tube: while the model is wrong, the clearance of its predictions does
+        not protect the real arm, so the hard clearance bound grows with the recent one-step
+        prediction error ``e`` of the link points (the largest over the last ``tube_window``
+        steps): margin = min(tube_gain * e, tube_max_m). ``tube_gain = 0`` turns it off."""
+        c = self.cfg
+        if c.tube_gain <= 0.0 or self._q_next_pred is None:
+            return
+        e = float(
+            np.max(
+                np.linalg.norm(
+                    link_points(self._q_next_pred, self.arm) - link_points(q, self.arm), axis=-1
+                )
+            )
+        )
+        self._tube_errors.append(e if math.isfinite(e) else c.tube_max_m)
+        del self._tube_errors[: -c.tube_window]
+        margin = min(c.tube_gain * max(self._tube_errors), c.tube_max_m)
+        if margin != self.clearance_margin:
+            self.clearance_margin = margin
+            self.cost.set_clearance_margin(margin)
 
     # -- helpers ---------------------------------------------------------------
     def expand(self, u: np.ndarray) -> np.ndarray:
@@ -173,6 +199,8 @@ class NMPC:
         on a solver failure (falls back, see the module docstring)."""
         q = np.asarray(q, dtype=float).reshape(4)
         dq = np.asarray(dq, dtype=float).reshape(4)
+        self._update_tube(q)
+        self._q_next_pred = None
         ref = np.asarray(self._ref(t + self.Ts * np.arange(1, self.Np + 1)), dtype=float)
         pred = self._predictor
         last: dict[str, np.ndarray] = {}
@@ -235,6 +263,7 @@ class NMPC:
                 solve_time_s=solve_time,
                 converged=False,
                 fallback=True,
+                clearance_margin=self.clearance_margin,
                 max_violation=float("nan"),
                 predicted_q=None,
                 q_pred=None,
@@ -251,6 +280,7 @@ class NMPC:
         qp, dqp = last["q"], last["dq"]
         self._u_prev = u.copy()
         self._u_good = u.copy()
+        self._q_next_pred = qp[0].copy()
         V_seq = u.reshape(self.Nc, 4)
         return StepResult(
             V=V_seq[0].copy(),
@@ -262,6 +292,7 @@ class NMPC:
             solve_time_s=solve_time,
             converged=res.converged,
             fallback=False,
+            clearance_margin=self.clearance_margin,
             max_violation=res.max_violation,
             predicted_q=qp[0].copy(),
             q_pred=qp.copy(),

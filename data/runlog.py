@@ -54,6 +54,7 @@ from nmpc.data.artefact import ArtefactError, check_output, sha256_file
 __all__ = [
     "EVENT_PARAM_CHANGE",
     "EVENT_PAYLOAD_CHANGE",
+    "EVENT_SAFETY_MARGIN",
     "EVENT_SOLVER_FALLBACK",
     "METADATA_NAME",
     "SCENE_TOPIC",
@@ -78,6 +79,7 @@ SCENE_TOPIC = "/scene"
 EVENT_PARAM_CHANGE = "parameter_change"
 EVENT_PAYLOAD_CHANGE = "payload_change"
 EVENT_SOLVER_FALLBACK = "solver_fallback"
+EVENT_SAFETY_MARGIN = "safety_margin"
 _FRAME = "world"
 
 

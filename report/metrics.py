@@ -13,6 +13,7 @@ from nmpc.workflows.schema import Workflow, WorkflowError, parse_workflow
 
 __all__ = [
     "DQ_TOL",
+    "Q_TOL",
     "METRIC_UNITS",
     "V_TOL",
     "compute_metrics",
@@ -25,6 +26,8 @@ __all__ = [
 #: tolerance on |V| > V_max [V] and on |dq| > dq_max [rad/s] before a sample counts as a violation
 V_TOL = 1e-6
 DQ_TOL = 1e-9
+#: tolerance on a joint position beyond the joint limits before a sample counts [rad] (0.1 deg)
+Q_TOL = math.radians(0.1)
 
 #: metric name -> (label, unit, scale for display)
 METRIC_UNITS: dict[str, tuple[str, str, float]] = {
@@ -40,6 +43,7 @@ METRIC_UNITS: dict[str, tuple[str, str, float]] = {
     "clearance_below_min_count": ("samples below min_clearance", "", 1.0),
     "voltage_violation_count": ("voltage violations", "samples", 1.0),
     "velocity_violation_count": ("velocity violations", "samples", 1.0),
+    "joint_limit_violation_count": ("joint-limit violations", "samples", 1.0),
     "violation_count": ("constraint violations", "samples", 1.0),
     "fallback_count": ("solver fallbacks", "", 1.0),
     "runtime_median_s": ("step time median", "ms", 1e3),
@@ -160,7 +164,14 @@ def compute_metrics(
 
     out["voltage_violation_count"] = int(np.sum(np.any(np.abs(ctl.V) > V_max + V_TOL, axis=1)))
     out["velocity_violation_count"] = int(np.sum(np.any(np.abs(st.dq) > dq_max + DQ_TOL, axis=1)))
-    out["violation_count"] = out["voltage_violation_count"] + out["velocity_violation_count"]
+    lo, hi = (np.radians(np.asarray(b, dtype=float)) for b in wf.joint_limits_deg())
+    outside = np.any((st.q < lo - Q_TOL) | (st.q > hi + Q_TOL), axis=1) if st.q.size else st.q
+    out["joint_limit_violation_count"] = int(np.sum(outside))
+    out["violation_count"] = (
+        out["voltage_violation_count"]
+        + out["velocity_violation_count"]
+        + out["joint_limit_violation_count"]
+    )
     out["fallback_count"] = sum(1 for ev in run.events if ev.kind == EVENT_SOLVER_FALLBACK)
 
     s = step_times(run)

@@ -61,9 +61,15 @@ def test_model_records_the_collect_box_and_the_nmpc_uses_it(model_dir):
     meta = read_model_meta(model_dir)
     neuro = controller_config(wf, KINDS["neuro"], meta)
     assert neuro.q_min_deg == wf.collect.q_low_deg and neuro.q_max_deg == wf.collect.q_high_deg
-    # the oracle's true-plant predictions are valid everywhere: unbounded
-    oracle = controller_config(wf, KINDS["oracle"], None)
-    assert oracle.q_min_deg is None and oracle.q_max_deg is None
+    # a kind without a model honours the workflow's joint limits (the [collect] box here)
+    data = wf.to_dict()
+    data["collect"]["q_low_deg"] = [-70.0, -30.0, -170.0, -150.0]
+    wider = parse_workflow(data)
+    oracle = controller_config(wider, KINDS["oracle"], None)
+    assert oracle.q_min_deg == (-70.0, -30.0, -170.0, -150.0)
+    assert oracle.q_max_deg == wf.collect.q_high_deg
+    # ... while the model's kinds keep the box the model was trained in
+    assert controller_config(wider, KINDS["neuro"], meta).q_min_deg == wf.collect.q_low_deg
     # bounds set in the workflow win over the model's box
     data = wf.to_dict()
     data["controller"]["q_min_deg"] = [-10.0, -10.0, -10.0, -10.0]

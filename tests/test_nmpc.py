@@ -60,3 +60,52 @@ def test_failed_solve_falls_back_and_predictor_is_swappable() -> None:
     again = ctrl.step(0.2, q, np.zeros(4))
     assert again.fallback and np.allclose(again.V, good.V)  # last good solution, shifted (Nc = 1)
     assert ctrl.fallbacks == 2
+
+
+class _Biased(LinearToyPredictor):
+    """The toy model with a constant error of its one-step position prediction [rad]."""
+
+    def __init__(self, Ts: float, bias: np.ndarray) -> None:
+        super().__init__(Ts)
+        self.bias = bias
+
+    def rollout(self, q0, dq0, V):
+        q, dq = super().rollout(q0, dq0, V)
+        return q + self.bias, dq
+
+    def rollout_jac(self, q0, dq0, V):
+        q, dq, a, b = super().rollout_jac(q0, dq0, V)
+        return q + self.bias, dq, a, b
+
+
+def test_safety_tube_grows_the_clearance_bound_with_the_measured_model_error() -> None:
+    """margin = min(tube_gain * max recent link-point error, tube_max_m); the hard clearance
+    rows of the solver then ask min_clearance + margin of the predictions."""
+    from nmpc.controller.geometry import link_points
+
+    Ts = 0.1
+    obs = Spheres(np.array([[0.3, 0.3, 0.9]]), np.array([0.05]))
+    path = PolylinePath([(0.5, -0.3, 0.5), (0.5, 0.3, 0.5)], closed=False, lap_time_s=7.5)
+    bias = np.radians([0.0, 2.0, 0.0, 0.0])
+    cfg = ControllerConfig(Np=5, Nc=1, tube_gain=2.0, tube_window=3, tube_max_m=0.5)
+    toy = LinearToyPredictor(Ts)
+    ctrl = NMPC(cfg, path, obs, _Biased(Ts, bias), Ts)
+    q, dq = inverse_kinematics([0.5, -0.3, 0.5], np.radians([-30, 60, -60, -60])), np.zeros(4)
+    res = ctrl.step(0.0, q, dq)
+    assert res.clearance_margin == 0.0  # nothing measured yet
+    pred = res.predicted_q
+    q, dq = toy.step(q, dq, res.V)  # the true plant: the toy without the bias
+    res = ctrl.step(Ts, q, dq)
+    e = np.max(np.linalg.norm(link_points(pred) - link_points(q), axis=-1))
+    assert e > 1e-3
+    assert res.clearance_margin == min(2.0 * e, 0.5)
+    assert ctrl.cost.clearance_bound == cfg.min_clearance + res.clearance_margin
+    # the bound is a hard row of the solve: the predicted clearance respects it
+    assert np.min(res.D_O) >= cfg.min_clearance + res.clearance_margin - 1e-6
+    capped = NMPC(cfg.model_copy(update={"tube_max_m": 1e-3}), path, obs, _Biased(Ts, bias), Ts)
+    capped.step(0.0, q, dq)
+    q2, _ = toy.step(q, dq, np.zeros(4))
+    assert capped.step(Ts, q2, np.zeros(4)).clearance_margin == 1e-3
+    off = NMPC(cfg.model_copy(update={"tube_gain": 0.0}), path, obs, _Biased(Ts, bias), Ts)
+    off.step(0.0, q, dq)
+    assert off.step(Ts, q2, np.zeros(4)).clearance_margin == 0.0

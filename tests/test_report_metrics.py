@@ -33,6 +33,9 @@ def _synthetic(rng: np.random.Generator) -> dict:
     clr[-1] = -0.003  # a collision that is still going on at the end
     dq = rng.uniform(-1, 1, (n, 4))
     dq[[50, 51, 400, 700, 1500], [0, 1, 2, 3, 0]] = [7.1, -7.2, 7.5, -8.0, 7.0]  # > 6.98 rad/s
+    q = np.zeros((n, 4))
+    q[[60, 61, 800], [1, 1, 3]] = [math.radians(131.0), math.radians(135.0), math.radians(-141.0)]
+    q[900, 2] = math.radians(10.05)  # beyond q_max = 10 deg, but inside the 0.1 deg tolerance
     V = rng.uniform(-20, 20, (m, 4))
     V[[3, 10, 40], [0, 2, 3]] = [24.5, -30.0, 25.0]
     V[5, 1] = V_MAX + 1e-9  # inside the tolerance
@@ -50,6 +53,7 @@ def _synthetic(rng: np.random.Generator) -> dict:
         "dev": dev,
         "clr": clr,
         "dq": dq,
+        "q": q,
         "V": V,
         "solve": solve,
         "learn": learn,
@@ -74,7 +78,7 @@ def _write(path, a: dict) -> None:
                 log.reference(t, z3, a["err"][c], a["dev"][c])
                 log.model_error(t, a["pq"][c], a["mq"][c])
                 c += 1
-            log.plant_state(t, np.zeros(4), a["dq"][i], z3, 0.0, np.zeros((5, 3)))
+            log.plant_state(t, a["q"][i], a["dq"][i], z3, 0.0, np.zeros((5, 3)))
             log.clearance(t, a["clr"][i], [a["clr"][i], 1.0])
 
 
@@ -109,7 +113,20 @@ def _oracle(a: dict, window_s: float = 2.0, ev_window_s: float = 5.0) -> dict:
         1 for row in a["V"] if any(abs(v) > V_MAX + 1e-6 for v in row)
     )
     o["velocity_violation_count"] = sum(1 for row in a["dq"] if any(abs(v) > DQ_MAX for v in row))
-    o["violation_count"] = o["voltage_violation_count"] + o["velocity_violation_count"]
+    lo_deg, hi_deg = (-60.0, -20.0, -160.0, -140.0), (60.0, 130.0, 10.0, 70.0)  # paper [collect]
+    o["joint_limit_violation_count"] = sum(
+        1
+        for row in a["q"]
+        if any(
+            math.degrees(v) < lo - 0.1 or math.degrees(v) > hi + 0.1
+            for v, lo, hi in zip(row, lo_deg, hi_deg, strict=True)
+        )
+    )
+    o["violation_count"] = (
+        o["voltage_violation_count"]
+        + o["velocity_violation_count"]
+        + o["joint_limit_violation_count"]
+    )
     o["fallback_count"] = 1
     steps = sorted(s + u for s, u in zip(a["solve"], a["learn"], strict=True))
     n = len(steps)
@@ -183,6 +200,7 @@ def test_hand_checked_values(synthetic):
     assert got["time_in_collision_s"] == pytest.approx(16 / RATE)
     assert got["voltage_violation_count"] == 3
     assert got["velocity_violation_count"] == 5
+    assert got["joint_limit_violation_count"] == 3
     assert got["max_tracking_error_m"] == pytest.approx(0.05)  # warm-up samples (1.0) excluded
     # error 0.05 at 20.0..22.5 s, then <= 0.008 (pre-event RMS ~ 0.0104): one 0.05 sample keeps
     # a 4-sample window above it, so the first window under it is 23.0..24.5 s -> 4.5 s

@@ -248,6 +248,16 @@ class ControllerConfig(_Section):
         description="upper joint-position bound on the predictions (eq. 9) [deg]; None: unbounded",
     )
     dq_max_deg_s: float = Field(400.0, gt=0.0, description="velocity bound eq. 13 [deg/s]")
+    tube_gain: float = Field(
+        0.0,
+        ge=0.0,
+        description="safety tube: extra clearance per metre of the recent one-step prediction "
+        "error of the link points (0: off) [-]",
+    )
+    tube_window: int = Field(
+        10, ge=1, description="control steps over which the recent prediction error is the max [-]"
+    )
+    tube_max_m: float = Field(0.1, ge=0.0, description="largest extra clearance of the tube [m]")
     solver: Literal["sqp", "slsqp"] = Field("slsqp", description="scipy SLSQP or the dedicated SQP")
     max_iter: int = Field(50, ge=1)
     tol: float = Field(1e-8, gt=0.0)
@@ -407,6 +417,17 @@ class Workflow(_Section):
                     f"(defined: {', '.join(self.scenarios) or 'none'})"
                 )
         return self
+
+    def joint_limits_deg(
+        self,
+    ) -> tuple[tuple[float, float, float, float], tuple[float, float, float, float]]:
+        """The joint-position limits every controller honours (paper eq. 9) and the metrics
+        count excursions beyond [deg]: ``[controller] q_min_deg / q_max_deg`` when set,
+        otherwise the ``[collect]`` box (the region the arm is exercised in)."""
+        c = self.controller
+        if c.q_min_deg is not None and c.q_max_deg is not None:
+            return c.q_min_deg, c.q_max_deg
+        return self.collect.q_low_deg, self.collect.q_high_deg
 
     def scenario(self, name: str) -> Scenario:
         """The scenario ``name``; a :class:`WorkflowError` naming the known ones otherwise."""
