@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from nmpc.cli._common import console, err_console, handle_errors
+from nmpc.cli._common import PlainCommand, console, err_console, force_option, handle_errors
 
 __all__ = ["app"]
 
@@ -21,13 +21,18 @@ def _default_fmu(fmu: Path | None) -> Path:
     return ensure_fmu()
 
 
-@app.command("build")
+@app.command("build", cls=PlainCommand)
 @handle_errors
 def _build(
     out: Path | None = typer.Option(
-        None, "--out", "-o", help="Directory for NmpcArm.fmu [default: the cache]."
+        None,
+        "--out",
+        "-o",
+        metavar="DIR",
+        help="Directory for NmpcArm.fmu [default: the cache, ~/.cache/nmpc-arm/fmu or $NMPC_CACHE_DIR/fmu].",
+        show_default=False,
     ),
-    force: bool = typer.Option(False, "--force", help="Rebuild / overwrite an existing FMU."),
+    force: bool = force_option("an existing FMU (rebuild)"),
 ) -> None:
     """Compile the plant FMU; the last line printed is the path of the .fmu file."""
     from nmpc.plant_fmu.build import build_fmu
@@ -36,10 +41,12 @@ def _build(
     typer.echo(str(path))
 
 
-@app.command("info")
+@app.command("info", cls=PlainCommand)
 @handle_errors
 def _info(
-    fmu: Path | None = typer.Argument(None, help="FMU file [default: the cached build]."),
+    fmu: Path | None = typer.Argument(
+        None, metavar="FMU", help="FMU file [default: the cached build].", show_default=False
+    ),
 ) -> None:
     """List the FMU's variables: name, causality, variability, start, unit."""
     from rich.table import Table
@@ -55,10 +62,12 @@ def _info(
     console.print(table)
 
 
-@app.command("validate")
+@app.command("validate", cls=PlainCommand)
 @handle_errors
 def _validate(
-    fmu: Path | None = typer.Argument(None, help="FMU file [default: the cached build]."),
+    fmu: Path | None = typer.Argument(
+        None, metavar="FMU", help="FMU file [default: the cached build].", show_default=False
+    ),
 ) -> None:
     """Run fmpy's validation; exit code 1 if it reports any problem."""
     from nmpc.plant_fmu.info import validate

@@ -2,7 +2,8 @@
 
 Each stage lives in its own module and registers itself on :data:`app`; heavy
 libraries (torch, matplotlib, fmpy) are imported inside the commands so that
-``nmpc --help`` stays fast.
+``nmpc --help`` stays fast. Help is plain text (no rich markup, so bracketed
+phrases such as ``[default: ...]`` or ``[checks]`` print as written).
 """
 
 from __future__ import annotations
@@ -11,13 +12,23 @@ import typer
 
 from nmpc import __version__
 from nmpc.cli import collect, fmu, pipeline, report, simulate, train
+from nmpc.cli._common import OneLineErrorGroup
 
 app = typer.Typer(
     name="nmpc",
-    help="Adaptive neuro-NMPC of a redundant 4-DOF arm: FMU plant, neural models, co-simulation, reports.",
+    cls=OneLineErrorGroup,
+    help=(
+        "Adaptive neuro-NMPC of a redundant 4-DOF arm: FMU plant, neural models, "
+        "co-simulation, reports.\n\n"
+        "Stages: collect -> train -> simulate -> report; `nmpc pipeline` chains them. "
+        "WORKFLOW is always the first positional argument (a file or a built-in name: "
+        "paper, fast, smoke). Results and their paths go to stdout; progress bars to "
+        "stderr, only on a terminal."
+    ),
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,
 )
 
 

@@ -8,39 +8,61 @@ from pathlib import Path
 import typer
 from rich.markup import escape
 
-from nmpc.cli._common import console, handle_errors
+from nmpc.cli._common import (
+    PlainCommand,
+    console,
+    err_console,
+    handle_errors,
+    quiet_option,
+    seed_option,
+    workflow_argument,
+)
 
 
 @handle_errors
 def pipeline(
-    workflow: Path | None = typer.Argument(
-        None,
-        help="Workflow TOML (or a built-in name: paper, fast, smoke); default: the paper workflow.",
-    ),
+    workflow: str | None = workflow_argument(None, "[default: paper]"),
     out: Path | None = typer.Option(
-        None, "--out", "-o", help="Output directory [default: data/pipeline/NAME]."
+        None,
+        "--out",
+        "-o",
+        metavar="DIR",
+        help="Output directory [default: data/pipeline/NAME, NAME: the workflow's name].",
+        show_default=False,
     ),
     only: str | None = typer.Option(
-        None, "--only", help="Comma-separated stages to run: collect,train,simulate,report."
+        None,
+        "--only",
+        metavar="LIST",
+        help="Comma-separated stages to run: collect,train,simulate,report [default: all].",
+        show_default=False,
     ),
     force: bool = typer.Option(
         False, "--force", help="Re-run the selected stages even when up to date."
     ),
-    seed: int | None = typer.Option(
-        None, "--seed", help="Seed of every stage [default: the workflow's]."
-    ),
+    seed: int | None = seed_option("the workflow's seed, for every stage"),
     json_out: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+    quiet: bool = quiet_option("no stage log"),
 ) -> None:
     """Run collect -> train -> simulate (every scenario x controller) -> report, reusing
-    up-to-date artefacts, and exit non-zero if a [checks] gate fails."""
+    up-to-date artefacts; exit code 1 if a [checks] gate fails.
+
+    Writes under data/pipeline/NAME (or --out): datasets/, models/, runs/*.mcap,
+    report/index.html (+ report.pdf) and manifest.json. The stage log and the
+    progress bars go to stderr; the checks, a summary and the report's path
+    (the last line) to stdout.
+    """
     from nmpc.workflows import builtin_workflow, load_workflow
     from nmpc.workflows.pipeline import run_pipeline
 
     wf = builtin_workflow("paper") if workflow is None else load_workflow(workflow)
     out_dir = out if out is not None else Path("data") / "pipeline" / wf.name
     stages = [s.strip() for s in only.split(",") if s.strip()] if only else None
-    log = (lambda _m: None) if json_out else console.print
+
+    def log(msg: str) -> None:
+        if not (quiet or json_out):
+            err_console.print(msg)
+
     result = run_pipeline(
         wf, out_dir, only=stages, force=force, seed=seed, quiet=quiet or json_out, log=log
     )
@@ -53,7 +75,7 @@ def pipeline(
             f"ran {len(result.ran)} stage(s), reused {len(result.reused)}, {result.wall_s:.1f} s; "
             f"manifest: {result.manifest_path}"
         )
-        console.print(f"report: {result.out_dir / 'report' / 'index.html'}")
+        typer.echo(str(result.out_dir / "report" / "index.html"))
     failed = result.failed_checks
     if failed:
         if not json_out:
@@ -64,4 +86,4 @@ def pipeline(
 
 def register(app: typer.Typer) -> None:
     """Add the `pipeline` command to the root app."""
-    app.command("pipeline")(pipeline)
+    app.command("pipeline", cls=PlainCommand)(pipeline)

@@ -6,7 +6,16 @@ from pathlib import Path
 
 import typer
 
-from nmpc.cli._common import console, handle_errors
+from nmpc.cli._common import (
+    PlainCommand,
+    console,
+    force_option,
+    handle_errors,
+    quiet_option,
+    seed_option,
+    workflow_argument,
+)
+from nmpc.workflows.schema import CONTROLLERS
 
 
 def _summary_table(metrics: dict, title: str):
@@ -36,28 +45,43 @@ def _summary_table(metrics: dict, title: str):
 
 @handle_errors
 def simulate(
-    workflow: Path = typer.Argument(
-        ..., help="Workflow TOML (or a built-in name: paper, fast, smoke)."
-    ),
+    workflow: str = workflow_argument(),
     model: Path | None = typer.Option(
-        None, "--model", "-m", help="Trained model directory (nmpc train)."
+        None,
+        "--model",
+        "-m",
+        metavar="DIR",
+        help="Trained model directory from `nmpc train` (needed by neuro and frozen).",
+        show_default=False,
     ),
     scenario: str = typer.Option(
-        "nominal", "--scenario", "-s", help="Scenario name from the workflow."
+        "nominal", "--scenario", "-s", metavar="NAME", help="Scenario name from the workflow."
     ),
     controller: str = typer.Option(
-        "neuro", "--controller", "-c", help="neuro | frozen | oracle | jacobian."
+        "neuro",
+        "--controller",
+        "-c",
+        metavar="KIND",
+        help="Controller: " + ", ".join(CONTROLLERS) + ".",
     ),
     out: Path | None = typer.Option(
-        None, "--out", "-o", help="MCAP log [default: data/runs/WORKFLOW-SCENARIO-CONTROLLER.mcap]."
+        None,
+        "--out",
+        "-o",
+        metavar="FILE",
+        help="MCAP run log to write [default: data/runs/NAME-SCENARIO-KIND.mcap].",
+        show_default=False,
     ),
-    seed: int | None = typer.Option(None, "--seed", help="Seed [default: the workflow's]."),
-    force: bool = typer.Option(False, "--force", help="Overwrite an existing log."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, no summary."),
+    seed: int | None = seed_option(),
+    force: bool = force_option("an existing run log"),
+    quiet: bool = quiet_option("no metrics table; stdout: only the log's path"),
 ) -> None:
-    """Run one scenario in closed loop and write its MCAP log (open it in Foxglove)."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+    """Run one scenario in closed loop and write its MCAP run log.
 
+    Writes data/runs/NAME-SCENARIO-KIND.mcap (or --out), prints a metrics table
+    and, as the last line on stdout, the log's path. Open the log in Foxglove, or
+    turn it into figures with `nmpc report`.
+    """
     from nmpc.controller.closed_loop import preflight
     from nmpc.controller.closed_loop import simulate as run
     from nmpc.data.runlog import read_run
@@ -67,27 +91,8 @@ def simulate(
     wf = load_workflow(workflow)
     out = out or Path("data") / "runs" / f"{wf.name}-{scenario}-{controller}.mcap"
     preflight(wf, model, scenario, controller, out, force)  # refuse bad input before any output
-    if quiet:
-        path = run(wf, model, scenario, controller, out, seed=seed, force=force, quiet=True)
-    else:
-        with Progress(
-            TextColumn("[bold]simulate[/bold] {task.description}"),
-            BarColumn(),
-            TextColumn("{task.completed:.1f}/{task.total:.0f} s sim"),
-            TimeRemainingColumn(),
-            console=console,
-        ) as bar:
-            task = bar.add_task(f"{scenario}/{controller}", total=wf.scenario(scenario).duration_s)
-            path = run(
-                wf,
-                model,
-                scenario,
-                controller,
-                out,
-                seed=seed,
-                force=force,
-                progress=lambda t, _total: bar.update(task, completed=t),
-            )
+    path = run(wf, model, scenario, controller, out, seed=seed, force=force, quiet=quiet)
+    if not quiet:
         metrics = compute_metrics(read_run(path))
         console.print(_summary_table(metrics, f"{wf.name} / {scenario} / {controller}"))
     typer.echo(str(path))
@@ -95,4 +100,4 @@ def simulate(
 
 def register(app: typer.Typer) -> None:
     """Add the `simulate` command to the root app."""
-    app.command("simulate")(simulate)
+    app.command("simulate", cls=PlainCommand)(simulate)

@@ -210,6 +210,8 @@ def simulate(
     path). A solver failure never stops the run: the controller falls back to a
     safe input, which is counted and logged as an event. If anything else
     fails mid-run, the log written so far stays readable (``*.partial.mcap``).
+    ``progress(t, duration)`` is called after every control step; without it a
+    bar is drawn on stderr when that is a terminal and ``quiet`` is false.
     """
     from nmpc.controller import geometry as geo
     from nmpc.controller.path import PolylinePath
@@ -232,10 +234,25 @@ def simulate(
 
     from threadpoolctl import threadpool_limits
 
+    from nmpc.progress import StageBar
+
+    # the default bar (stderr, only on a terminal and when not quiet); a caller's
+    # ``progress`` replaces it
+    bar = StageBar(
+        "simulate",
+        scen.duration_s,
+        label=f"{scenario}/{controller}",
+        count="{task.completed:.1f}/{task.total:.0f} s simulated",
+        quiet=quiet or progress is not None,
+    )
+    if progress is None:
+        progress = lambda t, _total: bar.update(t)  # noqa: E731
+
     # the loop's linear algebra is on 4-40 element arrays: BLAS threads only add
     # synchronisation (SLSQP ran 10-40x slower with them on a loaded 2-core machine)
     with (
         threadpool_limits(limits=1, user_api="blas"),
+        bar,
         Plant(params=wf.plant.fmu_parameters(), solver_step=wf.plant.solver_step) as plant,
     ):
         meas = plant.reset(q0, np.zeros(4))

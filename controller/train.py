@@ -135,39 +135,25 @@ def _net_loss(p: NetParams, d: _Data) -> np.ndarray:
 
 
 class _Progress:
-    def __init__(self, total: int, quiet: bool) -> None:
-        self.bar = None
-        if not quiet:
-            from rich.progress import (
-                BarColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
+    """The epoch bar (stderr, only on a terminal and when not quiet: :mod:`nmpc.progress`)."""
 
-            self.bar = Progress(
-                TextColumn("train"),
-                BarColumn(),
-                TextColumn("epoch {task.completed}/{task.total}"),
-                TextColumn("{task.fields[msg]}"),
-                TimeElapsedColumn(),
-                TextColumn("ETA"),
-                TimeRemainingColumn(),
-                transient=False,
-            )
-            self.bar.start()
-            self.task = self.bar.add_task("train", total=total, msg="")
+    def __init__(self, total: int, quiet: bool) -> None:
+        from nmpc.progress import StageBar
+
+        self.bar = StageBar(
+            "train",
+            total,
+            count="epoch {task.completed:.0f}/{task.total:.0f}",
+            extra=("{task.fields[msg]}",),
+            fields={"msg": ""},
+            quiet=quiet,
+        ).__enter__()
 
     def update(self, epoch: int, train_loss: float, val_loss: float) -> None:
-        if self.bar is not None:
-            self.bar.update(
-                self.task, completed=epoch, msg=f"loss {train_loss:.3e} val {val_loss:.3e}"
-            )
+        self.bar.update(epoch, msg=f"loss {train_loss:.3e} val {val_loss:.3e}")
 
     def close(self) -> None:
-        if self.bar is not None:
-            self.bar.stop()
+        self.bar.__exit__(None, None, None)
 
 
 def fit(

@@ -394,23 +394,18 @@ def collect_transitions(
 
 
 def _rich_progress(total_episodes: int) -> tuple[Any, Callable[[CollectProgress], None]]:
-    from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    from nmpc.progress import StageBar
 
-    bar = Progress(
-        TextColumn("collect"),
-        BarColumn(),
-        TextColumn("{task.completed}/{task.total} episodes"),
-        TextColumn("{task.fields[samples]} samples"),
-        TextColumn("{task.fields[rate]:.0f} samples/s"),
-        TimeElapsedColumn(),
-        console=Console(stderr=True),
-        transient=False,
+    bar = StageBar(
+        "collect",
+        total_episodes,
+        count="{task.completed:.0f}/{task.total:.0f} episodes",
+        extra=("{task.fields[samples]} samples", "{task.fields[rate]:.0f} samples/s"),
+        fields={"samples": 0, "rate": 0.0},
     )
-    task = bar.add_task("collect", total=total_episodes, samples=0, rate=0.0)
 
     def update(p: CollectProgress) -> None:
-        bar.update(task, completed=p.episodes_done, samples=p.samples_done, rate=p.rate)
+        bar.update(p.episodes_done, samples=p.samples_done, rate=p.rate)
 
     return bar, update
 
@@ -438,7 +433,7 @@ def collect(
     force
         Overwrite an existing ``out``.
     quiet
-        No progress bar.
+        No progress bar (there is none anyway when stderr is not a terminal).
     progress
         Called after each episode instead of the default rich bar.
     plant
@@ -457,14 +452,14 @@ def collect(
     bar = None
     if progress is None and not quiet:
         bar, progress = _rich_progress(workflow.collect.episodes)
-        bar.start()
+        bar.__enter__()
     try:
         tr, info = collect_transitions(
             workflow, seed=seed, plant=plant, progress=progress, workers=workers
         )
     finally:
         if bar is not None:
-            bar.stop()
+            bar.__exit__(None, None, None)
     fmu_sha = info.pop("fmu_sha256")
     return write_dataset(
         tr,

@@ -86,21 +86,19 @@ def test_cli_train_writes_model_and_refuses_overwrite(dataset: Path, tmp_path: P
     cfg = tmp_path / "wf.toml"
     cfg.write_text('extends = "paper"\n[train]\nmax_epochs = 2\n', encoding="utf-8")
     out = tmp_path / "models" / "m"
-    r = runner.invoke(
-        app, ["train", str(dataset), "--config", str(cfg), "--out", str(out), "--quiet"]
-    )
+    r = runner.invoke(app, ["train", str(cfg), str(dataset), "--out", str(out), "--quiet"])
     assert r.exit_code == 0, r.output
     assert (out / "model.json").is_file() and (out / "weights.safetensors").is_file()
-    r = runner.invoke(
-        app, ["train", str(dataset), "--config", str(cfg), "--out", str(out), "--quiet"]
-    )
+    r = runner.invoke(app, ["train", str(cfg), str(dataset), "--out", str(out), "--quiet"])
     assert r.exit_code == 2 and "exists" in r.stderr and "--force" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
-    r = runner.invoke(
-        app, ["train", str(dataset), "--config", str(cfg), "--out", str(out), "--force"]
-    )
+    r = runner.invoke(app, ["train", str(cfg), str(dataset), "--out", str(out), "--force"])
     assert r.exit_code == 0, r.output
-    assert "5-step" in r.stdout
+    # the RMSE table: units, one column per joint, both horizons, the baselines explained
+    assert "RMSE [deg]" in r.stdout
+    assert all(f"q{j} [deg]" in r.stdout for j in range(1, 5))
+    assert "1-step" in r.stdout and "5-step" in r.stdout and "hold:" in r.stdout
+    assert r.stdout.strip().splitlines()[-1] == str(out)
 
 
 def _write_table(path: Path, table: pa.Table) -> Path:
@@ -122,7 +120,7 @@ def test_cli_bad_datasets(dataset: Path, tmp_path: Path) -> None:
     cases["garbage"][0].write_bytes(b"not a parquet file at all")
     for name, (path, msg) in cases.items():
         r = runner.invoke(
-            app, ["train", str(path), "--out", str(tmp_path / f"m_{name}"), "--quiet"]
+            app, ["train", "paper", str(path), "--out", str(tmp_path / f"m_{name}"), "--quiet"]
         )
         assert r.exit_code == 2, (name, r.output)
         assert r.stderr.startswith("error: ") and msg in r.stderr, (name, r.stderr)
@@ -143,7 +141,7 @@ def test_nan_rows_are_dropped_with_count(dataset: Path, tmp_path: Path) -> None:
     cfg = tmp_path / "wf.toml"
     cfg.write_text('extends = "paper"\n[train]\nmax_epochs = 1\n', encoding="utf-8")
     out = tmp_path / "m"
-    r = runner.invoke(app, ["train", str(bad), "--config", str(cfg), "--out", str(out), "--quiet"])
+    r = runner.invoke(app, ["train", str(cfg), str(bad), "--out", str(out), "--quiet"])
     assert r.exit_code == 0, r.output
     assert "dropped 3 of" in r.stderr
     meta = json.loads((out / "model.json").read_text())
