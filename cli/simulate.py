@@ -51,7 +51,8 @@ def simulate(
         "--model",
         "-m",
         metavar="DIR",
-        help="Trained model directory from `nmpc train` (needed by neuro and frozen).",
+        help="Trained model directory from `nmpc train`, needed by neuro and frozen "
+        "[default: data/models/NAME if it exists].",
         show_default=False,
     ),
     scenario: str = typer.Option(
@@ -90,6 +91,9 @@ def simulate(
 
     wf = load_workflow(workflow)
     out = out or Path("data") / "runs" / f"{wf.name}-{scenario}-{controller}.mcap"
+    if model is None and controller not in ("oracle", "jacobian"):
+        default_model = Path("data") / "models" / wf.name  # where `nmpc train` writes
+        model = default_model if default_model.exists() else None
     preflight(wf, model, scenario, controller, out, force)  # refuse bad input before any output
     path = run(wf, model, scenario, controller, out, seed=seed, force=force, quiet=quiet)
     if not quiet:

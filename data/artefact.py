@@ -19,8 +19,23 @@ def _umask_mode(base: int) -> int:
     return base & ~mask
 
 
+def file_mode() -> int:
+    """The mode a new file gets from the umask (``0o666 & ~umask``)."""
+    return _umask_mode(0o666)
+
+
+def _open_up(tree: Path) -> None:
+    """Give the files under ``tree`` the umask's mode: some writers (safetensors,
+    ``mkstemp``) create their files 0600, which other users could not read."""
+    mode = file_mode()
+    for f in tree.rglob("*"):
+        if f.is_file() and not f.is_symlink() and (f.stat().st_mode & 0o777) != mode:
+            os.chmod(f, mode)
+
+
 __all__ = [
     "ArtefactError",
+    "file_mode",
     "sha256_file",
     "sha256_dir",
     "check_output",
@@ -98,6 +113,7 @@ def atomic_dir(path: str | Path, force: bool = False) -> Iterator[Path]:
     os.chmod(tmp, _umask_mode(0o777))
     try:
         yield tmp
+        _open_up(tmp)
         if p.exists():
             old = p.with_name(f".{p.name}.old")
             shutil.rmtree(old, ignore_errors=True)

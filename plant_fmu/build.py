@@ -24,6 +24,7 @@ from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
 from nmpc import NmpcError, __version__
+from nmpc.data.artefact import file_mode
 
 __all__ = [
     "FMU_NAME",
@@ -229,6 +230,7 @@ def _write_fmu(dest: Path, digest: str) -> None:
         lib = _compile(work, plat, suffix)
         fd, tmp_fmu = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
         os.close(fd)
+        os.chmod(tmp_fmu, file_mode())  # mkstemp's 0600 would hide the FMU from other users
         try:
             with zipfile.ZipFile(tmp_fmu, "w", zipfile.ZIP_DEFLATED) as zf:
                 zf.writestr("modelDescription.xml", model_description_xml(guid))

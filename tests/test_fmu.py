@@ -182,3 +182,14 @@ def test_cli_bad_fmu_is_one_line_exit_2(cmd, tmp_path):
     res = runner.invoke(app, ["fmu", cmd, str(bad)])
     assert res.exit_code == 2 and res.output.startswith("error: not a valid FMU")
     assert len(res.output.strip().splitlines()) == 1
+
+
+def test_built_fmu_gets_the_umask_mode(tmp_path):
+    import os
+
+    old = os.umask(0o022)
+    try:
+        path = build.build_fmu(tmp_path)
+    finally:
+        os.umask(old)
+    assert path.stat().st_mode & 0o777 == 0o644

@@ -107,3 +107,17 @@ def test_onnx_export_or_clear_error(tmp_path: Path) -> None:
     else:
         out = save_model(_model(), tmp_path / "m", onnx=True)
         assert (out / "model.onnx").stat().st_size > 0
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o027])
+def test_files_get_the_umask_mode(umask: int, tmp_path: Path) -> None:
+    """safetensors writes 0600 by itself; the model's files follow the umask like any other."""
+    import os
+
+    old = os.umask(umask)
+    try:
+        out = save_model(_model(ModelConfig()), tmp_path / "m", {})
+    finally:
+        os.umask(old)
+    for f in ("weights.safetensors", "model.json"):
+        assert (out / f).stat().st_mode & 0o777 == 0o666 & ~umask, f

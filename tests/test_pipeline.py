@@ -73,7 +73,7 @@ class Fakes:
                 raise RuntimeError("simulated crash")
         return Path(out)
 
-    def report(self, runs, out, formats=(), force=False):
+    def report(self, runs, out, formats=(), force=False, **_kw):
         self.calls.append("report")
         with atomic_dir(out, force=force) as tmp:
             (tmp / "index.html").write_text("<html></html>")
@@ -169,3 +169,18 @@ def test_only_requires_existing_upstream(setup):
     assert "does not exist yet" in res.output
     res = CliRunner().invoke(app, ["pipeline", str(wf_file), "--out", str(out), "--only", "bogus"])
     assert res.exit_code == 2 and "unknown stage" in res.output
+
+
+def test_stdout_carries_results_and_the_stage_log_goes_to_stderr(setup):
+    fakes, wf_file, out = setup
+    res = CliRunner().invoke(app, ["pipeline", str(wf_file), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    lines = res.stdout.strip().splitlines()
+    assert lines[-1] == str(out / "report" / "index.html")
+    assert not any("running" in ln or "up to date" in ln for ln in lines)
+    assert "running collect" in res.stderr and "running simulate:payload:oracle" in res.stderr
+    # piped: no progress bar characters, and no line broken inside
+    assert "━" not in res.stderr
+    assert all(ln.startswith(("running", "up to date")) for ln in res.stderr.strip().splitlines())
+    res = CliRunner().invoke(app, ["pipeline", str(wf_file), "--out", str(out), "--quiet"])
+    assert res.exit_code == 0 and res.stderr == ""

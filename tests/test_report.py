@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 from nmpc.cli.main import app
 from nmpc.data.runlog import RunWriter
 from nmpc.report import make_report
-from nmpc.report.figures import FIGURES
+from nmpc.report.figures import figure_plan
 from nmpc.workflows.schema import builtin_workflow
 
 CHROMIUM = "/usr/bin/chromium"
@@ -70,6 +70,10 @@ def runs(tmp_path_factory) -> list[Path]:
     return [_synth_run(d / "neuro.mcap", "neuro", 1), _synth_run(d / "frozen.mcap", "frozen", 2)]
 
 
+def _figure_names(report: Path) -> list[str]:
+    return [f["name"] for f in json.loads((report / "metrics.json").read_text())["figures"]]
+
+
 @pytest.fixture(scope="module")
 def report(runs, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("rep") / "cmp"
@@ -88,9 +92,21 @@ class _Refs(HTMLParser):
 
 
 def test_every_figure_in_every_format(report):
-    for spec in FIGURES:
+    names = _figure_names(report)
+    # both runs are of one scenario: one figure of each kind, per-scenario ones named after it
+    assert names == [
+        "fig1_path_payload",
+        "fig2_tracking_error",
+        "fig3_joints_payload",
+        "fig4_voltages_payload",
+        "fig5_clearance",
+        "fig6_model_error_payload",
+        "fig7_runtime",
+        "fig8_cost",
+    ]
+    for name in names:
         for fmt, magic in (("png", b"\x89PNG"), ("svg", b"<?xml"), ("pdf", b"%PDF")):
-            f = report / f"{spec.name}.{fmt}"
+            f = report / f"{name}.{fmt}"
             assert f.is_file() and f.stat().st_size > 2000, f
             assert f.read_bytes()[:5].startswith(magic), f
 
@@ -114,12 +130,18 @@ def test_html_references_only_existing_files(report):
     p = _Refs()
     p.feed(html)
     imgs = [r for r in p.refs if r.endswith(".png")]
-    assert len(imgs) == len(FIGURES)
+    assert imgs == [f"{n}.png" for n in _figure_names(report)]
     for ref in p.refs:
         assert not re.match(r"^[a-z]+://", ref), f"external reference {ref}"
         assert (report / ref).is_file(), ref
     # one comparative table, run metadata with hashes and versions
-    assert html.count('<table id="metrics">') == 1
+    assert html.count('<table id="metrics">') == 1 and html.count('<table id="summary">') == 1
+    # the summary comes before the figures and the details; the details are folded
+    assert html.index('id="summary"') < html.index('id="figures"') < html.index('id="metrics"')
+    assert html.index("<details>", html.index('id="details"')) < html.index('id="metrics"')
+    # links: the run logs, the metric definitions, the PDF export
+    assert any(r.endswith("neuro.mcap") for r in p.refs) and "report.pdf" in p.refs
+    assert "Foxglove" in html and "What a good result looks like" in html
     assert "neuro/payload" in html and "frozen/payload" in html
     assert "0" * 64 in html and "package_version" in html and "resolved workflow" in html
     assert "Warning" not in html
@@ -135,9 +157,11 @@ console.error = function () { window.__errors.push(Array.from(arguments).join(' 
 window.addEventListener('load', function () {
   var imgs = Array.from(document.images);
   var bad = imgs.filter(function (i) { return !(i.complete && i.naturalWidth > 0); }).map(function (i) { return i.src; });
+  document.querySelectorAll('details').forEach(function (d) { d.open = true; });
+  var sw = document.documentElement.scrollWidth, vw = window.innerWidth;
   var pre = document.createElement('pre');
   pre.id = '__check';
-  pre.textContent = 'CHECK' + JSON.stringify({n: imgs.length, bad: bad, errors: window.__errors}) + 'END';
+  pre.textContent = 'CHECK' + JSON.stringify({n: imgs.length, bad: bad, errors: window.__errors, sw: sw, vw: vw}) + 'END';
   document.body.appendChild(pre);
 });
 </script>"""
@@ -164,6 +188,7 @@ def test_page_loads_in_headless_chromium(report, tmp_path):
         "--disable-sync",
         "--disable-dev-shm-usage",
         f"--user-data-dir={tmp_path / 'profile'}",
+        "--window-size=1280,900",
         "--enable-logging=stderr",
         "--v=0",
         "--virtual-time-budget=5000",
@@ -174,8 +199,10 @@ def test_page_loads_in_headless_chromium(report, tmp_path):
     m = re.search(r'<pre id="__check">CHECK(.*?)END</pre>', res.stdout)
     assert m, f"no check result from chromium (rc {res.returncode}): {res.stderr[-2000:]}"
     check = json.loads(html_unescape(m.group(1)))
-    assert check["n"] == len(FIGURES)
+    assert check["n"] == len(_figure_names(report))
     assert check["bad"] == [] and check["errors"] == []
+    # no horizontal scroll at 1280 px, with every folded section opened
+    assert check["vw"] == 1280 and check["sw"] <= check["vw"], check
     console = [
         ln for ln in res.stderr.splitlines() if ":CONSOLE" in ln
     ]  # the page itself logs nothing
@@ -191,7 +218,7 @@ def test_truncated_run_is_reported_with_a_warning(runs, tmp_path):
     assert "Warning:" in html and "incomplete" in html
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["runs"][0]["metrics"]["truncated"] is True
-    assert all((out / f"{s.name}.png").stat().st_size > 2000 for s in FIGURES)
+    assert all((out / f"{n}.png").stat().st_size > 2000 for n in _figure_names(out))
 
 
 def test_cli_report_and_overwrite_protection(runs, tmp_path):
@@ -200,6 +227,7 @@ def test_cli_report_and_overwrite_protection(runs, tmp_path):
     res = cli.invoke(app, ["report", str(runs[0]), "--out", str(out), "--format", "html,svg"])
     assert res.exit_code == 0, res.output
     assert (out / "index.html").is_file() and (out / "fig8_cost.svg").is_file()
+    assert (out / "report.pdf").read_bytes()[:4] == b"%PDF"
     assert not list(out.glob("*.png"))
     before = {f.name: f.stat().st_mtime_ns for f in out.iterdir()}
     res = cli.invoke(app, ["report", str(runs[0]), "--out", str(out)])
@@ -208,7 +236,7 @@ def test_cli_report_and_overwrite_protection(runs, tmp_path):
     assert {f.name: f.stat().st_mtime_ns for f in out.iterdir()} == before
     res = cli.invoke(app, ["report", str(runs[0]), "--out", str(out), "--format", "png", "--force"])
     assert res.exit_code == 0, res.output
-    assert (out / "fig1a_path3d.png").is_file() and not (out / "index.html").exists()
+    assert (out / "fig1_path_payload.png").is_file() and not (out / "index.html").exists()
 
 
 def _one_line_error(args: list[str]) -> str:
@@ -245,3 +273,35 @@ def test_cli_bad_input(tmp_path, runs):
         [str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "e")]
     )
     assert not any((tmp_path / n).exists() for n in "abcde")
+
+
+def test_summary_marks_the_best_run_and_events_read_as_words(report):
+    html = (report / "index.html").read_text()
+    doc = json.loads((report / "metrics.json").read_text())
+    rms = {r["label"]: r["metrics"]["rms_tracking_error_m"] for r in doc["runs"]}
+    best = min(rms, key=rms.get).split("/")[0]
+    summary = html[html.index('id="summary"') : html.index("</table>", html.index('id="summary"'))]
+    rows = summary.split("<tr")[2:]
+    row = next(r for r in rows if f">{best}<" in r)
+    other = next(r for r in rows if f">{best}<" not in r)
+    assert re.findall(r"<td[^>]*>", row)[2] == '<td class="best">'  # RMS column
+    assert re.findall(r"<td[^>]*>", other)[2] == "<td>"
+    assert "t = 4 s: payload set to 20 kg" in html
+    assert "{&quot;payload_mass&quot;" not in html  # no raw JSON for events
+
+
+def test_pdf_export_is_one_file_with_every_figure(report):
+    data = (report / "report.pdf").read_bytes()
+    assert data[:4] == b"%PDF"
+    pages = len(re.findall(rb"/Type\s*/Page\b", data))
+    assert pages == 1 + len(_figure_names(report))  # the summary page, then the figures
+
+
+def test_nmpc_figures_leave_out_the_jacobian_baseline(runs, tmp_path):
+    from nmpc.data.runlog import read_run
+
+    jac = _synth_run(tmp_path / "jacobian.mcap", "jacobian", 3)
+    logs = [read_run(p) for p in (*runs, jac)]
+    plan = {name: idx for name, _, _, idx in figure_plan(logs)}
+    assert plan["fig7_runtime"] == [0, 1] and plan["fig8_cost"] == [0, 1]
+    assert plan["fig2_tracking_error"] == [0, 1, 2] and plan["fig1_path_payload"] == [0, 1, 2]
