@@ -11,7 +11,7 @@ from __future__ import annotations
 import typer
 
 from nmpc import __version__
-from nmpc.cli import collect, fmu, pipeline, report, simulate, train
+from nmpc.cli import collect, fmu, layout, pipeline, report, simulate, train
 from nmpc.cli._common import OneLineErrorGroup
 
 app = typer.Typer(
@@ -48,6 +48,7 @@ def _root(
 
 
 app.add_typer(fmu.app, name="fmu")
+app.add_typer(layout.app, name="layout")
 for _mod in (collect, train, simulate, report, pipeline):
     _mod.register(app)
 

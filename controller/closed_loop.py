@@ -201,7 +201,9 @@ def preflight(
 
     Unknown scenario or controller, a missing or incompatible model, an existing
     output without ``force``, an unreachable path, a path through an obstacle, a
-    start posture in collision or off the first waypoint: one :class:`NmpcError` each.
+    start posture in collision or off the first waypoint, a layout without a
+    collision-free inverse-kinematics branch along the path (coarse
+    :func:`~nmpc.controller.layout.check_layout`): one :class:`NmpcError` each.
     """
     from nmpc.data.artefact import check_output
 
@@ -219,6 +221,13 @@ def preflight(
     check_output(out, force)
     q0 = start_posture(wf)
     check_task(wf, q0)
+    if wf.obstacles:
+        from nmpc.controller.layout import PREFLIGHT_SAMPLES, check_layout
+
+        # coarse: a collision-free IK branch along the path at the run's own min_clearance
+        res = check_layout(wf, q0, samples=PREFLIGHT_SAMPLES, margin_m=0.0)
+        if not res.ok:
+            raise NmpcError(f"infeasible layout: {res.reason}")
     return RunSetup(
         kind=kind,
         q0=q0,

@@ -1,0 +1,77 @@
+"""``nmpc layout``: random feasible layouts (path + obstacles) and the feasibility check."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from nmpc.cli._common import handle_errors
+
+app = typer.Typer(
+    help="Random task layouts and the layout feasibility check.", no_args_is_help=True
+)
+
+
+@app.command("random")
+@handle_errors
+def random_cmd(
+    seed: int = typer.Option(..., "--seed", help="Seed of the layout (same seed, same layout)."),
+    workflow: str = typer.Option(
+        "paper", "--workflow", "-w", help="Workflow the layout is for and extends."
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="Write a workflow TOML here (default: print it)."
+    ),
+    shape: str = typer.Option("rectangle", "--shape", help="rectangle | polyline | any."),
+    n_spheres: int = typer.Option(4, "--spheres", help="Number of spherical obstacles."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
+) -> None:
+    """Draw a random feasible layout and write it as a workflow that ``extends`` WORKFLOW."""
+    from pydantic import ValidationError
+
+    from nmpc import NmpcError
+    from nmpc.controller.layout import LayoutRules, layout_toml, random_layout
+    from nmpc.data.artefact import atomic_path, check_output
+    from nmpc.workflows import load_workflow
+
+    if out is not None:
+        check_output(out, force)
+    base = load_workflow(workflow)
+    try:
+        rules = LayoutRules(shape=shape, n_spheres=n_spheres)
+    except ValidationError as err:
+        first = err.errors()[0]
+        raise NmpcError(
+            f"layout rules: {'.'.join(map(str, first['loc']))}: {first['msg']}"
+        ) from None
+    lay = random_layout(seed, rules, base)
+    text = layout_toml(lay, workflow, base)
+    if out is None:
+        typer.echo(text, nl=False)
+        return
+    with atomic_path(out, force=force) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    typer.echo(str(out))
+
+
+@app.command("check")
+@handle_errors
+def check_cmd(
+    workflow: str = typer.Argument(..., help="Workflow TOML (or a built-in name)."),
+    samples: int = typer.Option(121, "--samples", help="Path samples per lap."),
+    margin: float = typer.Option(0.01, "--margin", help="Clearance above min_clearance [m]."),
+) -> None:
+    """Is there a continuous collision-free IK branch along the path? Exit 1 if not."""
+    from nmpc import NmpcError
+    from nmpc.controller.layout import check_layout
+    from nmpc.workflows import load_workflow
+
+    if samples < 2 or margin < 0:
+        raise NmpcError("--samples must be >= 2 and --margin >= 0")
+    res = check_layout(load_workflow(workflow), samples=samples, margin_m=margin)
+    if res.ok:
+        typer.echo(f"ok: feasible (peak joint speed {res.max_joint_speed_deg_s:.0f} deg/s)")
+        return
+    typer.echo(f"infeasible: {res.reason}")
+    raise typer.Exit(1)

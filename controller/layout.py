@@ -1,0 +1,473 @@
+"""Task layouts: the feasibility check of a path + obstacles, and random layouts.
+
+**Feasibility** (:func:`check_layout`): starting from the start posture, the
+inverse kinematics is followed along one lap of the path, each posture the one
+closest to the previous with a clearance of at least ``min_clearance + margin``
+to every obstacle. The layout is feasible when such a posture exists at every
+sample and the branch is continuous: the joint speed needed between two samples
+at the path's speed stays under the controller's ``dq_max_deg_s``. This is a
+necessary condition for any controller (the end-effector on the path, the links
+off the obstacles), checked on samples: :func:`preflight
+<nmpc.controller.closed_loop.preflight>` runs it coarsely before every run.
+
+**Random layouts** (:func:`random_layout`): a reachable rectangle or polyline of
+sizes drawn from :class:`LayoutRules`, then spheres put on the links of the
+arm's *natural posture* (the obstacle-blind inverse kinematics closest to
+:data:`~nmpc.controller.geometry.NATURAL_POSTURE_DEG`) at random points of the
+path, so that the natural posture collides and the arm has to use its
+redundant degree of freedom. A sphere is kept only when the layout stays
+feasible; a whole layout only when the fine check passes. Everything is drawn
+from ``numpy.random.default_rng(seed)``: the same seed and rules give the same
+layout.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from nmpc import NmpcError
+
+__all__ = [
+    "LayoutCheck",
+    "LayoutRules",
+    "Layout",
+    "check_layout",
+    "require_feasible",
+    "random_layout",
+    "layout_workflow",
+    "layout_toml",
+    "rules_hash",
+    "PREFLIGHT_SAMPLES",
+    "FINE_SAMPLES",
+]
+
+PREFLIGHT_SAMPLES = 25
+"""Samples per lap of the coarse check that ``preflight`` runs before every run."""
+
+FINE_SAMPLES = 121
+"""Samples per lap of the fine check (generated layouts, tests)."""
+
+
+@dataclass
+class LayoutCheck:
+    """Result of :func:`check_layout`: ``ok``, a one-line ``reason`` when not, the
+    branch found (``postures`` (n, 4) [rad] at the ``points`` (n, 3) [m]) and the
+    clearance of each posture [m]."""
+
+    ok: bool
+    reason: str = ""
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    postures: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    clearances: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    max_joint_speed_deg_s: float = 0.0
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+
+def _geometry(wf: Any):
+    from nmpc.controller.geometry import ArmGeometry
+    from nmpc.controller.path import PolylinePath
+
+    geom = ArmGeometry.from_config(wf.plant, wf.controller.link_radius, wf.obstacles)
+    return geom, PolylinePath.from_config(wf.path)
+
+
+def _ik_step(
+    target: np.ndarray, q_prev: np.ndarray, geom: Any, need: float, thorough: bool = True
+) -> np.ndarray:
+    """The posture closest to ``q_prev`` on ``target`` with clearance >= ``need``: one
+    short SLSQP from ``q_prev`` (the common case along a path), else the multi-start
+    :func:`~nmpc.controller.geometry.inverse_kinematics`."""
+    from scipy.optimize import minimize
+
+    from nmpc.controller import geometry as G
+
+    arm, obs = geom.arm, geom.obstacles
+    cons = [
+        {
+            "type": "eq",
+            "fun": lambda q: G.end_effector(q, arm) - target,
+            "jac": lambda q: G.end_effector_jac(q, arm)[1],
+        }
+    ]
+    if len(obs):
+        cons.append(
+            {
+                "type": "ineq",
+                "fun": lambda q: G.clearances(q, obs, arm).ravel() - need,
+                "jac": lambda q: G.clearances_jac(q, obs, arm)[1].reshape(-1, 4),
+            }
+        )
+
+    def f(q: np.ndarray) -> tuple[float, np.ndarray]:
+        e = q - q_prev
+        return float(e @ e), 2.0 * e
+
+    res = minimize(
+        f,
+        q_prev,
+        jac=True,
+        method="SLSQP",
+        constraints=cons,
+        options={"maxiter": 60, "ftol": 1e-10},
+    )
+    q = res.x
+    if np.linalg.norm(G.end_effector(q, arm) - target) <= 1e-6 and (
+        not len(obs) or float(G.min_clearance(q, obs, arm)) >= need - 1e-6
+    ):
+        return q
+    if not thorough:
+        raise NmpcError(f"no posture found with the end-effector on {target.tolist()}")
+    return G.inverse_kinematics(target, q_prev, arm, obs, need, q_init=q_prev)
+
+
+def check_layout(
+    wf: Any,
+    q0: np.ndarray | None = None,
+    *,
+    samples: int = FINE_SAMPLES,
+    margin_m: float = 0.01,
+    thorough: bool = True,
+) -> LayoutCheck:
+    """Is there a continuous collision-free inverse-kinematics branch along ``wf``'s path?
+
+    ``q0`` [rad]: the start posture (default: ``simulate.q0_deg`` or the computed one).
+    ``samples``: points over one lap; ``margin_m``: clearance asked above
+    ``controller.min_clearance`` [m]; ``thorough=False`` skips the multi-start inverse
+    kinematics where the one from the previous posture fails (faster, may refuse a
+    feasible layout). Never raises for an infeasible layout: the
+    answer is ``LayoutCheck(ok=False, reason=...)``.
+    """
+    from nmpc.controller import geometry as G
+
+    if samples < 2:
+        raise NmpcError("check_layout needs samples >= 2")
+    geom, path = _geometry(wf)
+    need = float(wf.controller.min_clearance) + float(margin_m)
+    if q0 is None:
+        try:
+            if wf.simulate.q0_deg is not None:
+                q0 = np.radians(np.asarray(wf.simulate.q0_deg, dtype=float))
+            else:
+                q0 = G.start_posture(wf)
+        except NmpcError as err:
+            return LayoutCheck(False, str(err))
+    q = np.asarray(q0, dtype=float)
+    s = np.linspace(0.0, path.length, samples)
+    pts = path.point_at(s)
+    far = np.linalg.norm(pts, axis=1) > geom.arm.reach
+    if far.any():
+        i = int(np.argmax(far))
+        return LayoutCheck(
+            False,
+            f"path point {np.round(pts[i], 3).tolist()} (s = {s[i]:.2f} m) is beyond the reach "
+            f"l2+l3+l4 = {geom.arm.reach:.3f} m",
+            pts,
+        )
+    qs, clear = [q], [float(geom.min_clearance(q))]
+    if clear[0] < need - 1e-6:
+        return LayoutCheck(
+            False,
+            f"the start posture clears the obstacles by {clear[0]:.3f} m, less than "
+            f"min_clearance + margin = {need:.3f} m",
+            pts,
+        )
+    dt = path.lap_time_s * (s[1] - s[0]) / path.length
+    vmax = math.radians(float(wf.controller.dq_max_deg_s))
+    top = 0.0
+    for i in range(1, samples):
+        try:
+            q_new = _ik_step(pts[i], q, geom, need, thorough)
+        except NmpcError:
+            return LayoutCheck(
+                False,
+                f"no posture with clearance >= {need:.3f} m (min_clearance + margin) reaches "
+                f"path point {np.round(pts[i], 3).tolist()} (s = {s[i]:.2f} m of {path.length:.2f})"
+                " near the previous one",
+                pts[:i],
+                np.array(qs),
+                np.array(clear),
+                top,
+            )
+        speed = float(np.abs(q_new - q).max() / dt)
+        top = max(top, speed)
+        if speed > vmax:
+            return LayoutCheck(
+                False,
+                f"the collision-free branch jumps at s = {s[i]:.2f} m: "
+                f"{math.degrees(speed):.0f} deg/s needed, more than dq_max = "
+                f"{wf.controller.dq_max_deg_s:g} deg/s",
+                pts[:i],
+                np.array(qs),
+                np.array(clear),
+                math.degrees(top),
+            )
+        q = q_new
+        qs.append(q)
+        clear.append(float(geom.min_clearance(q)))
+    return LayoutCheck(True, "", pts, np.array(qs), np.array(clear), math.degrees(top))
+
+
+def require_feasible(wf: Any, q0: np.ndarray | None = None, **kwargs: Any) -> LayoutCheck:
+    """:func:`check_layout`, raising :class:`NmpcError` with its reason when infeasible."""
+    res = check_layout(wf, q0, **kwargs)
+    if not res.ok:
+        raise NmpcError(f"infeasible layout: {res.reason}")
+    return res
+
+
+Range = tuple[float, float]
+
+
+class LayoutRules(BaseModel):
+    """What :func:`random_layout` may draw (lengths [m], angles [deg])."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    shape: Literal["rectangle", "polyline", "any"] = Field(
+        "rectangle", description="path kind ('any': either, 50/50)"
+    )
+    center_x: Range = Field((0.45, 0.6), description="x of the path's centre [m]")
+    center_y: Range = Field((-0.1, 0.1), description="y of the path's centre [m]")
+    center_z: Range = Field((0.25, 0.4), description="z of the path's centre [m]")
+    width: Range = Field((0.3, 0.6), description="rectangle width (horizontal) [m]")
+    height: Range = Field((0.2, 0.4), description="rectangle height (vertical) [m]")
+    yaw_deg: Range = Field((-25.0, 25.0), description="rotation of the rectangle about z [deg]")
+    polyline_points: tuple[int, int] = Field((3, 5), description="polyline corner count")
+    segment: Range = Field((0.15, 0.35), description="polyline segment length [m]")
+    min_radius_from_base: float = Field(0.3, ge=0.0, description="path kept this far out [m]")
+    max_reach_fraction: float = Field(0.92, gt=0.0, le=1.0, description="of l2+l3+l4 [-]")
+    n_spheres: int = Field(4, ge=0, le=16, description="spheres per layout")
+    radius: Range = Field((0.04, 0.06), description="sphere radius [m]")
+    margin_m: float = Field(0.03, ge=0.0, description="clearance above min_clearance [m]")
+    sphere_tries: int = Field(40, ge=1, description="placements tried per layout")
+    check_samples: int = Field(FINE_SAMPLES, ge=2, description="samples of the final check")
+    max_tries: int = Field(30, ge=1, description="layouts drawn before giving up")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> LayoutRules:
+        for name in ("center_x", "center_y", "center_z", "width", "height", "yaw_deg", "segment"):
+            lo, hi = getattr(self, name)
+            if hi < lo:
+                raise ValueError(f"{name}: the upper bound is below the lower one")
+        if self.radius[0] <= 0 or self.radius[1] < self.radius[0]:
+            raise ValueError("radius: need 0 < low <= high")
+        if self.polyline_points[0] < 2 or self.polyline_points[1] < self.polyline_points[0]:
+            raise ValueError("polyline_points: need 2 <= low <= high")
+        return self
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A generated layout: path waypoints [m], ``closed``, obstacles (centre, radius) [m],
+    the start posture [deg] and the seed and rules it came from."""
+
+    waypoints: tuple[tuple[float, float, float], ...]
+    closed: bool
+    obstacles: tuple[tuple[tuple[float, float, float], float], ...]
+    q0_deg: tuple[float, float, float, float]
+    seed: int
+    rules: LayoutRules
+
+    def path_dict(self, lap_time_s: float) -> dict[str, Any]:
+        return {
+            "waypoints": [list(w) for w in self.waypoints],
+            "closed": self.closed,
+            "lap_time_s": lap_time_s,
+        }
+
+    def obstacle_dicts(self) -> list[dict[str, Any]]:
+        return [{"center": list(c), "radius": r} for c, r in self.obstacles]
+
+
+def _u(rng: np.random.Generator, r: Range) -> float:
+    return float(rng.uniform(r[0], r[1])) if r[1] > r[0] else float(r[0])
+
+
+def _draw_path(rng: np.random.Generator, rules: LayoutRules) -> tuple[np.ndarray, bool]:
+    c = np.array([_u(rng, rules.center_x), _u(rng, rules.center_y), _u(rng, rules.center_z)])
+    shape = rules.shape
+    if shape == "any":
+        shape = "rectangle" if rng.random() < 0.5 else "polyline"
+    if shape == "rectangle":
+        w, h = _u(rng, rules.width), _u(rng, rules.height)
+        az = math.atan2(c[1], c[0]) + math.radians(_u(rng, rules.yaw_deg))
+        side = np.array([-math.sin(az), math.cos(az), 0.0])  # horizontal, across the radial
+        up = np.array([0.0, 0.0, 1.0])
+        pts = [c + sx * w / 2 * side + sz * h / 2 * up for sx, sz in ((-1, 1), (1, 1), (1, -1))]
+        pts.append(c - w / 2 * side - h / 2 * up)
+        return np.array(pts), True
+    n = int(rng.integers(rules.polyline_points[0], rules.polyline_points[1] + 1))
+    pts = [c]
+    for _ in range(n - 1):
+        d = rng.normal(size=3)
+        d[0] *= 0.3  # mostly across the arm's reach, not towards it
+        d /= np.linalg.norm(d)
+        pts.append(pts[-1] + _u(rng, rules.segment) * d)
+    return np.array(pts), False
+
+
+def _reachable(pts: np.ndarray, reach: float, rules: LayoutRules) -> bool:
+    r = np.linalg.norm(pts, axis=1)
+    rho = np.linalg.norm(pts[:, :2], axis=1)
+    return bool(
+        np.all(r <= rules.max_reach_fraction * reach)
+        and np.all(rho >= rules.min_radius_from_base)
+        and np.all(pts[:, 0] > 0.1)
+    )
+
+
+def layout_workflow(base: Any, waypoints: Any, closed: bool, obstacles: Any, q0_deg: Any) -> Any:
+    """``base`` with its path, obstacles and start posture replaced (validated)."""
+    from nmpc.workflows.schema import parse_workflow
+
+    data = base.to_dict()
+    data["path"] = {**data["path"], "waypoints": [list(map(float, w)) for w in waypoints]}
+    data["path"]["closed"] = bool(closed)
+    data["obstacles"] = [{"center": list(map(float, c)), "radius": float(r)} for c, r in obstacles]
+    data["simulate"] = {
+        **data["simulate"],
+        "q0_deg": None if q0_deg is None else [float(x) for x in q0_deg],
+    }
+    return parse_workflow(data, source="layout")
+
+
+def _natural_branch(wf: Any, pts: np.ndarray) -> np.ndarray:
+    from nmpc.controller import geometry as G
+
+    arm = G.Arm.from_config(wf.plant, wf.controller.link_radius)
+    qs, qn = [], None
+    for p in pts:
+        pref = np.radians(G.NATURAL_POSTURE_DEG)
+        pref[0] = math.atan2(p[1], p[0])
+        qn = G.inverse_kinematics(p, pref, arm, q_init=qn)
+        qs.append(qn)
+    return np.array(qs)
+
+
+def _try_layout(rng: np.random.Generator, base: Any, rules: LayoutRules) -> tuple[Any, list] | None:
+    from nmpc.controller import geometry as G
+    from nmpc.controller.path import PolylinePath
+
+    arm = G.Arm.from_config(base.plant, base.controller.link_radius)
+    wps, closed = _draw_path(rng, rules)
+    if not _reachable(wps, arm.reach, rules):
+        return None
+    wf = layout_workflow(base, wps, closed, [], None)
+    path = PolylinePath.from_config(wf.path)
+    pts = path.point_at(np.linspace(0.0, path.length, 25))
+    if not _reachable(pts, arm.reach, rules):
+        return None
+    try:
+        natural = _natural_branch(wf, pts)
+    except NmpcError:
+        return None
+    dense = path.point_at(np.linspace(0.0, path.length, max(50, int(path.length * 200))))
+    need_path = base.controller.link_radius + base.controller.min_clearance + rules.margin_m
+    need = base.controller.min_clearance + rules.margin_m
+    spheres: list = []
+    branch: LayoutCheck | None = None
+    for _ in range(rules.sphere_tries):
+        if len(spheres) >= rules.n_spheres:
+            break
+        i = int(rng.integers(0, len(pts)))
+        link = int(rng.integers(0, 3))  # segment shoulder-elbow, elbow-wrist, wrist-tip
+        lo_hi = ((0.6, 0.95), (0.1, 0.9), (0.1, 0.35))[link]  # off the shoulder and the tip
+        frac = float(rng.uniform(*lo_hi))
+        lp = G.link_points(natural[i], arm)
+        center = lp[link] + frac * (lp[link + 1] - lp[link])
+        radius = _u(rng, rules.radius)
+        if np.min(np.linalg.norm(dense - center, axis=1)) - radius < need_path:
+            continue  # the end-effector's own path must stay clear
+        if any(np.linalg.norm(center - np.asarray(c)) < r + radius for c, r in spheres):
+            continue
+        trial = [*spheres, (tuple(float(x) for x in center), float(radius))]
+        cand = layout_workflow(base, wps, closed, trial, None)
+        try:
+            q0 = G.start_posture(cand)
+        except NmpcError:
+            continue
+        if branch is not None and np.allclose(branch.postures[0], q0, atol=1e-6):
+            one = G.Spheres(np.array([center]), np.array([radius]))
+            if float(G.min_clearance(branch.postures, one, arm).min()) >= need:
+                spheres = trial  # the current branch already clears it
+                continue
+        quick = check_layout(
+            cand, q0, samples=PREFLIGHT_SAMPLES, margin_m=rules.margin_m, thorough=False
+        )
+        if quick.ok:
+            spheres, branch = trial, quick
+    if len(spheres) < rules.n_spheres:
+        return None
+    final = layout_workflow(base, wps, closed, spheres, None)
+    try:
+        q0 = G.start_posture(final)
+    except NmpcError:
+        return None
+    if not check_layout(final, q0, samples=rules.check_samples, margin_m=rules.margin_m).ok:
+        return None
+    return (wps, closed, q0), spheres
+
+
+def random_layout(seed: int, rules: LayoutRules | None = None, base: Any = None) -> Layout:
+    """A random feasible layout (path + spheres) for the arm of ``base`` (a workflow,
+    default the built-in ``paper``); reproducible from ``seed``.
+
+    Raises :class:`NmpcError` when ``rules.max_tries`` draws give no feasible layout.
+    """
+    from nmpc.workflows.schema import builtin_workflow
+
+    rules = rules or LayoutRules()
+    base = base if base is not None else builtin_workflow("paper")
+    if seed < 0:
+        raise NmpcError("layout seed must be >= 0")
+    rng = np.random.default_rng([int(seed), 18])
+    for _ in range(rules.max_tries):
+        got = _try_layout(rng, base, rules)
+        if got is None:
+            continue
+        (wps, closed, q0), spheres = got
+        return Layout(
+            waypoints=tuple(tuple(round(float(x), 6) for x in w) for w in wps),
+            closed=closed,
+            obstacles=tuple(
+                (tuple(round(float(x), 6) for x in c), round(float(r), 6)) for c, r in spheres
+            ),
+            q0_deg=tuple(float(x) for x in np.degrees(q0)),
+            seed=int(seed),
+            rules=rules,
+        )
+    raise NmpcError(
+        f"no feasible layout in {rules.max_tries} draws for seed {seed} (loosen the layout rules)"
+    )
+
+
+def rules_hash(rules: LayoutRules) -> str:
+    """sha256 of the rules (canonical JSON)."""
+    from nmpc.workflows.schema import section_hash
+
+    return section_hash("layout-rules", rules.model_dump())
+
+
+def layout_toml(layout: Layout, extends: str, base: Any) -> str:
+    """A workflow TOML that ``extends`` the base and sets path, obstacles and start posture."""
+    import tomli_w
+
+    doc = {
+        "extends": extends,
+        "name": f"{base.name}-layout-{layout.seed}",
+        "description": (
+            f"random layout, seed {layout.seed}, rules sha256 {rules_hash(layout.rules)[:16]} "
+            f"(nmpc layout random); rules: {layout.rules.model_dump_json()}"
+        ),
+        "path": layout.path_dict(base.path.lap_time_s),
+        "simulate": {"q0_deg": [round(x, 6) for x in layout.q0_deg]},
+        "obstacles": layout.obstacle_dicts(),
+    }
+    return tomli_w.dumps(doc)
