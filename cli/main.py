@@ -11,7 +11,7 @@ from __future__ import annotations
 import typer
 
 from nmpc import __version__
-from nmpc.cli import collect, fmu, layout, pipeline, report, simulate, train
+from nmpc.cli import collect, fmu, layout, pipeline, report, simulate, sweep, train
 from nmpc.cli._common import OneLineErrorGroup
 
 app = typer.Typer(
@@ -49,7 +49,7 @@ def _root(
 
 app.add_typer(fmu.app, name="fmu")
 app.add_typer(layout.app, name="layout")
-for _mod in (collect, train, simulate, report, pipeline):
+for _mod in (collect, train, simulate, report, pipeline, sweep):
     _mod.register(app)
 
 

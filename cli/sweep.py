@@ -1,0 +1,129 @@
+"""``nmpc sweep SWEEP.toml``: many closed-loop runs (local process pool or Ray), one table."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import typer
+
+from nmpc.cli._common import console, err_console, handle_errors
+
+
+def _summary(df, title: str):
+    from rich.table import Table
+
+    from nmpc.workflows.sweep import summarize
+
+    groups = summarize(df)
+    table = Table(title=title)
+    cols = [k for k in groups[0] if k not in _METRIC_KEYS] if groups else []
+    for c in cols:
+        table.add_column(c)
+    for label, _k in _METRIC_LABELS:
+        table.add_column(label, justify="right")
+    for g in groups[:30]:
+        cells = [str(g[c]) for c in cols]
+        for _label, k in _METRIC_LABELS:
+            v = g[k]
+            cells.append("n/a" if v is None else (f"{v * 1e3:.1f}" if k.endswith("_m") else str(v)))
+        table.add_row(*cells)
+    return table
+
+
+_METRIC_LABELS = [
+    ("jobs", "jobs"),
+    ("failed", "failed"),
+    ("RMS med [mm]", "rms_median_m"),
+    ("RMS max [mm]", "rms_max_m"),
+    ("max err [mm]", "max_error_m"),
+    ("min clear [mm]", "min_clearance_m"),
+    ("collisions", "collisions"),
+    ("violations", "violations"),
+]
+_METRIC_KEYS = {k for _l, k in _METRIC_LABELS}
+
+
+@handle_errors
+def sweep(
+    sweep_file: str = typer.Argument(
+        ..., help="Sweep TOML (or a built-in: robustness, horizon, layouts)."
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="Sweep directory [default: data/sweeps/NAME]."
+    ),
+    workers: int | None = typer.Option(
+        None, "--workers", "-j", help="Local worker processes [default: the CPU count]."
+    ),
+    ray: str | None = typer.Option(
+        None,
+        "--ray",
+        help="Run on Ray: 'local' starts one here, 'auto' or HOST:PORT joins a cluster.",
+    ),
+    resume: bool = typer.Option(False, "--resume", help="Run only the jobs without a row."),
+    force: bool = typer.Option(False, "--force", help="Discard an existing results table."),
+    json_out: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, no summary."),
+) -> None:
+    """Run every job of a sweep (axes x random draws x layouts) and write results.parquet;
+    exit 1 if any job failed."""
+    from nmpc import NmpcError
+    from nmpc.workflows.sweep import load_sweep, read_results, run_sweep
+
+    sw = load_sweep(sweep_file)
+    out_dir = out if out is not None else Path("data") / "sweeps" / sw.name
+    if workers is not None and workers < 1:
+        raise NmpcError("--workers must be >= 1")
+    use_ray = ray is not None
+    address = None if ray in (None, "local") else ray
+    show_bar = err_console.is_terminal and not quiet and not json_out
+    log = (lambda m: err_console.print(f"[dim]{m}[/dim]")) if not (quiet or json_out) else None
+    if show_bar:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        with Progress(
+            TextColumn("[bold]sweep[/bold] {task.fields[state]}"),
+            BarColumn(),
+            TimeRemainingColumn(),
+            console=err_console,
+        ) as bar:
+            task = bar.add_task("", total=None, state="preparing")
+
+            def prog(done: int, failed: int, total: int) -> None:
+                state = f"done {done - failed} failed {failed} remaining {total - done}"
+                bar.update(task, total=total, completed=done, state=state)
+
+            res = run_sweep(
+                sw, out_dir, workers=workers, use_ray=use_ray, ray_address=address,
+                resume=resume, force=force, log=log, progress=prog,
+            )
+    else:
+        res = run_sweep(
+            sw, out_dir, workers=workers, use_ray=use_ray, ray_address=address,
+            resume=resume, force=force, log=log,
+        )
+    df = read_results(res.results)
+    failed = int((df["status"] != "ok").sum())
+    if json_out:
+        from nmpc.workflows.sweep import summarize
+
+        doc = res.to_dict() | {"failed_total": failed, "summary": summarize(df)}
+        typer.echo(json.dumps(doc, indent=2, default=str))
+    elif not quiet:
+        console.print(_summary(df, f"sweep {sw.name}: {len(df)} jobs"))
+        console.print(
+            f"ran {res.ran}, skipped {res.skipped}, failed {failed}; {res.wall_s:.1f} s on "
+            f"{res.executor} ({res.workers} worker{'s' if res.workers > 1 else ''}, "
+            f"{os.cpu_count()} cores)"
+        )
+        for _, r in df[df["status"] != "ok"].head(5).iterrows():
+            console.print(f"[red]failed[/red] job {r['job_id']}: {r['error']}")
+        console.print(f"results: {res.results}")
+    if failed:
+        raise typer.Exit(1)
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``sweep`` command to the root app."""
+    app.command("sweep")(sweep)

@@ -1,0 +1,184 @@
+"""``nmpc sweep``: axis expansion, the local pool and Ray end to end, resume, failed
+jobs as rows, the results table's schema."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from nmpc import NmpcError
+from nmpc.cli.main import app
+from nmpc.data.runlog import read_run
+from nmpc.report import compute_metrics
+from nmpc.workflows.sweep import (
+    BASE_COLUMNS,
+    METRIC_COLUMNS,
+    TIMING_METRICS,
+    builtin_sweep_names,
+    expand_jobs,
+    load_sweep,
+    parse_sweep,
+    read_results,
+    run_sweep,
+)
+
+SHORT = {"scenarios.nominal.duration_s": 2.0}
+
+
+def _sweep(**extra):
+    data = {"name": "t", "workflow": "smoke", "set": dict(SHORT)} | extra
+    return parse_sweep(data)
+
+
+def test_product_expansion_and_dotted_fields() -> None:
+    sw = _sweep(axes={"controller": ["jacobian", "oracle"], "controller.Np": [3, 4, 5]})
+    jobs = expand_jobs(sw)
+    assert len(jobs) == 6
+    combos = {(j.controller, j.workflow["controller"]["Np"]) for j in jobs}
+    assert combos == {(c, n) for c in ("jacobian", "oracle") for n in (3, 4, 5)}
+    assert all(j.workflow["scenarios"]["nominal"]["duration_s"] == 2.0 for j in jobs)
+    assert len({j.job_id for j in jobs}) == 6
+    assert all(j.model_key is None for j in jobs)  # model-free controllers
+
+
+def test_random_draws_reproducible_and_in_range() -> None:
+    rnd = {"n": 5, "controller.Q": {"uniform": [0.5, 2.0]}, "controller.Nc": {"choice": [1, 2]}}
+    a = expand_jobs(_sweep(axes={"seed": [0, 1]}, random=rnd, seed=3))
+    b = expand_jobs(_sweep(axes={"seed": [0, 1]}, random=rnd, seed=3))
+    c = expand_jobs(_sweep(axes={"seed": [0, 1]}, random=rnd, seed=4))
+    assert len(a) == 10
+    assert [j.axes for j in a] == [j.axes for j in b]
+    assert [j.axes for j in a] != [j.axes for j in c]
+    qs = [j.workflow["controller"]["Q"] for j in a]
+    assert all(0.5 <= q <= 2.0 for q in qs) and len(set(qs)) == 5
+    assert {j.workflow["controller"]["Nc"] for j in a} <= {1, 2}
+
+
+def test_events_relative_and_absolute() -> None:
+    ev = [[], [{"t": 1.0, "scale": {"Dv": 3.0}}], {"t": 1.0, "set": {"payload_mass": 5.0}}]
+    jobs = expand_jobs(_sweep(axes={"events": ev}))
+    got = [j.workflow["scenarios"]["nominal"]["events"] for j in jobs]
+    base_dv = 0.2  # PlantConfig default, not changed by smoke/paper
+    assert got[0] == []
+    assert got[1] == [{"t": 1.0, "set": {"Dv": pytest.approx(3 * base_dv)}}]
+    assert got[2] == [{"t": 1.0, "set": {"payload_mass": 5.0}}]
+
+
+def test_bad_sweep_files_name_the_problem() -> None:
+    with pytest.raises(NmpcError, match="axes.controller: unknown controller"):
+        _sweep(axes={"controller": ["nope"]})
+    with pytest.raises(NmpcError, match="no field 'controler'"):
+        expand_jobs(_sweep(axes={"controler.Np": [1]}))
+    with pytest.raises(NmpcError, match="controller.Np"):
+        expand_jobs(_sweep(axes={"controller.Np": [0]}))
+    with pytest.raises(NmpcError, match="bogus: unknown key"):
+        parse_sweep({"workflow": "smoke", "bogus": 1})
+
+
+def test_builtin_sweeps_expand() -> None:
+    names = builtin_sweep_names()
+    assert {"robustness", "horizon", "layouts"} <= set(names)
+    for n in names:
+        sw = load_sweep(n)
+        assert expand_jobs(sw)
+    assert len(expand_jobs(load_sweep("layouts"))) == 40  # 20 layouts x neuro/jacobian
+
+
+FOUR = {"controller": ["jacobian"], "scenario": ["nominal", "payload"], "controller.Q": [1.0, 2.0]}
+
+
+def _check_table(out, n):
+    table = pq.read_table(out / "results.parquet")
+    assert table.num_rows == n
+    names = set(table.schema.names)
+    assert set(BASE_COLUMNS) <= names and set(METRIC_COLUMNS) <= names
+    assert {"axis.controller", "axis.scenario", "axis.controller.Q"} <= names
+    meta = json.loads(table.schema.metadata[b"nmpc.sweep"])
+    assert meta["config"]["workflow"] == "smoke" and len(meta["sha256"]) == 64
+    return read_results(out)
+
+
+def test_local_pool_end_to_end_metrics_match_the_run_logs(tmp_path) -> None:
+    sw = _sweep(axes=FOUR, set=SHORT | {"scenarios.payload.duration_s": 2.0})
+    res = run_sweep(sw, tmp_path / "s", workers=2)
+    assert (res.jobs, res.ran, res.failed) == (4, 4, 0)
+    df = _check_table(tmp_path / "s", 4)
+    assert (df["status"] == "ok").all()
+    for _, r in df.iterrows():
+        log = read_run(tmp_path / "s" / r["mcap_path"])
+        assert log.sha256 == r["mcap_sha256"]
+        m = compute_metrics(log)  # the table holds exactly what nmpc report computes
+        for k in METRIC_COLUMNS:
+            src = "status" if k == "run_status" else k
+            if isinstance(m.get(src), (list, dict)):
+                assert json.loads(r[k]) == m[src]
+            elif m.get(src) is None or (isinstance(m[src], float) and math.isnan(m[src])):
+                assert r[k] is None or (isinstance(r[k], float) and math.isnan(r[k]))
+            else:
+                assert r[k] == m[src], k
+        assert log.metadata["scenario"] == r["axis.scenario"]
+        assert json.loads(log.metadata["workflow"])["controller"]["Q"] == r["axis.controller.Q"]
+    # the set of axis combinations is the product
+    assert {(r["axis.scenario"], r["axis.controller.Q"]) for _, r in df.iterrows()} == {
+        (s, q) for s in ("nominal", "payload") for q in (1.0, 2.0)
+    }
+    # an existing table is never overwritten by accident
+    with pytest.raises(NmpcError, match="--resume"):
+        run_sweep(sw, tmp_path / "s", workers=1)
+
+
+def test_resume_runs_only_missing_jobs_and_failed_job_is_a_row(tmp_path) -> None:
+    # min_clearance = 0.3 m: the path itself is too near an obstacle -> refused before the run
+    axes = {"controller": ["jacobian"], "controller.min_clearance": [0.02, 0.3], "seed": [0, 1]}
+    sw = _sweep(axes=axes)
+    jobs = expand_jobs(sw)
+    out = tmp_path / "s"
+    first = run_sweep(_sweep(axes=axes | {"seed": [0]}), out, workers=1)
+    assert (first.ran, first.failed) == (2, 1)
+    df = read_results(out)
+    bad = df[df["axis.controller.min_clearance"] == 0.3].iloc[0]
+    assert bad["status"] == "failed" and "min_clearance = 0.3 m" in bad["error"]
+    assert bad["rms_tracking_error_m"] is None or math.isnan(bad["rms_tracking_error_m"])
+    done_before = set(df["job_id"])
+    # "interrupted": the full sweep resumed runs only the two jobs without a row
+    res = run_sweep(sw, out, workers=1, resume=True)
+    assert (res.jobs, res.skipped, res.ran) == (4, 2, 2)
+    df2 = read_results(out)
+    assert set(df2["job_id"]) == {j.job_id for j in jobs}
+    assert done_before < set(df2["job_id"])
+    again = run_sweep(sw, out, workers=1, resume=True)
+    assert again.ran == 0 and again.skipped == 4
+
+
+def test_ray_gives_the_same_metrics_as_the_local_pool(tmp_path) -> None:
+    pytest.importorskip("ray", reason="ray is an optional extra (pip install 'nmpc-arm[ray]')")
+    sw = _sweep(axes={"controller": ["jacobian"], "controller.Q": [1.0, 2.0]})
+    run_sweep(sw, tmp_path / "local", workers=2)
+    res = run_sweep(sw, tmp_path / "ray", workers=2, use_ray=True)
+    assert res.executor == "ray:local" and res.ran == 2
+    a = read_results(tmp_path / "local").set_index("job_id").sort_index()
+    b = read_results(tmp_path / "ray").set_index("job_id").sort_index()
+    cols = [c for c in METRIC_COLUMNS if c not in TIMING_METRICS]
+    assert a.index.tolist() == b.index.tolist()
+    assert a[cols].equals(b[cols])  # bit-identical, timings aside
+
+
+def test_cli_sweep_json_and_errors(tmp_path) -> None:
+    f = tmp_path / "s.toml"
+    f.write_text(
+        'workflow = "smoke"\n[set]\n"scenarios.nominal.duration_s" = 2.0\n'
+        '[axes]\ncontroller = ["jacobian"]\n'
+    )
+    r = CliRunner().invoke(app, ["sweep", str(f), "--out", str(tmp_path / "o"), "--json", "-j", "1"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc["jobs"] == 1 and doc["ran"] == 1 and doc["failed_total"] == 0
+    r = CliRunner().invoke(app, ["sweep", str(f), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "error:" in r.stderr and "--resume" in r.stderr
+    f.write_text('workflow = "smoke"\n[axes]\ncontroller = "jacobian"\n')
+    r = CliRunner().invoke(app, ["sweep", str(f), "--out", str(tmp_path / "p")])
+    assert r.exit_code == 2 and "axes.controller: must be a non-empty list" in r.stderr
