@@ -42,7 +42,8 @@ def _report(
     runs: list[Path] = typer.Argument(
         ...,
         metavar="RUN.mcap",
-        help="MCAP run logs from `nmpc simulate`; several are compared in one report.",
+        help="MCAP run logs from `nmpc simulate`; several are compared in one report. "
+        "Or one sweep directory from `nmpc sweep`.",
         show_default=False,
     ),
     out: Path | None = typer.Option(
@@ -74,7 +75,12 @@ def _report(
     from nmpc.data.runlog import read_run
     from nmpc.report import make_report
     from nmpc.report.metrics import run_workflow
+    from nmpc.report.sweep import is_sweep_dir, make_sweep_report
 
+    if len(runs) == 1 and is_sweep_dir(runs[0]):
+        path = make_sweep_report(runs[0], out, force=force)
+        typer.echo(str(path / "index.html"))
+        return
     logs = [read_run(r) for r in runs]
     fmts = formats if formats is not None else run_workflow(logs[0]).report.formats
     path = make_report(

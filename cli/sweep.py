@@ -95,13 +95,26 @@ def sweep(
                 bar.update(task, total=total, completed=done, state=state)
 
             res = run_sweep(
-                sw, out_dir, workers=workers, use_ray=use_ray, ray_address=address,
-                resume=resume, force=force, log=log, progress=prog,
+                sw,
+                out_dir,
+                workers=workers,
+                use_ray=use_ray,
+                ray_address=address,
+                resume=resume,
+                force=force,
+                log=log,
+                progress=prog,
             )
     else:
         res = run_sweep(
-            sw, out_dir, workers=workers, use_ray=use_ray, ray_address=address,
-            resume=resume, force=force, log=log,
+            sw,
+            out_dir,
+            workers=workers,
+            use_ray=use_ray,
+            ray_address=address,
+            resume=resume,
+            force=force,
+            log=log,
         )
     df = read_results(res.results)
     failed = int((df["status"] != "ok").sum())

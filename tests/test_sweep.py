@@ -12,7 +12,9 @@ from typer.testing import CliRunner
 
 from nmpc import NmpcError
 from nmpc.cli.main import app
+from nmpc.data.artefact import sha256_file
 from nmpc.data.runlog import read_run
+from nmpc.plant_fmu.build import ensure_fmu
 from nmpc.report import compute_metrics
 from nmpc.workflows.sweep import (
     BASE_COLUMNS,
@@ -135,7 +137,7 @@ def test_resume_runs_only_missing_jobs_and_failed_job_is_a_row(tmp_path) -> None
     # min_clearance = 0.3 m: the path itself is too near an obstacle -> refused before the run
     axes = {"controller": ["jacobian"], "controller.min_clearance": [0.02, 0.3], "seed": [0, 1]}
     sw = _sweep(axes=axes)
-    jobs = expand_jobs(sw)
+    jobs = expand_jobs(sw, sha256_file(ensure_fmu()))
     out = tmp_path / "s"
     first = run_sweep(_sweep(axes=axes | {"seed": [0]}), out, workers=1)
     assert (first.ran, first.failed) == (2, 1)
@@ -173,7 +175,9 @@ def test_cli_sweep_json_and_errors(tmp_path) -> None:
         'workflow = "smoke"\n[set]\n"scenarios.nominal.duration_s" = 2.0\n'
         '[axes]\ncontroller = ["jacobian"]\n'
     )
-    r = CliRunner().invoke(app, ["sweep", str(f), "--out", str(tmp_path / "o"), "--json", "-j", "1"])
+    r = CliRunner().invoke(
+        app, ["sweep", str(f), "--out", str(tmp_path / "o"), "--json", "-j", "1"]
+    )
     assert r.exit_code == 0, r.output
     doc = json.loads(r.stdout)
     assert doc["jobs"] == 1 and doc["ran"] == 1 and doc["failed_total"] == 0
@@ -182,3 +186,17 @@ def test_cli_sweep_json_and_errors(tmp_path) -> None:
     f.write_text('workflow = "smoke"\n[axes]\ncontroller = "jacobian"\n')
     r = CliRunner().invoke(app, ["sweep", str(f), "--out", str(tmp_path / "p")])
     assert r.exit_code == 2 and "axes.controller: must be a non-empty list" in r.stderr
+
+
+def test_report_on_a_sweep_directory(tmp_path) -> None:
+    sw = _sweep(axes={"controller": ["jacobian"], "controller.min_clearance": [0.02, 0.3]})
+    run_sweep(sw, tmp_path / "s", workers=1)
+    r = CliRunner().invoke(app, ["report", str(tmp_path / "s")])
+    assert r.exit_code == 0, r.output
+    page = (tmp_path / "s" / "report" / "index.html").read_text()
+    assert "by controller.min_clearance" in page and "Failed jobs" in page
+    job = read_results(tmp_path / "s").query("status == 'ok'").iloc[0]
+    assert f'href="../{job["mcap_path"]}"' in page  # worst case linked to its run
+    assert (tmp_path / "s" / "report" / "box_controller_min_clearance.png").is_file()
+    r = CliRunner().invoke(app, ["report", str(tmp_path / "s")])
+    assert r.exit_code == 2 and "--force" in r.stderr

@@ -196,9 +196,7 @@ def load_sweep(path: str | Path) -> Sweep:
         f = resources.files("nmpc.workflows").joinpath("sweeps", f"{path}.toml")
         return parse_sweep(tomllib.loads(f.read_text(encoding="utf-8")), None, f"sweeps/{path}")
     if not p.is_file():
-        raise NmpcError(
-            f"sweep file not found: {p} (built-in: {', '.join(builtin_sweep_names())})"
-        )
+        raise NmpcError(f"sweep file not found: {p} (built-in: {', '.join(builtin_sweep_names())})")
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as err:
@@ -244,8 +242,9 @@ def parse_sweep(data: dict[str, Any], here: Path | None = None, source: str = "s
         kind = next(iter(spec)) if ok else None
         if kind not in ("uniform", "choice", "integers"):
             raise _err(
-                source, f"random.{name}: must be {{ uniform = [lo, hi] }}, {{ choice = [...] }} "
-                "or { integers = [lo, hi] }"
+                source,
+                f"random.{name}: must be {{ uniform = [lo, hi] }}, {{ choice = [...] }} "
+                "or { integers = [lo, hi] }",
             )
         vals = spec[kind]
         if not isinstance(vals, list) or (kind != "choice" and len(vals) != 2) or not vals:
@@ -307,7 +306,9 @@ def _events(value: Any, plant: dict[str, float], source: str) -> list[dict[str, 
     out = []
     for ev in items:
         if not isinstance(ev, dict) or "t" not in ev or not (set(ev) <= {"t", "set", "scale"}):
-            raise _err(source, f"events: {ev!r}: need {{ t = ..., set = {{...}} and/or scale = {{...}} }}")
+            raise _err(
+                source, f"events: {ev!r}: need {{ t = ..., set = {{...}} and/or scale = {{...}} }}"
+            )
         absolute = dict(ev.get("set", {}))
         for k, f in ev.get("scale", {}).items():
             if k not in plant:
@@ -474,7 +475,7 @@ def run_job(spec: dict[str, Any], out_dir: str) -> dict[str, Any]:
         "mcap_sha256": None,
         "workflow_sha256": None,
         "model_key": spec.get("model_key"),
-    } | {k: None for k in METRIC_COLUMNS}
+    } | dict.fromkeys(METRIC_COLUMNS)
     try:
         wf = job_workflow(spec, out)
         row["workflow_sha256"] = section_hash(wf.to_dict())
@@ -716,9 +717,7 @@ def _ray_executor(
     try:
         import ray
     except ImportError:
-        raise NmpcError(
-            "--ray needs the ray package: pip install 'nmpc-arm[ray]'"
-        ) from None
+        raise NmpcError("--ray needs the ray package: pip install 'nmpc-arm[ray]'") from None
     started = False
     if not ray.is_initialized():
         kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
@@ -777,7 +776,9 @@ def run_sweep(
     out_dir = ensure_dir(out)
     results = out_dir / RESULTS
     if results.exists() and not (resume or force):
-        raise NmpcError(f"{results} exists; pass --resume to run the missing jobs or --force to start anew")
+        raise NmpcError(
+            f"{results} exists; pass --resume to run the missing jobs or --force to start anew"
+        )
     fmu_sha = sha256_file(ensure_fmu())
     jobs = expand_jobs(sweep, fmu_sha)
     if not jobs:
