@@ -53,7 +53,8 @@ import tomllib
 
 from nmpc import NmpcError, __version__
 from nmpc.data.artefact import atomic_path, ensure_dir, sha256_file
-from nmpc.workflows.schema import CONTROLLERS, section_hash
+from nmpc.controller.kinds import CONTROLLERS, KINDS
+from nmpc.workflows.schema import section_hash
 
 __all__ = [
     "Job",
@@ -74,7 +75,6 @@ __all__ = [
 ]
 
 RESULTS = "results.parquet"
-_MODEL_FREE = ("oracle", "jacobian")
 _SPECIAL = ("scenario", "controller", "seed", "events", "layout")
 
 BASE_COLUMNS: dict[str, pa.DataType] = {
@@ -383,7 +383,7 @@ def expand_jobs(sweep: Sweep, fmu_sha256: str = "") -> list[Job]:
         if controller not in CONTROLLERS:
             raise _err(sweep.source, f"unknown controller {controller!r}")
         keys = artefact_keys(wf, fmu_sha256, seed)
-        needs_model = controller not in _MODEL_FREE
+        needs_model = KINDS[controller].needs_model
         axes = dict(values)
         if lseed is not None:
             axes["layout"] = lseed
@@ -458,10 +458,6 @@ def _metric_row(metrics: dict[str, Any]) -> dict[str, Any]:
 def run_job(spec: dict[str, Any], out_dir: str) -> dict[str, Any]:
     """Run one job (a dict from :meth:`Job.spec`) and return its result row; never raises
     for a failing run: the row has ``status = "failed"`` and the error text."""
-    from nmpc.controller.closed_loop import simulate
-    from nmpc.data.runlog import read_run
-    from nmpc.report import compute_metrics
-
     t0 = time.perf_counter()
     out = Path(out_dir)
     rel = Path("runs") / f"{spec['job_id']}.mcap"
@@ -477,10 +473,14 @@ def run_job(spec: dict[str, Any], out_dir: str) -> dict[str, Any]:
         "model_key": spec.get("model_key"),
     } | dict.fromkeys(METRIC_COLUMNS)
     try:
+        from nmpc.controller.closed_loop import simulate
+        from nmpc.data.runlog import read_run
+        from nmpc.report import compute_metrics
+
         wf = job_workflow(spec, out)
         row["workflow_sha256"] = section_hash(wf.to_dict())
         model = None
-        if spec["controller"] not in _MODEL_FREE:
+        if KINDS[spec["controller"]].needs_model:
             model = out / "models" / str(spec["model_key"])
         ensure_dir(out / "runs")
         path = simulate(
