@@ -52,8 +52,8 @@ import pyarrow.parquet as pq
 import tomllib
 
 from nmpc import NmpcError, __version__
-from nmpc.data.artefact import atomic_path, ensure_dir, sha256_file
 from nmpc.controller.kinds import CONTROLLERS, KINDS
+from nmpc.data.artefact import atomic_path, ensure_dir, sha256_file
 from nmpc.workflows.schema import section_hash
 
 __all__ = [
