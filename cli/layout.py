@@ -6,25 +6,45 @@ from pathlib import Path
 
 import typer
 
-from nmpc.cli._common import handle_errors
+from nmpc.cli._common import PlainCommand, handle_errors
 
 app = typer.Typer(
     help="Random task layouts and the layout feasibility check.", no_args_is_help=True
 )
 
 
-@app.command("random")
+@app.command("random", cls=PlainCommand)
 @handle_errors
 def random_cmd(
-    seed: int = typer.Option(..., "--seed", help="Seed of the layout (same seed, same layout)."),
+    seed: int = typer.Option(
+        0,
+        "--seed",
+        min=0,
+        max=2**32 - 1,
+        metavar="SEED",
+        help="Seed of the layout, 0 <= SEED < 2**32 (same seed, same layout).",
+    ),
     workflow: str = typer.Option(
-        "paper", "--workflow", "-w", help="Workflow the layout is for and extends."
+        "paper",
+        "--workflow",
+        "-w",
+        metavar="WORKFLOW",
+        help="Workflow the layout is for and extends.",
     ),
     out: Path | None = typer.Option(
-        None, "--out", "-o", help="Write a workflow TOML here (default: print it)."
+        None,
+        "--out",
+        "-o",
+        metavar="FILE",
+        help="Write the workflow TOML here [default: print it on stdout].",
+        show_default=False,
     ),
-    shape: str = typer.Option("rectangle", "--shape", help="rectangle | polyline | any."),
-    n_spheres: int = typer.Option(4, "--spheres", help="Number of spherical obstacles."),
+    shape: str = typer.Option(
+        "rectangle", "--shape", metavar="SHAPE", help="rectangle, polyline or any."
+    ),
+    n_spheres: int = typer.Option(
+        4, "--spheres", metavar="N", help="Number of spherical obstacles."
+    ),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
 ) -> None:
     """Draw a random feasible layout and write it as a workflow that ``extends`` WORKFLOW."""
@@ -55,12 +75,16 @@ def random_cmd(
     typer.echo(str(out))
 
 
-@app.command("check")
+@app.command("check", cls=PlainCommand)
 @handle_errors
 def check_cmd(
-    workflow: str = typer.Argument(..., help="Workflow TOML (or a built-in name)."),
-    samples: int = typer.Option(121, "--samples", help="Path samples per lap."),
-    margin: float = typer.Option(0.01, "--margin", help="Clearance above min_clearance [m]."),
+    workflow: str = typer.Argument(
+        ..., metavar="WORKFLOW", help="Workflow TOML or a built-in name.", show_default=False
+    ),
+    samples: int = typer.Option(121, "--samples", metavar="N", help="Path samples per lap."),
+    margin: float = typer.Option(
+        0.01, "--margin", metavar="M", help="Clearance asked above min_clearance, in metres."
+    ),
 ) -> None:
     """Is there a continuous collision-free IK branch along the path? Exit 1 if not."""
     from nmpc import NmpcError

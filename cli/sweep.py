@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from nmpc.cli._common import console, err_console, handle_errors
+from nmpc.cli._common import PlainCommand, console, err_console, handle_errors
 
 
 def _summary(df, title: str):
@@ -48,18 +48,34 @@ _METRIC_KEYS = {k for _l, k in _METRIC_LABELS}
 @handle_errors
 def sweep(
     sweep_file: str = typer.Argument(
-        ..., help="Sweep TOML (or a built-in: robustness, horizon, layouts)."
+        ...,
+        metavar="SWEEP",
+        help="Sweep TOML file, or a built-in sweep: robustness, horizon, layouts.",
+        show_default=False,
     ),
     out: Path | None = typer.Option(
-        None, "--out", "-o", help="Sweep directory [default: data/sweeps/NAME]."
+        None,
+        "--out",
+        "-o",
+        metavar="DIR",
+        help="Sweep directory [default: data/sweeps/NAME, NAME: the sweep's name].",
+        show_default=False,
     ),
     workers: int | None = typer.Option(
-        None, "--workers", "-j", help="Local worker processes [default: the CPU count]."
+        None,
+        "--workers",
+        "-j",
+        metavar="N",
+        help="Local worker processes, or Ray CPUs of a local Ray [default: the CPU count].",
+        show_default=False,
     ),
     ray: str | None = typer.Option(
         None,
         "--ray",
-        help="Run on Ray: 'local' starts one here, 'auto' or HOST:PORT joins a cluster.",
+        metavar="ADDRESS",
+        help="Run on Ray: 'local' starts one here, 'auto' or HOST:PORT joins a cluster "
+        "[default: no Ray, a local process pool].",
+        show_default=False,
     ),
     resume: bool = typer.Option(False, "--resume", help="Run only the jobs without a row."),
     force: bool = typer.Option(False, "--force", help="Discard an existing results table."),
@@ -67,7 +83,13 @@ def sweep(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, no summary."),
 ) -> None:
     """Run every job of a sweep (axes x random draws x layouts) and write results.parquet;
-    exit 1 if any job failed."""
+    exit code 1 if any job failed.
+
+    Writes under data/sweeps/NAME (or --out): results.parquet (one row per job),
+    sweep.json, runs/*.mcap, datasets/, models/, layouts/. The progress bar goes to
+    stderr (only on a terminal); the summary and the table's path (the last line) to
+    stdout.
+    """
     from nmpc import NmpcError
     from nmpc.workflows.sweep import load_sweep, read_results, run_sweep
 
@@ -132,11 +154,12 @@ def sweep(
         )
         for _, r in df[df["status"] != "ok"].head(5).iterrows():
             console.print(f"[red]failed[/red] job {r['job_id']}: {r['error']}")
-        console.print(f"results: {res.results}")
+    if not json_out:
+        typer.echo(str(res.results))
     if failed:
         raise typer.Exit(1)
 
 
 def register(app: typer.Typer) -> None:
     """Add the ``sweep`` command to the root app."""
-    app.command("sweep")(sweep)
+    app.command("sweep", cls=PlainCommand)(sweep)
