@@ -97,6 +97,14 @@ def handle_errors(fn: F) -> F:
             msg = " ".join(str(err).split())
             print(f"error: {msg}", file=sys.stderr)
             raise typer.Exit(EXIT_USAGE) from None
+        except OSError as err:  # disk full, file too large, a path that cannot be written
+            from nmpc.data.artefact import describe_os_error
+
+            print(f"error: {describe_os_error(err)}", file=sys.stderr)
+            raise typer.Exit(EXIT_USAGE) from None
+        except MemoryError:
+            print("error: out of memory", file=sys.stderr)
+            raise typer.Exit(EXIT_USAGE) from None
         except KeyboardInterrupt:
             print("error: interrupted", file=sys.stderr)
             raise typer.Exit(130) from None

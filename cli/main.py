@@ -53,6 +53,10 @@ for _mod in (collect, train, simulate, report, pipeline):
 
 
 def main() -> None:
+    import signal
+
+    if hasattr(signal, "SIGXFSZ"):  # over a file-size limit a write fails (EFBIG), no kill
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     app()
 
 

@@ -23,7 +23,7 @@ from nmpc import NmpcError, __version__
 from nmpc.controller.geometry import Arm, Spheres
 from nmpc.controller.kinds import ControllerKind, ControlStep, controller_kind
 from nmpc.controller.path import PolylinePath
-from nmpc.workflows.schema import ControllerConfig, Workflow
+from nmpc.workflows.schema import ControllerConfig, Workflow, resolve_seed
 
 if TYPE_CHECKING:
     from nmpc.controller.model import NeuralModel
@@ -56,6 +56,8 @@ class ClosedLoopController:
         self.nmpc = nmpc
         self.learner = learner
         self._sync = plant_sync
+        self.learn_error: str | None = None
+        """Why the last :meth:`observe` skipped its update (None: it did not)."""
 
     def reset(self, q: np.ndarray, dq: np.ndarray) -> None:
         self.nmpc.reset()
@@ -69,7 +71,12 @@ class ClosedLoopController:
         if self.learner is None:
             return 0.0
         t0 = time.perf_counter()
-        self.learner.update(q, dq, V, q_next, dq_next)
+        self.learn_error = None
+        try:
+            self.learner.update(q, dq, V, q_next, dq_next)
+        except (NmpcError, ArithmeticError, ValueError, np.linalg.LinAlgError) as err:
+            # a failed update never stops the run: the model keeps its last weights
+            self.learn_error = " ".join(f"{type(err).__name__}: {err}".split())[:300]
         self.nmpc.predictor = self.learner.predictor
         return time.perf_counter() - t0
 
@@ -216,7 +223,10 @@ def preflight(
 
         model = load_model(mdir, workflow=wf)  # small nets: loading is the compatibility check
         meta = read_model_meta(mdir)
-    check_output(out, force)
+    check_output(out, force, kind="file", inputs=[mdir] if mdir is not None else [])
+    from nmpc.data.runlog import check_partial
+
+    check_partial(out, force)
     q0 = start_posture(wf)
     check_task(wf, q0)
     return RunSetup(
@@ -259,13 +269,14 @@ def simulate(
     bar is drawn on stderr when that is a terminal and ``quiet`` is false.
     """
     from nmpc.controller import geometry as geo
+    from nmpc.data.content import content_sha256
     from nmpc.data.runlog import EVENT_SAFETY_MARGIN, RunWriter, StaticScene
     from nmpc.plant_fmu.plant import Plant
 
     scen = wf.scenario(scenario)
+    seed = resolve_seed(wf, seed)
     if setup is None:
         setup = preflight(wf, model_dir, scenario, controller, out, force)
-    seed = wf.seed if seed is None else seed
 
     Ts = wf.Ts
     n_sub = max(1, int(round(Ts * wf.simulate.log_rate_hz)))
@@ -309,6 +320,7 @@ def simulate(
             "seed": str(seed),
             "fmu_sha256": plant.fmu_sha256,
             "model_sha256": model_sha or "",
+            "model_content_sha256": content_sha256(setup.model_dir) if setup.model_dir else "",
             "model_dir": str(model_dir) if model_dir else "",
             "package_version": __version__,
             "Ts": repr(Ts),
@@ -372,6 +384,8 @@ def simulate(
                     _apply_events(meas.t)
                     _log_plant(meas)
                 learn_s = ctrl.observe(q, dq, V, meas.q, meas.dq)
+                if ctrl.learn_error is not None:
+                    log.event(t, "learner_fallback", {"error": ctrl.learn_error})
                 log.control(
                     t,
                     V,

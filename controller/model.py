@@ -52,6 +52,28 @@ class ModelError(NmpcError):
     """A model artefact that is missing, malformed or does not fit the workflow."""
 
 
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"non-finite number {name} (JSON has no NaN or Infinity)")
+
+
+def _finite_json(obj: Any) -> Any:
+    """``obj`` with every non-finite float replaced by None (strict JSON)."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_json(v) for v in obj]
+    return obj
+
+
+def _check_stats(name: str, arr: np.ndarray, positive: bool) -> None:
+    if not np.all(np.isfinite(arr)):
+        raise ModelError(f"normalisation.{name} has non-finite values")
+    if positive and not np.all(arr > 0.0):
+        raise ModelError(f"normalisation.{name} must be > 0 everywhere (a zero scale cannot run)")
+
+
 class JointMLP(nn.Module):
     """A bare MLP on normalised data: 9 inputs -> tanh hidden layers -> linear ``n_out``."""
 
@@ -115,6 +137,12 @@ class NeuralModel(nn.Module):
                     f"normalisation statistics: expected shape {shape}, got {arr.shape}"
                 )
             return torch.as_tensor(arr.copy(), dtype=torch.float64)
+
+        if not (np.isfinite(Ts) and 0.0 < Ts <= 10.0):
+            raise ModelError(f"Ts must be in (0, 10] s, got {Ts!r}")
+        for name, a in (("x_mean", x_mean), ("x_std", x_std), ("y_mean", y_mean), ("y_std", y_std)):
+            if a is not None:
+                _check_stats(name, np.asarray(a, dtype=np.float64), name.endswith("std"))
 
         self.register_buffer("x_mean", stat(x_mean, (N_JOINTS, N_INPUTS), 0.0), persistent=False)
         self.register_buffer("x_std", stat(x_std, (N_JOINTS, N_INPUTS), 1.0), persistent=False)
@@ -293,10 +321,23 @@ def save_model(
         doc[k] = v
     if onnx:
         _require_onnx()
+    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    for k, v in state.items():
+        if not bool(torch.isfinite(v).all()):
+            raise ModelError(f"refusing to save a model with non-finite weights ({k})")
+    for k in ("x_mean", "x_std", "y_mean", "y_std"):
+        _check_stats(k, np.asarray(doc["normalisation"][k]), k.endswith("std"))
+    text = json.dumps(_finite_json(doc), indent=1, sort_keys=True, allow_nan=False)
+    from safetensors import SafetensorError
+
     with atomic_dir(out, force=force) as tmp:
-        state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
-        save_file(state, str(tmp / _WEIGHTS))
-        (tmp / _META).write_text(json.dumps(doc, indent=1, sort_keys=True), encoding="utf-8")
+        try:
+            save_file(state, str(tmp / _WEIGHTS))
+        except SafetensorError as err:  # the Rust writer's I/O errors (disk full, file too large)
+            raise ModelError(
+                f"cannot write {Path(out) / _WEIGHTS}: {' '.join(str(err).split())[:200]}"
+            ) from None
+        (tmp / _META).write_text(text, encoding="utf-8")
         if onnx:
             export_onnx(model, tmp / "model.onnx")
     return Path(out)
@@ -309,9 +350,11 @@ def read_model_meta(path: str | Path) -> dict[str, Any]:
     if not p.is_dir() or not f.is_file():
         raise ModelError(f"not a model directory (no {_META}): {p}")
     try:
-        doc = json.loads(f.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as err:
-        raise ModelError(f"{f}: cannot read: {err}") from None
+        doc = json.loads(f.read_text(encoding="utf-8"), parse_constant=_reject_constant)
+    except (OSError, UnicodeDecodeError, ValueError) as err:  # JSONDecodeError is a ValueError
+        raise ModelError(f"{f}: cannot read: {' '.join(str(err).split())[:200]}") from None
+    if not isinstance(doc, dict):
+        raise ModelError(f"{f}: must be a JSON object, got a {type(doc).__name__}")
     if doc.get("format") != MODEL_FORMAT:
         raise ModelError(
             f"{p}: model format {doc.get('format')!r} is not supported (this is {MODEL_FORMAT})"
@@ -327,23 +370,37 @@ def read_model_meta(path: str | Path) -> dict[str, Any]:
 
 def load_model(path: str | Path, workflow: Workflow | None = None) -> NeuralModel:
     """Load a model artefact directory; with ``workflow``, also check it is compatible."""
+    from pydantic import ValidationError
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
     doc = read_model_meta(path)
     try:
+        hidden = doc["hidden"]
+        if not isinstance(hidden, list):
+            raise TypeError(f"hidden must be a list, got {type(hidden).__name__}")
         cfg = ModelConfig(
-            hidden=tuple(doc["hidden"]),
+            hidden=tuple(hidden),
             activation=doc["activation"],
             predict_velocity=doc["predict_velocity"],
             increment_target=doc["increment_target"],
         )
+        Ts = doc["Ts"]
+        if isinstance(Ts, bool) or not isinstance(Ts, (int, float)):
+            raise TypeError(f"Ts must be a number, got {Ts!r}")
         nrm = doc["normalisation"]
-        model = NeuralModel(
-            cfg, doc["Ts"], *(np.asarray(nrm[k]) for k in ("x_mean", "x_std", "y_mean", "y_std"))
-        )
-    except (KeyError, TypeError, ValueError) as err:
-        raise ModelError(f"{path}: malformed {_META}: {err}") from None
+        stats = [
+            np.asarray(nrm[k], dtype=np.float64) for k in ("x_mean", "x_std", "y_mean", "y_std")
+        ]
+        model = NeuralModel(cfg, float(Ts), *stats)
+    except ValidationError as err:
+        first = err.errors()[0]
+        loc = ".".join(str(x) for x in first["loc"])
+        raise ModelError(f"{path}: {_META}: {loc}: {first['msg']}") from None
+    except KeyError as err:
+        raise ModelError(f"{path}: malformed {_META}: missing key {err}") from None
+    except (TypeError, ValueError) as err:
+        raise ModelError(f"{path}: malformed {_META}: {' '.join(str(err).split())[:200]}") from None
     try:
         state = load_file(str(Path(path) / _WEIGHTS))
         model.load_state_dict(state, strict=True)
@@ -352,6 +409,9 @@ def load_model(path: str | Path, workflow: Workflow | None = None) -> NeuralMode
             f"{path}: weights do not match the architecture in {_META}: "
             f"{' '.join(str(err).split())[:200]}"
         ) from None
+    for k, v in model.state_dict().items():
+        if not bool(torch.isfinite(v).all()):
+            raise ModelError(f"{path}: weights have non-finite values ({k})")
     model.eval()
     if workflow is not None:
         model.check_compatible(workflow)

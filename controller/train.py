@@ -35,8 +35,9 @@ from nmpc import NmpcError, __version__
 from nmpc.controller.fastpred import N_JOINTS, NetParams
 from nmpc.controller.model import NeuralModel, save_model
 from nmpc.data.artefact import check_output
+from nmpc.data.content import content_sha256
 from nmpc.data.types import Transitions
-from nmpc.workflows.schema import ModelConfig, TrainConfig, Workflow, section_hash
+from nmpc.workflows.schema import ModelConfig, TrainConfig, Workflow, resolve_seed, section_hash
 
 __all__ = [
     "TrainError",
@@ -88,6 +89,30 @@ def joint_box(path: str | Path) -> dict[str, list[float]] | None:
     if not (isinstance(lo, list) and isinstance(hi, list) and len(lo) == len(hi) == 4):
         return None
     return {"low": [float(v) for v in lo], "high": [float(v) for v in hi]}
+
+
+def dataset_Ts(path: str | Path, tr: Transitions) -> tuple[float | None, float | None]:
+    """(Ts recorded in the dataset's workflow metadata, Ts implied by its ``t = k Ts`` column)."""
+    from nmpc.data.dataset import read_dataset_metadata
+
+    wf = read_dataset_metadata(path).get("workflow")
+    rec = wf.get("Ts") if isinstance(wf, dict) else None
+    recorded = float(rec) if isinstance(rec, (int, float)) and not isinstance(rec, bool) else None
+    k = tr.k > 0
+    implied = float(np.median(tr.t[k] / tr.k[k])) if k.any() else None
+    return recorded, implied
+
+
+def check_dataset_fits(path: str | Path, tr: Transitions, workflow: Workflow) -> None:
+    """Refuse a dataset sampled with another Ts than the workflow's (recorded or implied by
+    its time column), or whose time column disagrees with its own record."""
+    recorded, implied = dataset_Ts(path, tr)
+    for what, ts in (("was collected with", recorded), ("has time steps of", implied)):
+        if ts is not None and not np.isclose(ts, workflow.Ts, rtol=1e-6, atol=0.0):
+            raise TrainError(
+                f"dataset {path} {what} Ts = {ts:g} s, the workflow has Ts = {workflow.Ts:g} s; "
+                "collect data with this workflow or train with the dataset's"
+            )
 
 
 def _frame_tr(frame: Any) -> Transitions:
@@ -386,10 +411,11 @@ def train(
     ``seed`` defaults to the workflow's ``seed``. Returns ``out``. Raises :class:`NmpcError`
     for an unusable dataset or an existing ``out`` without ``force``.
     """
-    check_output(out, force)
-    seed = workflow.seed if seed is None else int(seed)
+    check_output(out, force, kind="dir", inputs=[dataset_path])
+    seed = resolve_seed(workflow, seed)
     t0 = time.perf_counter()
     tr, sha, dropped = load_transitions(dataset_path)
+    check_dataset_fits(dataset_path, tr, workflow)
     box = joint_box(dataset_path)
     m_train, m_val = split_by_episode(tr, workflow.train.val_fraction, seed)
     tr_train, tr_val = tr.select(m_train), tr.select(m_val)
@@ -408,6 +434,7 @@ def train(
         "dataset": {
             "path": str(dataset_path),
             "sha256": sha,
+            "content_sha256": content_sha256(dataset_path),
             "rows": len(tr) + dropped,
             "dropped_nonfinite_rows": dropped,
             "train_rows": len(tr_train),

@@ -61,6 +61,7 @@ only.
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -72,7 +73,7 @@ import numpy as np
 from nmpc import NmpcError
 from nmpc.data.artefact import check_output
 from nmpc.data.types import Transitions
-from nmpc.workflows.schema import CollectConfig, Workflow
+from nmpc.workflows.schema import DATASET_ROW_BYTES, CollectConfig, Workflow, resolve_seed
 
 __all__ = ["CollectProgress", "ExcitationPolicy", "Supervisor", "collect", "collect_transitions"]
 
@@ -283,10 +284,7 @@ def _plant_params(workflow: Workflow) -> dict[str, float]:
 
 
 def _resolve_seed(workflow: Workflow, seed: int | None) -> int:
-    s = workflow.seed if seed is None else seed
-    if not isinstance(s, (int, np.integer)) or isinstance(s, bool) or s < 0:
-        raise NmpcError(f"seed must be a non-negative integer, got {s!r}")
-    return int(s)
+    return resolve_seed(workflow, seed)
 
 
 _WORKER: dict[str, Any] = {}
@@ -410,6 +408,33 @@ def _rich_progress(total_episodes: int) -> tuple[Any, Callable[[CollectProgress]
     return bar, update
 
 
+_COPIES = 4  # the rows exist as episode arrays, one batch, a frame and an Arrow table
+
+
+def dataset_estimate(cfg: CollectConfig) -> tuple[int, int]:
+    """(rows, bytes of memory) a collection with ``cfg`` needs at its peak."""
+    rows = cfg.episodes * cfg.steps_per_episode
+    return rows, rows * DATASET_ROW_BYTES * _COPIES
+
+
+def _available_memory() -> int | None:
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(cfg: CollectConfig, available: int | None = None) -> None:
+    """Refuse, before any simulation, a collection whose rows would not fit in memory."""
+    rows, need = dataset_estimate(cfg)
+    have = _available_memory() if available is None else available
+    if have is not None and need > have:
+        raise NmpcError(
+            f"collect: {rows} rows (collect.episodes x collect.steps_per_episode) need about "
+            f"{need / 1e9:.2f} GB of memory, {have / 1e9:.2f} GB are available"
+        )
+
+
 def collect(
     workflow: Workflow,
     out: str | Path,
@@ -448,7 +473,8 @@ def collect(
     from nmpc.data.dataset import write_dataset
 
     seed = _resolve_seed(workflow, seed)
-    check_output(out, force)
+    check_output(out, force, kind="file")
+    check_memory(workflow.collect)
     bar = None
     if progress is None and not quiet:
         bar, progress = _rich_progress(workflow.collect.episodes)

@@ -53,6 +53,8 @@ __all__ = [
     "Dataset",
     "DatasetError",
     "arrow_schema",
+    "check_values",
+    "LIMITS",
     "data_section_sha256",
     "frame_to_transitions",
     "read_dataset",
@@ -84,6 +86,9 @@ UNITS: dict[str, str] = {c: u for c, _, u in _DECL}
 _DTYPES: dict[str, str] = {c: d for c, d, _ in _DECL}
 
 _PREFIX = "nmpc."
+LIMITS: dict[str, float] = {"t": 1e7, "q": 100.0, "dq": 1e4, "V": 1e3, "payload_mass": 1e3}
+"""Largest magnitude a dataset value may have, by column group (``q`` covers ``q1`` ..
+``q4`` and ``q1_next`` ..): far beyond any plant state, so only garbage is refused."""
 _COMPRESSION = "zstd"
 _COMPRESSION_LEVEL = 3
 _ROW_GROUP = 1 << 20
@@ -277,7 +282,12 @@ def _decode_meta(raw: dict[bytes, bytes] | None) -> dict[str, Any]:
         key = key[len(_PREFIX) :]
         text = v.decode("utf-8", "replace")
         if key in ("schema_version", "seed"):
-            out[key] = int(text)
+            try:
+                out[key] = int(text)
+            except ValueError:
+                raise DatasetError(
+                    f"metadata {_PREFIX}{key} must be an integer, got {text[:40]!r}"
+                ) from None
         elif key in ("fmu_sha256", "version", "created_utc"):
             out[key] = text
         else:
@@ -322,6 +332,30 @@ def data_section_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def _group(col: str) -> str:
+    return col.removesuffix("_next").rstrip("1234")
+
+
+def check_values(frame: pd.DataFrame, source: str = "dataset") -> None:
+    """Refuse absurd values: magnitudes beyond :data:`LIMITS`, negative indices or payloads.
+    (Non-finite rows are left to the reader: training drops them and says so.)"""
+    for c in COLUMNS:
+        v = frame[c].to_numpy()
+        if c in ("episode", "k"):
+            if v.size and v.min() < 0:
+                raise DatasetError(f"{source}: column {c!r} has negative values")
+            continue
+        limit = LIMITS[_group(c)]
+        finite = v[np.isfinite(v)]
+        if finite.size and np.abs(finite).max() > limit:
+            raise DatasetError(
+                f"{source}: column {c!r} has a value of {np.abs(finite).max():.3g}, "
+                f"beyond the plausible limit {limit:g}"
+            )
+        if c == "payload_mass" and finite.size and finite.min() < 0:
+            raise DatasetError(f"{source}: column 'payload_mass' has negative values")
+
+
 def read_dataset(path: str | Path) -> Dataset:
     """Read and validate a dataset written by :func:`write_dataset`.
 
@@ -347,6 +381,7 @@ def read_dataset(path: str | Path) -> Dataset:
         if field.type != want:
             raise DatasetError(f"{p}: column {field.name!r} is {field.type}, expected {want}")
     frame = table.replace_schema_metadata(None).to_pandas()
+    check_values(frame, str(p))
     return Dataset(
         frame=frame, metadata=meta, sha256=sha256_file(p), data_sha256=data_section_sha256(p)
     )

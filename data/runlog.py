@@ -70,6 +70,7 @@ __all__ = [
     "RunWriter",
     "StateLog",
     "partial_path",
+    "check_partial",
     "read_run",
 ]
 
@@ -198,6 +199,16 @@ def partial_path(path: str | Path) -> Path:
     return p.with_name(f"{stem}.partial.mcap")
 
 
+def check_partial(path: str | Path, force: bool) -> Path:
+    """Refuse to start over a ``NAME.partial.mcap`` left by an interrupted run without ``force``."""
+    part = partial_path(path)
+    if (part.exists() or part.is_symlink()) and not force:
+        raise ArtefactError(
+            f"{part} exists (left by an interrupted run); keep it elsewhere or pass --force to overwrite it"
+        )
+    return part
+
+
 def _ns(t: float) -> int:
     if not np.isfinite(t) or t < 0:
         raise RunLogError(f"log time must be finite and >= 0 s, got {t}")
@@ -296,8 +307,8 @@ class RunWriter:
 
         if not flush_every_s > 0:
             raise RunLogError(f"flush_every_s must be > 0, got {flush_every_s}")
-        self.path = check_output(path, force)
-        self.partial = partial_path(self.path)
+        self.path = check_output(path, force, kind="file")
+        self.partial = check_partial(self.path, force)
         self.metadata = _meta_strings(metadata)
         if scene is None:
             try:
@@ -312,7 +323,13 @@ class RunWriter:
         self._t_end_ns = 0
         self._closed = False
         try:
-            self._file = open(self.partial, "wb")  # noqa: SIM115 -- owned by the writer, closed in close()/abort()
+            # exclusive create without force: a second writer of the same log is refused
+            self._file = open(self.partial, "wb" if force else "xb")  # noqa: SIM115 -- owned by the writer, closed in close()/abort()
+        except FileExistsError:
+            raise ArtefactError(
+                f"{self.partial} exists (another run is writing it, or one was interrupted); "
+                "pass --force to overwrite it"
+            ) from None
         except OSError as err:
             raise ArtefactError(f"cannot write {self.partial}: {err.strerror}") from None
         self._w = Writer(self._file, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
@@ -798,9 +815,26 @@ def read_run(path: str | Path) -> RunLog:
         workflow = json.loads(metadata["workflow"]) if metadata.get("workflow") else {}
     except json.JSONDecodeError:
         raise RunLogError(f"{p}: metadata 'workflow' is not valid JSON") from None
+    if not isinstance(workflow, dict):
+        raise RunLogError(f"{p}: metadata 'workflow' is not a JSON object")
     end = meta.get(_END_NAME, {})
     status = "truncated" if not footer else end.get("status", "truncated")
 
+    try:
+        return _build_log(p, msgs, metadata, workflow, status, end)
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
+        what = f"missing field {err}" if isinstance(err, KeyError) else " ".join(str(err).split())
+        raise RunLogError(f"{p}: messages do not have the run-log fields ({what[:120]})") from None
+
+
+def _build_log(
+    p: Path,
+    msgs: dict[str, list[dict]],
+    metadata: dict[str, str],
+    workflow: Any,
+    status: str,
+    end: dict[str, str],
+) -> RunLog:
     s, c, r = msgs["/plant/state"], msgs["/control"], msgs["/reference"]
     cl, me = msgs["/clearance"], msgs["/model/error"]
     n_obs = max((len(x["per_obstacle_m"]) for x in cl), default=0)

@@ -259,7 +259,7 @@ def build_fmu(out_dir: str | Path | None = None, force: bool = False) -> Path:
     else:
         from nmpc.data.artefact import check_output
 
-        dest = check_output(Path(out_dir) / FMU_NAME, force)
+        dest = check_output(Path(out_dir) / FMU_NAME, force, kind="file")
     _write_fmu(dest, digest)
     return dest
 

@@ -82,7 +82,7 @@ def make_report(
     n_figs = len(figure_plan(logs))
 
     with (
-        atomic_dir(out, force=force) as tmp,
+        atomic_dir(out, force=force, inputs=[r.path for r in logs]) as tmp,
         StageBar(
             "report",
             n_figs,

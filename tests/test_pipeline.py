@@ -16,6 +16,7 @@ import nmpc.data.collect as collect_mod
 import nmpc.data.runlog as runlog_mod
 import nmpc.plant_fmu.build as build_mod
 import nmpc.report as report_mod
+import nmpc.workflows.pipeline as pipeline_mod
 from nmpc.cli.main import app
 from nmpc.data.artefact import atomic_dir, atomic_path
 from nmpc.workflows import load_workflow
@@ -48,6 +49,7 @@ class Fakes:
         mp.setattr(report_mod, "make_report", self.report)
         mp.setattr(runlog_mod, "read_run", lambda p: Path(p).read_text())
         mp.setattr(report_mod, "compute_metrics", lambda log: json.loads(log))
+        mp.setattr(pipeline_mod, "content_sha256", lambda p: f"content of {Path(p).name}")
 
     def collect(self, wf, out, seed=None, force=False, quiet=False):
         self.calls.append("collect")

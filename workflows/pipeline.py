@@ -2,11 +2,18 @@
 
 Every artefact is addressed by a content key: the sha256 of the config
 sections it depends on and of the keys of its inputs. An artefact whose keyed
-file already exists is up to date and reused (stage writes are atomic, so a
-file under its final name is always complete); a changed config section
+file already exists, is recorded in the manifest under that key and still has
+the recorded sha256 is up to date and reused; one whose bytes changed since
+(cut, edited, damaged) is re-run, and the log says so. A changed config section
 re-runs exactly the stages downstream of it. ``manifest.json`` in the output
-directory lists every artefact with its key, inputs, file hash and timing, and
-which stages ran in the last invocation.
+directory lists every artefact with its key, inputs, file sha256, timing-independent
+content hash (:func:`nmpc.data.content.content_sha256`: equal for two runs with the
+same seed) and timing, and which stages ran in the last invocation.
+
+One pipeline at a time writes an output directory: a second run on the same
+``--out`` is refused at once with a one-line error (the lock is
+``.nmpc.lock`` in the directory, an OS file lock released when the process
+ends, however it ends). Every path written is checked to lie inside ``--out``.
 
 Layout under ``--out``::
 
@@ -25,8 +32,16 @@ from typing import Any
 
 from nmpc import NmpcError, __version__
 from nmpc.controller.kinds import KINDS, controller_kind
-from nmpc.data.artefact import atomic_path, ensure_dir, sha256_dir, sha256_file
-from nmpc.workflows.schema import Workflow, section_hash
+from nmpc.data.artefact import (
+    atomic_path,
+    check_under,
+    output_lock,
+    safe_name,
+    sha256_dir,
+    sha256_file,
+)
+from nmpc.data.content import content_sha256
+from nmpc.workflows.schema import Workflow, resolve_seed, section_hash
 
 __all__ = [
     "STAGES",
@@ -62,6 +77,7 @@ class PipelineResult:
     manifest_path: Path
     ran: list[str] = field(default_factory=list)
     reused: list[str] = field(default_factory=list)
+    damaged: list[str] = field(default_factory=list)
     checks: list[CheckResult] = field(default_factory=list)
     wall_s: float = 0.0
 
@@ -75,6 +91,7 @@ class PipelineResult:
             "manifest": str(self.manifest_path),
             "ran": self.ran,
             "reused": self.reused,
+            "damaged": self.damaged,
             "wall_s": self.wall_s,
             "checks": [c.__dict__ for c in self.checks],
             "passed": not self.failed_checks,
@@ -120,9 +137,10 @@ def _load_manifest(path: Path) -> dict[str, Any]:
     if not path.is_file():
         return {}
     try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return {}  # an unreadable manifest only costs re-validation, artefacts are keyed by name
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return {}  # an unreadable manifest only costs re-running the stages
+    return doc if isinstance(doc, dict) and isinstance(doc.get("artefacts", {}), dict) else {}
 
 
 def _write_manifest(path: Path, manifest: dict[str, Any]) -> None:
@@ -178,33 +196,59 @@ class _Ctx:
     only: set[str]
     log: Callable[[str], None]
 
+    def intact(self, name: str, path: Path) -> bool | None:
+        """Whether ``path`` still has the sha256 the manifest recorded for ``name``
+        (None: nothing recorded under the current key, or no file)."""
+        rec = self.manifest.get("artefacts", {}).get(name, {})
+        if not path.exists() or rec.get("key") != self.keys[name] or "sha256" not in rec:
+            return None
+        try:
+            digest = sha256_dir(path) if path.is_dir() else sha256_file(path)
+        except OSError:
+            return False
+        return bool(digest == rec["sha256"])
+
     def run_or_reuse(
         self, name: str, stage: str, path: Path, inputs: list[str], make: Callable[[], Path]
     ) -> Path:
         key = self.keys[name]
+        check_under(self.out, path)
         arts = self.manifest.setdefault("artefacts", {})
-        up_to_date = path.exists() and arts.get(name, {}).get("key") == key
+        state = self.intact(name, path)
         if stage not in self.only:
             if not path.exists():
                 raise NmpcError(
                     f"--only skips {stage}, but its artefact {path.name} does not exist yet; run it first"
                 )
+            if state is False:
+                raise NmpcError(
+                    f"--only skips {stage}, but its artefact {path.name} changed since it was "
+                    "written (sha256 differs from the manifest); run that stage again"
+                )
             self.result.reused.append(name)
             return path
-        if up_to_date and not self.force:
+        if state is True and not self.force:
             self.result.reused.append(name)
             self.log(f"[dim]up to date[/dim] {name} -> {path}")
             return path
+        if state is False:
+            self.result.damaged.append(name)
+            self.log(
+                f"[yellow]damaged[/yellow] {name}: {path} differs from the sha256 in the manifest; re-running"
+            )
         self.log(f"[bold]running[/bold] {name}")
         t0 = time.perf_counter()
+        arts.pop(name, None)  # nothing is up to date until the stage has finished
         produced = make()
         wall = time.perf_counter() - t0
+        check_under(self.out, produced)
         digest = sha256_dir(produced) if produced.is_dir() else sha256_file(produced)
         arts[name] = {
             "stage": stage,
             "key": key,
             "path": str(produced.relative_to(self.out)),
             "sha256": digest,
+            "content_sha256": content_sha256(produced),
             "inputs": inputs,
             "wall_s": round(wall, 3),
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -228,14 +272,8 @@ def run_pipeline(
 
     ``only`` restricts the stages that may run; the artefacts of the others
     must exist already. ``force`` re-runs the selected stages even when up to date.
+    Raises :class:`NmpcError` when another pipeline holds ``out``.
     """
-    from nmpc.controller.closed_loop import simulate
-    from nmpc.controller.train import train
-    from nmpc.data.collect import collect
-    from nmpc.data.runlog import read_run
-    from nmpc.plant_fmu.build import ensure_fmu
-    from nmpc.report import compute_metrics, make_report
-
     t_start = time.perf_counter()
     only_set = set(only) if only else set(STAGES)
     unknown = only_set - set(STAGES)
@@ -245,8 +283,31 @@ def run_pipeline(
         )
     for ctrl in wf.simulate.controllers:
         controller_kind(ctrl)  # the schema checks too; a one-line error either way
-    out_dir = ensure_dir(out)
-    seed = wf.seed if seed is None else seed
+        safe_name(ctrl, "controller name")
+    for scen in wf.simulate.scenarios:
+        safe_name(scen, "scenario name")
+    seed = resolve_seed(wf, seed)
+    with output_lock(out) as out_dir:
+        return _run_locked(wf, out_dir, only_set, force, seed, quiet, log, t_start)
+
+
+def _run_locked(
+    wf: Workflow,
+    out_dir: Path,
+    only_set: set[str],
+    force: bool,
+    seed: int,
+    quiet: bool,
+    log: Callable[[str], None] | None,
+    t_start: float,
+) -> PipelineResult:
+    from nmpc.controller.closed_loop import simulate
+    from nmpc.controller.train import train
+    from nmpc.data.collect import collect
+    from nmpc.data.runlog import read_run
+    from nmpc.plant_fmu.build import ensure_fmu
+    from nmpc.report import compute_metrics, make_report
+
     fmu = ensure_fmu()
     fmu_sha = sha256_file(fmu)
     keys = artefact_keys(wf, fmu_sha, seed)

@@ -17,7 +17,7 @@ import json
 import math
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import tomllib
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -48,6 +48,8 @@ __all__ = [
     "builtin_workflow",
     "builtin_workflow_names",
     "section_hash",
+    "resolve_seed",
+    "MAX_SEED",
 ]
 
 
@@ -56,7 +58,40 @@ class WorkflowError(NmpcError):
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # every float of every section must be finite: TOML's nan/inf are rejected here
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+MAX_SEED = 2**32 - 1
+"""Largest seed (numpy, torch and the FMU all take it)."""
+MAX_DATASET_ROWS = 2_000_000
+"""Largest dataset ``[collect]`` may ask for (episodes x steps_per_episode)."""
+DATASET_ROW_BYTES = 8 * 30
+"""Bytes per dataset row in memory (30 int64/float64 columns)."""
+MAX_STEPS = 100_000
+"""Largest number of control steps of one scenario (duration_s / Ts)."""
+MAX_SUBSTEPS = 10_000
+"""Largest number of logged plant samples per control step (Ts x log_rate_hz)."""
+MAX_HIDDEN_WIDTH = 1024
+MAX_HIDDEN_LAYERS = 8
+_DEG = {"ge": -360.0, "le": 360.0}
+_Deg4 = tuple[
+    Annotated[float, Field(**_DEG)],
+    Annotated[float, Field(**_DEG)],
+    Annotated[float, Field(**_DEG)],
+    Annotated[float, Field(**_DEG)],
+]
+_Coord = Annotated[float, Field(ge=-100.0, le=100.0)]
+_Point = tuple[_Coord, _Coord, _Coord]
+
+
+def _check_name(v: str, what: str) -> str:
+    from nmpc.data.artefact import ArtefactError, safe_name
+
+    try:
+        return safe_name(v, what)
+    except ArtefactError as err:
+        raise ValueError(str(err)) from None
 
 
 _FMU_PARAMS = {
@@ -78,24 +113,24 @@ class PlantConfig(_Section):
     table (``plant_fmu/model.h``); this class adds the admissible ranges."""
 
     payload_mass: float = _fmu_field("payload_mass", ge=0.0, le=100.0)
-    m2: float = _fmu_field("m2", gt=0.0)
-    m3: float = _fmu_field("m3", gt=0.0)
-    m4: float = _fmu_field("m4", gt=0.0)
-    l2: float = _fmu_field("l2", gt=0.0)
-    l3: float = _fmu_field("l3", gt=0.0)
-    l4: float = _fmu_field("l4", gt=0.0)
-    I1: float = _fmu_field("I1", ge=0.0)
-    Ra: float = _fmu_field("Ra", gt=0.0)
-    KT: float = _fmu_field("KT", gt=0.0)
-    KE: float = _fmu_field("KE", gt=0.0)
-    Jm: float = _fmu_field("Jm", ge=0.0)
-    Bm: float = _fmu_field("Bm", ge=0.0)
+    m2: float = _fmu_field("m2", gt=0.0, le=1e4)
+    m3: float = _fmu_field("m3", gt=0.0, le=1e4)
+    m4: float = _fmu_field("m4", gt=0.0, le=1e4)
+    l2: float = _fmu_field("l2", gt=0.0, le=10.0)
+    l3: float = _fmu_field("l3", gt=0.0, le=10.0)
+    l4: float = _fmu_field("l4", gt=0.0, le=10.0)
+    I1: float = _fmu_field("I1", ge=0.0, le=1e4)
+    Ra: float = _fmu_field("Ra", gt=0.0, le=1e4)
+    KT: float = _fmu_field("KT", gt=0.0, le=1e3)
+    KE: float = _fmu_field("KE", gt=0.0, le=1e3)
+    Jm: float = _fmu_field("Jm", ge=0.0, le=10.0)
+    Bm: float = _fmu_field("Bm", ge=0.0, le=1e3)
     r: float = _fmu_field("r", gt=0.0, le=1.0)
-    Dv: float = _fmu_field("Dv", ge=0.0)
-    Dd: float = _fmu_field("Dd", ge=0.0)
-    friction_eps: float = _fmu_field("friction_eps", gt=0.0)
-    V_max: float = _fmu_field("V_max", gt=0.0)
-    g: float = _fmu_field("g", ge=0.0)
+    Dv: float = _fmu_field("Dv", ge=0.0, le=1e4)
+    Dd: float = _fmu_field("Dd", ge=0.0, le=1e4)
+    friction_eps: float = _fmu_field("friction_eps", gt=0.0, le=1e3)
+    V_max: float = _fmu_field("V_max", gt=0.0, le=1e3)
+    g: float = _fmu_field("g", ge=0.0, le=100.0)
     solver_step: float = _fmu_field("solver_step", gt=0.0, le=0.01)
 
     def fmu_parameters(self) -> dict[str, float]:
@@ -109,25 +144,31 @@ class CollectConfig(_Section):
     The collection's seed is the workflow's ``seed`` (or ``--seed``).
     """
 
-    episodes: int = Field(40, ge=1, description="number of episodes [-]")
-    steps_per_episode: int = Field(250, ge=2, description="sampling steps per episode [-]")
-    q_low_deg: tuple[float, float, float, float] = Field(
+    episodes: int = Field(40, ge=1, le=100_000, description="number of episodes [-]")
+    steps_per_episode: int = Field(
+        250, ge=2, le=1_000_000, description="sampling steps per episode [-]"
+    )
+    q_low_deg: _Deg4 = Field(
         (-60.0, -20.0, -160.0, -140.0), description="lower edge of the safe joint box [deg]"
     )
-    q_high_deg: tuple[float, float, float, float] = Field(
+    q_high_deg: _Deg4 = Field(
         (60.0, 130.0, 10.0, 70.0), description="upper edge of the safe joint box [deg]"
     )
     edge_margin_deg: float = Field(
         10.0,
         ge=0.0,
+        le=180.0,
         description="inner margin of the box: start postures and targets stay inside it [deg]",
     )
-    dq_max_deg_s: float = Field(350.0, gt=0.0, description="supervisor speed limit [deg/s]")
+    dq_max_deg_s: float = Field(350.0, gt=0.0, le=1e5, description="supervisor speed limit [deg/s]")
     step_amplitude_V: float = Field(
-        6.0, ge=0.0, description="amplitude of the pseudo-random voltage steps at full activity [V]"
+        6.0,
+        ge=0.0,
+        le=1e3,
+        description="amplitude of the pseudo-random voltage steps at full activity [V]",
     )
     amplitude_hold_steps: float = Field(
-        12.0, ge=1.0, description="mean number of steps the activity level is held [steps]"
+        12.0, ge=1.0, le=1e6, description="mean number of steps the activity level is held [steps]"
     )
     hold_probability: float = Field(
         0.3, ge=0.0, le=1.0, description="probability that a random step keeps its last value [-]"
@@ -135,16 +176,24 @@ class CollectConfig(_Section):
     target_walk_deg: float = Field(
         8.0,
         ge=0.0,
+        le=360.0,
         description="std of the per-step random walk of joint targets at full activity [deg]",
     )
     target_gain_V_per_rad: float = Field(
-        3.0, ge=0.0, description="proportional gain towards the walking target [V/rad]"
+        3.0, ge=0.0, le=1e4, description="proportional gain towards the walking target [V/rad]"
     )
     random_payload: bool = Field(False, description="draw a payload per episode")
-    payload_max_kg: float = Field(20.0, ge=0.0, description="max random payload [kg]")
+    payload_max_kg: float = Field(20.0, ge=0.0, le=100.0, description="max random payload [kg]")
 
     @model_validator(mode="after")
     def _box(self) -> CollectConfig:
+        rows = self.episodes * self.steps_per_episode
+        if rows > MAX_DATASET_ROWS:
+            raise ValueError(
+                f"episodes * steps_per_episode = {rows} rows "
+                f"(about {rows * DATASET_ROW_BYTES / 1e9:.1f} GB) exceeds the limit of "
+                f"{MAX_DATASET_ROWS} rows"
+            )
         for i, (lo, hi) in enumerate(zip(self.q_low_deg, self.q_high_deg, strict=True), start=1):
             if hi - lo <= 2.0 * self.edge_margin_deg:
                 raise ValueError(
@@ -166,6 +215,10 @@ class ModelConfig(_Section):
     def _positive(cls, v: tuple[int, ...]) -> tuple[int, ...]:
         if len(v) == 0 or any(w < 1 for w in v):
             raise ValueError("hidden widths must be a non-empty list of positive integers")
+        if len(v) > MAX_HIDDEN_LAYERS:
+            raise ValueError(f"at most {MAX_HIDDEN_LAYERS} hidden layers, got {len(v)}")
+        if max(v) > MAX_HIDDEN_WIDTH:
+            raise ValueError(f"hidden widths must be at most {MAX_HIDDEN_WIDTH}, got {max(v)}")
         return v
 
 
@@ -173,43 +226,57 @@ class TrainConfig(_Section):
     """Offline training (``nmpc train``); the seed is the workflow's ``seed`` (or ``--seed``)."""
 
     optimizer: Literal["lm", "adam", "lbfgs"] = "lm"
-    max_epochs: int = Field(200, ge=1)
-    patience: int = Field(15, ge=1, description="early-stopping patience [epochs]")
+    max_epochs: int = Field(200, ge=1, le=100_000)
+    patience: int = Field(15, ge=1, le=100_000, description="early-stopping patience [epochs]")
     val_fraction: float = Field(0.2, gt=0.0, lt=1.0, description="episodes held out [-]")
-    learning_rate: float = Field(1e-2, gt=0.0, description="Adam/L-BFGS step size [-]")
-    batch_size: int = Field(1024, ge=1, description="Adam mini-batch size [-]")
-    lm_mu: float = Field(1e-3, gt=0.0, description="initial Levenberg-Marquardt damping [-]")
+    learning_rate: float = Field(1e-2, gt=0.0, le=1e3, description="Adam/L-BFGS step size [-]")
+    batch_size: int = Field(1024, ge=1, le=MAX_DATASET_ROWS, description="Adam mini-batch size [-]")
+    lm_mu: float = Field(
+        1e-3, gt=0.0, le=1e10, description="initial Levenberg-Marquardt damping [-]"
+    )
 
 
 class OnlineConfig(_Section):
     """Online learning during control (``neuro`` controller)."""
 
     enabled: bool = True
-    learning_rate: float = Field(0.05, gt=0.0, description="gradient step size [-]")
-    window: int = Field(40, ge=1, description="newest samples in the sliding window [-]")
-    steps_per_update: int = Field(3, ge=0, description="gradient steps per control step [-]")
-    replay: int = Field(0, ge=0, description="offline samples mixed into each update [-]")
+    learning_rate: float = Field(0.05, gt=0.0, le=1e3, description="gradient step size [-]")
+    window: int = Field(
+        40, ge=1, le=100_000, description="newest samples in the sliding window [-]"
+    )
+    steps_per_update: int = Field(
+        3, ge=0, le=1000, description="gradient steps per control step [-]"
+    )
+    replay: int = Field(
+        0, ge=0, le=100_000, description="offline samples mixed into each update [-]"
+    )
     guard: bool = Field(True, description="reject an update that worsens the window loss")
     method: Literal["gd", "lm"] = Field(
         "gd", description="gradient descent or damped Gauss-Newton steps"
     )
-    damping: float = Field(1e-2, gt=0.0, description="Gauss-Newton damping per sample ('lm') [-]")
+    damping: float = Field(
+        1e-2, gt=0.0, le=1e10, description="Gauss-Newton damping per sample ('lm') [-]"
+    )
     layers: Literal["all", "output", "bias"] = Field(
         "all", description="train every layer, only the linear output layer, or only its bias"
     )
     guard_tolerance: float = Field(
-        0.0, ge=0.0, description="relative growth of the window loss the guard still accepts [-]"
+        0.0,
+        ge=0.0,
+        le=1e6,
+        description="relative growth of the window loss the guard still accepts [-]",
     )
     change_factor: float = Field(
         10.0,
         ge=0.0,
+        le=1e6,
         description="change detected when the newest one-step error exceeds this times the window's level (0: off) [-]",
     )
     change_min_deg: float = Field(
-        2.0, ge=0.0, description="smallest one-step error that counts as a change [deg]"
+        2.0, ge=0.0, le=360.0, description="smallest one-step error that counts as a change [deg]"
     )
     change_boost_updates: int = Field(
-        10, ge=0, description="updates with the change step rule after a change [-]"
+        10, ge=0, le=1_000_000, description="updates with the change step rule after a change [-]"
     )
     change_method: Literal["gd", "lm"] = Field(
         "lm", description="step rule during the boost after a change"
@@ -217,50 +284,58 @@ class OnlineConfig(_Section):
     change_layers: Literal["all", "output", "bias"] = Field(
         "output", description="layers trained during the boost"
     )
-    change_learning_rate: float = Field(1.0, gt=0.0, description="step size during the boost [-]")
+    change_learning_rate: float = Field(
+        1.0, gt=0.0, le=1e3, description="step size during the boost [-]"
+    )
 
 
 class ControllerConfig(_Section):
     """NMPC (paper eq. 10-13)."""
 
-    Np: int = Field(5, ge=1, description="prediction horizon [steps]")
-    Nc: int = Field(1, ge=1, description="control horizon [steps]")
-    Q: float = Field(1.0, ge=0.0, description="tracking weight [-]")
-    R: float = Field(0.1, ge=0.0, description="obstacle weight [-]")
-    DP_min: float = 0.0
-    DP_max: float = Field(2.4, description="tracking normalisation range max [m]")
-    DO_min: float = 0.0
-    DO_max: float = Field(1.2, description="obstacle normalisation range max [m]")
-    smooth_delta: float = Field(1e-4, ge=0.0, description="smooth-norm delta in D_P [m]")
+    Np: int = Field(5, ge=1, le=100, description="prediction horizon [steps]")
+    Nc: int = Field(1, ge=1, le=100, description="control horizon [steps]")
+    Q: float = Field(1.0, ge=0.0, le=1e9, description="tracking weight [-]")
+    R: float = Field(0.1, ge=0.0, le=1e9, description="obstacle weight [-]")
+    DP_min: float = Field(0.0, ge=-1e3, le=1e3, description="tracking normalisation range min [m]")
+    DP_max: float = Field(2.4, ge=-1e3, le=1e3, description="tracking normalisation range max [m]")
+    DO_min: float = Field(0.0, ge=-1e3, le=1e3, description="obstacle normalisation range min [m]")
+    DO_max: float = Field(1.2, ge=-1e3, le=1e3, description="obstacle normalisation range max [m]")
+    smooth_delta: float = Field(1e-4, ge=0.0, le=1.0, description="smooth-norm delta in D_P [m]")
     softmin_sharpness: float = Field(
-        200.0, gt=0.0, description="sharpness kappa of the smooth min in the D_O cost [1/m]"
+        200.0, gt=0.0, le=1e6, description="sharpness kappa of the smooth min in the D_O cost [1/m]"
     )
-    link_radius: float = Field(0.025, ge=0.0, description="capsule radius of the links [m]")
+    link_radius: float = Field(0.025, ge=0.0, le=1.0, description="capsule radius of the links [m]")
     hard_clearance: bool = Field(True, description="enforce D_O >= min_clearance")
-    min_clearance: float = Field(0.02, ge=0.0, description="hard clearance bound [m]")
-    V_max: float = Field(24.0, gt=0.0, description="input bound eq. 12 [V]")
-    q_min_deg: tuple[float, float, float, float] | None = Field(
+    min_clearance: float = Field(0.02, ge=0.0, le=1.0, description="hard clearance bound [m]")
+    V_max: float = Field(24.0, gt=0.0, le=1e3, description="input bound eq. 12 [V]")
+    q_min_deg: _Deg4 | None = Field(
         None,
         description="lower joint-position bound on the predictions (eq. 9) [deg]; None: unbounded",
     )
-    q_max_deg: tuple[float, float, float, float] | None = Field(
+    q_max_deg: _Deg4 | None = Field(
         None,
         description="upper joint-position bound on the predictions (eq. 9) [deg]; None: unbounded",
     )
-    dq_max_deg_s: float = Field(400.0, gt=0.0, description="velocity bound eq. 13 [deg/s]")
+    dq_max_deg_s: float = Field(400.0, gt=0.0, le=1e5, description="velocity bound eq. 13 [deg/s]")
     tube_gain: float = Field(
         0.0,
         ge=0.0,
+        le=1e3,
         description="safety tube: extra clearance per metre of the recent one-step prediction "
         "error of the link points (0: off) [-]",
     )
     tube_window: int = Field(
-        10, ge=1, description="control steps over which the recent prediction error is the max [-]"
+        10,
+        ge=1,
+        le=10_000,
+        description="control steps over which the recent prediction error is the max [-]",
     )
-    tube_max_m: float = Field(0.1, ge=0.0, description="largest extra clearance of the tube [m]")
+    tube_max_m: float = Field(
+        0.1, ge=0.0, le=1.0, description="largest extra clearance of the tube [m]"
+    )
     solver: Literal["sqp", "slsqp"] = Field("slsqp", description="scipy SLSQP or the dedicated SQP")
-    max_iter: int = Field(50, ge=1)
-    tol: float = Field(1e-8, gt=0.0)
+    max_iter: int = Field(50, ge=1, le=10_000)
+    tol: float = Field(1e-8, gt=0.0, le=1.0)
 
     @model_validator(mode="after")
     def _ranges(self) -> ControllerConfig:
@@ -284,30 +359,32 @@ class ControllerConfig(_Section):
 class PathConfig(_Section):
     """Reference path: a polyline through waypoints, traversed at constant speed."""
 
-    waypoints: tuple[tuple[float, float, float], ...] = Field(
+    waypoints: tuple[_Point, ...] = Field(
         ((0.5, -0.3, 0.5), (0.5, 0.3, 0.5), (0.5, 0.3, 0.1), (0.5, -0.3, 0.1)),
         description="polyline corners [m]",
     )
     closed: bool = Field(True, description="return to the first waypoint")
-    lap_time_s: float = Field(25.0, gt=0.0, description="time for one lap [s]")
+    lap_time_s: float = Field(25.0, gt=0.0, le=1e6, description="time for one lap [s]")
 
     @field_validator("waypoints")
     @classmethod
     def _two(cls, v: tuple) -> tuple:
         if len(v) < 2:
             raise ValueError("a path needs at least two waypoints")
+        if len(v) > 1000:
+            raise ValueError(f"a path has at most 1000 waypoints, got {len(v)}")
         return v
 
 
 class Obstacle(_Section):
-    center: tuple[float, float, float] = Field(description="sphere centre [m]")
-    radius: float = Field(gt=0.0, description="sphere radius [m]")
+    center: _Point = Field(description="sphere centre [m]")
+    radius: float = Field(gt=0.0, le=100.0, description="sphere radius [m]")
 
 
 class Event(_Section):
     """A change of plant parameters at time ``t`` (e.g. the 20 kg payload)."""
 
-    t: float = Field(ge=0.0, description="event time [s]")
+    t: float = Field(ge=0.0, le=1e6, description="event time [s]")
     set: dict[str, float] = Field(description="FMU parameter name -> new value")
 
     @field_validator("set")
@@ -321,27 +398,34 @@ class Event(_Section):
                 )
             if not math.isfinite(val):
                 raise ValueError(f"value of {k!r} must be finite")
+        try:  # the same ranges as under [plant]
+            PlantConfig.model_validate(v)
+        except ValidationError as err:
+            first = err.errors()[0]
+            raise ValueError(f"{first['loc'][0]}: {first['msg']}") from None
         return v
 
 
 class Scenario(_Section):
-    duration_s: float = Field(50.0, gt=0.0, description="simulated time [s]")
-    events: tuple[Event, ...] = ()
-    description: str = ""
+    duration_s: float = Field(50.0, gt=0.0, le=1e6, description="simulated time [s]")
+    events: tuple[Event, ...] = Field((), max_length=1000)
+    description: str = Field("", max_length=10_000)
 
 
 class SimulateConfig(_Section):
     """Closed-loop co-simulation (``nmpc simulate``)."""
 
-    log_rate_hz: float = Field(50.0, gt=0.0, description="plant logging rate [Hz]")
-    q0_deg: tuple[float, float, float, float] | None = Field(
+    log_rate_hz: float = Field(50.0, gt=0.0, le=10_000.0, description="plant logging rate [Hz]")
+    q0_deg: _Deg4 | None = Field(
         None, description="start posture [deg]; None: inverse kinematics onto the first waypoint"
     )
-    scenarios: tuple[str, ...] = Field(("nominal",), description="run by the pipeline")
-    controllers: tuple[str, ...] = Field(
-        ("neuro", "frozen", "oracle"), description="run by the pipeline"
+    scenarios: tuple[str, ...] = Field(
+        ("nominal",), max_length=100, description="run by the pipeline"
     )
-    warmup_s: float = Field(2.0, ge=0.0, description="excluded from error metrics [s]")
+    controllers: tuple[str, ...] = Field(
+        ("neuro", "frozen", "oracle"), max_length=100, description="run by the pipeline"
+    )
+    warmup_s: float = Field(2.0, ge=0.0, le=1e6, description="excluded from error metrics [s]")
 
     @field_validator("controllers")
     @classmethod
@@ -371,9 +455,9 @@ class ChecksConfig(_Section):
 class Workflow(_Section):
     """A whole workflow file."""
 
-    name: str = "workflow"
-    description: str = ""
-    seed: int = Field(0, ge=0, description="default seed of every stage")
+    name: str = Field("workflow", description="names the default output files")
+    description: str = Field("", max_length=10_000)
+    seed: int = Field(0, ge=0, le=MAX_SEED, description="default seed of every stage")
     Ts: float = Field(0.5, gt=0.0, le=10.0, description="sampling time [s]")
     plant: PlantConfig = PlantConfig()
     collect: CollectConfig = CollectConfig()
@@ -382,11 +466,25 @@ class Workflow(_Section):
     online: OnlineConfig = OnlineConfig()
     controller: ControllerConfig = ControllerConfig()
     path: PathConfig = PathConfig()
-    obstacles: tuple[Obstacle, ...] = ()
-    scenarios: dict[str, Scenario] = Field(default_factory=lambda: {"nominal": Scenario()})
+    obstacles: tuple[Obstacle, ...] = Field((), max_length=100)
+    scenarios: dict[str, Scenario] = Field(
+        default_factory=lambda: {"nominal": Scenario()}, max_length=100
+    )
     simulate: SimulateConfig = SimulateConfig()
     report: ReportConfig = ReportConfig()
     checks: ChecksConfig = ChecksConfig()
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        return _check_name(v, "name")
+
+    @field_validator("scenarios")
+    @classmethod
+    def _scenario_names(cls, v: dict[str, Scenario]) -> dict[str, Scenario]:
+        for k in v:
+            _check_name(k, "scenario name")
+        return v
 
     @model_validator(mode="before")
     @classmethod
@@ -410,6 +508,18 @@ class Workflow(_Section):
             )
         if self.plant.solver_step > self.Ts:
             raise ValueError("plant.solver_step must not exceed Ts")
+        sub = self.Ts * self.simulate.log_rate_hz
+        if sub > MAX_SUBSTEPS:
+            raise ValueError(
+                f"simulate.log_rate_hz * Ts = {sub:g} logged samples per step exceeds "
+                f"the limit of {MAX_SUBSTEPS}"
+            )
+        for name, sc in self.scenarios.items():
+            if sc.duration_s / self.Ts > MAX_STEPS:
+                raise ValueError(
+                    f"scenarios.{name}.duration_s / Ts = {sc.duration_s / self.Ts:g} steps "
+                    f"exceeds the limit of {MAX_STEPS}"
+                )
         for s in self.simulate.scenarios:
             if s not in self.scenarios:
                 raise ValueError(
@@ -443,6 +553,16 @@ class Workflow(_Section):
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+
+
+def resolve_seed(workflow: Workflow, seed: Any = None) -> int:
+    """``seed`` (the workflow's when None) as an int in [0, MAX_SEED]; a one-line error otherwise."""
+    import numpy as np
+
+    s = workflow.seed if seed is None else seed
+    if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or not 0 <= s <= MAX_SEED:
+        raise WorkflowError(f"seed must be an integer in [0, {MAX_SEED}], got {s!r}")
+    return int(s)
 
 
 def section_hash(*parts: Any) -> str:
@@ -498,17 +618,20 @@ def _resolve_raw(
         raise WorkflowError(f"{source}: extends: must be a workflow name or path")
     if depth > 8:
         raise WorkflowError(f"{source}: extends: chain too deep (a cycle?)")
+    if "\0" in base_ref:
+        raise WorkflowError(f"{source}: extends: must not contain a NUL character")
     candidate = (here / base_ref) if here is not None else Path(base_ref)
-    if candidate.is_file():
+    if here is not None and candidate.is_file():
         base = _read_toml(candidate, str(candidate))
         base = _resolve_raw(base, candidate.parent, str(candidate), depth + 1)
     else:
-        f = resources.files("nmpc.workflows").joinpath(f"{base_ref}.toml")
-        if not f.is_file():
+        # a built-in name: only the files actually shipped, never a path built from the value
+        if base_ref not in builtin_workflow_names():
             raise WorkflowError(
                 f"{source}: extends: no workflow {base_ref!r} "
                 f"(built-in: {', '.join(builtin_workflow_names())})"
             )
+        f = resources.files("nmpc.workflows").joinpath(f"{base_ref}.toml")
         base = _resolve_raw(_read_toml(f, f"workflows/{base_ref}.toml"), None, base_ref, depth + 1)
     return _merge(base, data)
 
@@ -520,6 +643,8 @@ def load_workflow(path: str | Path) -> Workflow:
     A file may start from another workflow with ``extends = "paper"`` (or a relative
     path) and override only what differs.
     """
+    if "\0" in str(path):
+        raise WorkflowError("workflow path must not contain a NUL character")
     p = Path(path)
     if not p.exists() and str(path) in builtin_workflow_names():
         return builtin_workflow(str(path))
@@ -536,10 +661,10 @@ def builtin_workflow_names() -> list[str]:
 
 def builtin_workflow(name: str = "paper") -> Workflow:
     """A workflow shipped with the package (``workflows/NAME.toml``)."""
-    f = resources.files("nmpc.workflows").joinpath(f"{name}.toml")
-    if not f.is_file():
+    if name not in builtin_workflow_names():
         raise WorkflowError(
             f"no built-in workflow {name!r} (available: {', '.join(builtin_workflow_names())})"
         )
+    f = resources.files("nmpc.workflows").joinpath(f"{name}.toml")
     source = f"workflows/{name}.toml"
     return parse_workflow(_resolve_raw(_read_toml(f, source), None, source), source=source)
