@@ -224,7 +224,7 @@ def inverse_kinematics(
     arm: Arm = Arm(),
     obstacles: Spheres | None = None,
     min_clearance_m: float = 0.0,
-    q_init: Sequence[float] | None = None,
+    q_init: Sequence[float] | np.ndarray | None = None,
     tol_m: float = 1e-7,
 ) -> np.ndarray:
     """A posture (4,) [rad] with the end-effector on ``target`` [m], closest to ``q_pref``.

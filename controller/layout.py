@@ -433,13 +433,16 @@ def random_layout(seed: int, rules: LayoutRules | None = None, base: Any = None)
         if got is None:
             continue
         (wps, closed, q0), spheres = got
+
+        def p3(v: Any) -> tuple[float, float, float]:
+            return (round(float(v[0]), 6), round(float(v[1]), 6), round(float(v[2]), 6))
+
+        qd = np.degrees(q0)
         return Layout(
-            waypoints=tuple(tuple(round(float(x), 6) for x in w) for w in wps),
+            waypoints=tuple(p3(w) for w in wps),
             closed=closed,
-            obstacles=tuple(
-                (tuple(round(float(x), 6) for x in c), round(float(r), 6)) for c, r in spheres
-            ),
-            q0_deg=tuple(float(x) for x in np.degrees(q0)),
+            obstacles=tuple((p3(c), round(float(r), 6)) for c, r in spheres),
+            q0_deg=(float(qd[0]), float(qd[1]), float(qd[2]), float(qd[3])),
             seed=int(seed),
             rules=rules,
         )
