@@ -21,6 +21,7 @@ and C-contiguous unless said otherwise:
 * weights ``wa`` (4 H, 13) first layer on ``[s, V, 1]`` and its transpose ``waT``,
   ``wo`` (4 n_out, H) output
   rows (row ``r`` reads the hidden block of joint ``r % 4``), ``bo`` (4 n_out,),
+  ``wl`` (4 n_out, 13) a linear term ``y += wl [s, V, 1]`` (zeros when the nets have none),
   ``A`` (8, 8), ``B`` (8, 4 n_out): the state update ``s' = A s + B y``; see
   :class:`~nmpc.controller.fastpred.FastPredictor`.
 * ``mode`` int64 (2,): ``[simple, vel]``; ``simple``: ``s' = [q + y, y]``;
@@ -59,7 +60,9 @@ def _take(work, off, n):
 
 
 @njit(cache=True)
-def rollout(q0, dq0, u, waT, wa, wo, bo, A, B, mode, Nc, Ts, Np, jac, q, dq, dq_du, ddq_du, work):
+def rollout(
+    q0, dq0, u, waT, wa, wo, bo, wl, A, B, mode, Nc, Ts, Np, jac, q, dq, dq_du, ddq_du, work
+):
     """Rollout from ``q0``, ``dq0`` (4,) [rad, rad/s] for the held inputs ``u`` (4 Nc,) [V]: fills ``q``,
     ``dq`` (Np, 4) and, with ``jac``, ``dq_du``, ``ddq_du`` (Np, 4, 4 Nc). ``waT`` is
     ``wa`` transposed (13, 4 H), contiguous; ``work``: see :func:`work_size`."""
@@ -110,11 +113,13 @@ def rollout(q0, dq0, u, waT, wa, wo, bo, A, B, mode, Nc, Ts, Np, jac, q, dq, dq_
             acc = 0.0
             for h in range(H):
                 acc += wo[oo, h] * a[b0 + h]
+            for k in range(13):
+                acc += wl[oo, k] * x[k]
             y[oo] = bo[oo] + acc
             if jac:
-                # d y / d [s, V_j] = sum_h wo (1 - a²) wa, then through T and d V_j / d u
+                # d y / d [s, V_j] = sum_h wo (1 - a²) wa + wl, then through T and d V_j / d u
                 for k in range(12):
-                    r[k] = 0.0
+                    r[k] = wl[oo, k]
                 for h in range(H):
                     w = wo[oo, h]
                     ch = c[b0 + h]
@@ -180,6 +185,7 @@ def evaluate(
     wa,
     wo,
     bo,
+    wl,
     A,
     B,
     mode,
@@ -213,7 +219,9 @@ def evaluate(
     f2, o = _take(work, o, 4 * Np * nu)
     dq_du = f1.reshape((Np, 4, nu))
     ddq_du = f2.reshape((Np, 4, nu))
-    rollout(q0, dq0, u, waT, wa, wo, bo, A, B, mode, Nc, Ts, Np, jac, q, dq, dq_du, ddq_du, work)
+    rollout(
+        q0, dq0, u, waT, wa, wo, bo, wl, A, B, mode, Nc, Ts, Np, jac, q, dq, dq_du, ddq_du, work
+    )
     f1, o = _take(work, o, 4 * Np)
     R = f1.reshape((Np, 4))
     f1, o = _take(work, o, 4 * Np)

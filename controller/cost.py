@@ -178,7 +178,7 @@ class NmpcCost:
         def evaluate(q0: np.ndarray, dq0: np.ndarray, ref: np.ndarray, u: np.ndarray, jac: bool):
             kp = predictor.kernel_params
             assert kp is not None  # checked when fused() was built; set_params keeps the shape
-            waT, wa, wo, bo, A, B, mode, _ = kp
+            waT, wa, wo, bo, A, B, mode, _, wl = kp
             Np = ref.shape[0]
             key = (Np, Nc, wa.shape[0], wo.shape[0])
             ws = cache.get(key)
@@ -206,6 +206,7 @@ class NmpcCost:
                 wa,
                 wo,
                 bo,
+                wl,
                 A,
                 B,
                 mode,

@@ -11,10 +11,18 @@ implements the ``Predictor`` protocol of ``docs/architecture.md``: a recursive
 batched per-sample parameter Jacobian that the Levenberg-Marquardt trainer and
 the online learner use.
 
-Input layout of net ``i`` (0-based joint index): ``[V_i, q1..q4, dq1..dq4]``
-(9 values, V in volts, q in rad, dq in rad/s). Output: ``q_i(k+1)`` [rad]
+Input layouts of net ``i`` (0-based joint index, :data:`INPUT_LAYOUTS`):
+``"paper"`` ``[V_i, q1..q4, dq1..dq4]`` (9 values: the net sees its own joint's
+voltage only) and ``"all_voltages"`` ``[V1..V4, q1..q4, dq1..dq4]`` (12 values:
+with a heavy payload the joints couple and ``q_i(k+1)`` depends on every
+voltage). V in volts, q in rad, dq in rad/s. Output: ``q_i(k+1)`` [rad]
 (or its increment ``q_i(k+1) - q_i(k)`` when ``increment``), followed by
 ``dq_i(k+1)`` [rad/s] (or its increment) when ``predict_velocity``.
+
+An optional linear term (``NetParams.linear``, normalised units) adds
+``c_i x`` to the outputs of net ``i``: the raw-regressor part of the recursive
+least-squares rule of :mod:`nmpc.controller.learner`. It is folded into the
+fast path (numpy and compiled) like the first layer.
 """
 
 from __future__ import annotations
@@ -27,7 +35,15 @@ import numpy as np
 
 from nmpc import NmpcError
 
-__all__ = ["N_JOINTS", "N_INPUTS", "INPUT_LAYOUT", "NetParams", "FastPredictor"]
+__all__ = [
+    "N_JOINTS",
+    "N_INPUTS",
+    "INPUT_LAYOUT",
+    "INPUT_LAYOUTS",
+    "input_layout",
+    "NetParams",
+    "FastPredictor",
+]
 
 _KERNELS: ModuleType | None | bool = False  # False: not looked up yet
 
@@ -51,9 +67,47 @@ def _kernels() -> ModuleType | None:
 
 
 N_JOINTS = 4
-N_INPUTS = 9
-INPUT_LAYOUT = ("V_i", "q1", "q2", "q3", "q4", "dq1", "dq2", "dq3", "dq4")
-"""Inputs of net ``i`` in order; ``V_i`` is the voltage of that net's own joint."""
+_STATE = ("q1", "q2", "q3", "q4", "dq1", "dq2", "dq3", "dq4")
+INPUT_LAYOUTS: dict[str, tuple[str, ...]] = {
+    "paper": ("V_i", *_STATE),
+    "all_voltages": ("V1", "V2", "V3", "V4", *_STATE),
+}
+"""Inputs of net ``i`` in order, per ``[model] inputs``; ``V_i`` is the voltage of that
+net's own joint."""
+INPUT_LAYOUT = INPUT_LAYOUTS["paper"]
+"""The paper's layout (the default)."""
+N_INPUTS = len(INPUT_LAYOUT)
+"""Inputs per net in the paper's layout."""
+
+
+def input_layout(name: str) -> tuple[str, ...]:
+    """The input names of the layout ``name`` (``"paper"`` or ``"all_voltages"``)."""
+    try:
+        return INPUT_LAYOUTS[name]
+    except KeyError:
+        raise NmpcError(
+            f"unknown input layout {name!r} (known: {', '.join(INPUT_LAYOUTS)})"
+        ) from None
+
+
+def _n_volt(inputs: str) -> int:
+    return 4 if inputs == "all_voltages" else 1
+
+
+def _fold_u(w: np.ndarray, inputs: str, d_scale: float) -> np.ndarray:
+    """Physical-input weights (4, R, n_in) of the layout ``inputs`` -> (4, R, 12) over
+    ``u[:12] = [q, d, V]`` (``dq = d * d_scale``): joint ``i``'s own voltage column for
+    the paper layout, all four for ``all_voltages``."""
+    nv = _n_volt(inputs)
+    out = np.zeros((w.shape[0], w.shape[1], 12))
+    out[:, :, 0:4] = w[:, :, nv : nv + 4]
+    out[:, :, 4:8] = w[:, :, nv + 4 : nv + 8] * d_scale
+    if nv == 4:
+        out[:, :, 8:12] = w[:, :, 0:4]
+    else:
+        for i in range(w.shape[0]):
+            out[i, :, 8 + i] = w[i, :, 0]
+    return out
 
 
 @dataclass(frozen=True)
@@ -65,8 +119,8 @@ class NetParams:
     weights : tuple of (4, out_l, in_l) arrays
         Layer weights; the last layer is linear, the others are followed by tanh.
     biases : tuple of (4, out_l) arrays
-    x_mean, x_std : (4, 9) arrays
-        Input normalisation of each net (physical units of :data:`INPUT_LAYOUT`).
+    x_mean, x_std : (4, n_in) arrays
+        Input normalisation of each net (physical units of the layout ``inputs``).
     y_mean, y_std : (4, n_out) arrays
         Target normalisation (rad for q, rad/s for dq).
     Ts : float
@@ -75,6 +129,11 @@ class NetParams:
         Targets are increments ``s(k+1) - s(k)``.
     predict_velocity : bool
         Each net has a second output ``dq_i(k+1)``.
+    layout : str
+        Input layout (``[model] inputs``), a key of :data:`INPUT_LAYOUTS`.
+    linear : (4, n_out, n_in) array or None
+        Extra linear map of the normalised inputs added to the normalised outputs
+        (not part of :meth:`flat`; None: no such term).
     """
 
     weights: tuple[np.ndarray, ...]
@@ -86,10 +145,17 @@ class NetParams:
     Ts: float
     increment: bool = True
     predict_velocity: bool = False
+    layout: str = "paper"
+    linear: np.ndarray | None = None
 
     @property
     def n_out(self) -> int:
         return 2 if self.predict_velocity else 1
+
+    @property
+    def n_in(self) -> int:
+        """Inputs per net."""
+        return len(input_layout(self.layout))
 
     @property
     def n_params(self) -> int:
@@ -123,13 +189,17 @@ class NetParams:
 
     # -- data in normalised units ---------------------------------------------
     def inputs(self, q: np.ndarray, dq: np.ndarray, V: np.ndarray) -> np.ndarray:
-        """Normalised inputs (4, N, 9) from physical (N, 4) arrays."""
+        """Normalised inputs (4, N, n_in) from physical (N, 4) arrays."""
         q, dq, V = (np.atleast_2d(np.asarray(a, dtype=np.float64)) for a in (q, dq, V))
         n = q.shape[0]
-        x = np.empty((N_JOINTS, n, N_INPUTS))
-        x[:, :, 0] = V.T
-        x[:, :, 1:5] = q[None]
-        x[:, :, 5:9] = dq[None]
+        nv = _n_volt(self.layout)
+        x = np.empty((N_JOINTS, n, nv + 8))
+        if nv == 4:
+            x[:, :, 0:4] = V[None]
+        else:
+            x[:, :, 0] = V.T
+        x[:, :, nv : nv + 4] = q[None]
+        x[:, :, nv + 4 : nv + 8] = dq[None]
         return (x - self.x_mean[:, None, :]) / self.x_std[:, None, :]
 
     def raw_targets(
@@ -152,7 +222,7 @@ class NetParams:
         return (t - self.y_mean[:, None, :]) / self.y_std[:, None, :]
 
     def forward(self, x: np.ndarray) -> np.ndarray:
-        """Normalised outputs (4, N, n_out) for normalised inputs ``x`` (4, N, 9)."""
+        """Normalised outputs (4, N, n_out) for normalised inputs ``x`` (4, N, n_in)."""
         return self._forward_acts(x)[0]
 
     def _forward_acts(self, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -165,7 +235,13 @@ class NetParams:
             if li < last:
                 a = np.tanh(a)
                 acts.append(a)
+        if self.linear is not None:
+            a = a + x @ self.linear.transpose(0, 2, 1)
         return a, acts
+
+    def features(self, x: np.ndarray) -> np.ndarray:
+        """Inputs (4, N, width) of the linear output layer (the last hidden activations)."""
+        return self._forward_acts(x)[1][-1]
 
     def jacobian(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Outputs (4, N, n_out) and their exact Jacobian (4, N, n_out, P) w.r.t. :meth:`flat`."""
@@ -265,18 +341,18 @@ class FastPredictor:
         """Use new weights (folds the normalisation again; a few microseconds)."""
         self._p = p
         nj = N_JOINTS
+        if p.x_mean.shape != (nj, p.n_in) or p.weights[0].shape[2] != p.n_in:
+            raise NmpcError(
+                f"weights do not fit the input layout {p.layout!r} ({p.n_in} inputs per net)"
+            )
         w1 = p.weights[0] / p.x_std[:, None, :]  # physical inputs
         b1 = p.biases[0] - np.einsum("ihk,ik->ih", w1, p.x_mean)
         h = w1.shape[1]
         vel = p.predict_velocity
         d_scale = 1.0 if vel else 1.0 / p.Ts  # d -> dq
         wa = np.zeros((nj * h, 13))
-        for i in range(nj):
-            rows = slice(i * h, (i + 1) * h)
-            wa[rows, 0:4] = w1[i, :, 1:5]
-            wa[rows, 4:8] = w1[i, :, 5:9] * d_scale
-            wa[rows, 8 + i] = w1[i, :, 0]
-            wa[rows, 12] = b1[i]
+        wa[:, :12] = _fold_u(w1, p.layout, d_scale).reshape(nj * h, 12)
+        wa[:, 12] = b1.reshape(-1)
         self._wa = wa
         self._hidden = [
             (_block_diag(w), b.reshape(-1))
@@ -294,6 +370,22 @@ class FastPredictor:
                 wo_bd[o * nj + i, i * hl : (i + 1) * hl] = wo[i, o]
                 bo_v[o * nj + i] = bo[i, o]
         self._wo, self._bo = wo_bd, bo_v
+        # the linear term: y += wl u, rows ordered as the outputs
+        wl = np.zeros((no * nj, 13))
+        self._has_linear = p.linear is not None
+        if p.linear is not None:
+            if p.linear.shape != (nj, no, p.n_in):
+                raise NmpcError(
+                    f"linear term: expected shape {(nj, no, p.n_in)}, got {p.linear.shape}"
+                )
+            wl_p = p.linear * p.y_std[:, :, None] / p.x_std[:, None, :]  # physical inputs
+            bl = -np.einsum("iok,ik->io", wl_p, p.x_mean)
+            f = _fold_u(wl_p, p.layout, d_scale)  # (4, O, 12)
+            for i in range(nj):
+                for o in range(no):
+                    wl[o * nj + i, :12] = f[i, o]
+                    wl[o * nj + i, 12] = bl[i, o]
+        self._wl = wl
         # next internal state s' = A s + B y
         I4, Z4 = np.eye(4), np.zeros((4, 4))
         if vel:
@@ -322,6 +414,7 @@ class FastPredictor:
                 np.ascontiguousarray(B, dtype=np.float64),
                 mode,
                 float(p.Ts),
+                np.ascontiguousarray(wl),
             )
 
     def _check(
@@ -349,6 +442,8 @@ class FastPredictor:
         for w, b in self._hidden:
             a = np.tanh(a @ w.T + b)
         y = a @ self._wo.T + self._bo
+        if self._has_linear:
+            y = y + u @ self._wl.T
         s = np.concatenate([q, d], axis=1) @ self._A.T + y @ self._B.T
         qn = s[:, :4]
         dqn = s[:, 4:] if self._p.predict_velocity else s[:, 4:] / self._p.Ts
@@ -368,7 +463,7 @@ class FastPredictor:
         self, k: ModuleType, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray, jac: bool
     ):
         assert self._kernel_params is not None
-        waT, wa, wo, bo, A, B, mode, Ts = self._kernel_params
+        waT, wa, wo, bo, A, B, mode, Ts, wl = self._kernel_params
         npred = V.shape[0]
         q, dq = np.empty((npred, 4)), np.empty((npred, 4))
         shape = (npred, 4, 4 * npred) if jac else (1, 4, 4 * npred)
@@ -382,6 +477,7 @@ class FastPredictor:
             wa,
             wo,
             bo,
+            wl,
             A,
             B,
             mode,
@@ -412,6 +508,8 @@ class FastPredictor:
             for w, b in self._hidden:
                 a = np.tanh(w @ a + b)
             y = wo @ a + bo
+            if self._has_linear:
+                y = y + self._wl @ u
             if self._simple:
                 s = s.copy()
                 s[:4] += y
@@ -464,9 +562,13 @@ class FastPredictor:
                 a = np.tanh(w @ a + b)
                 G = (1.0 - a * a)[:, None] * (w @ G)
             y = bo + wo @ a
+            Gy = wo @ G  # d y / d u[:12]
+            if self._has_linear:
+                y = y + self._wl @ u
+                Gy = Gy + self._wl[:, :12]
             T[8:12, :] = 0.0
             T[8:12, 4 * j : 4 * j + 4] = eye4
-            Dy = (wo @ G) @ T  # d y / d [V_flat, s0]
+            Dy = Gy @ T  # d y / d [V_flat, s0]
             if simple:
                 s = s.copy()
                 s[:4] += y

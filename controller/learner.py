@@ -80,7 +80,7 @@ class OnlineLearner:
         self.predictor = FastPredictor(p)
         self._rng = np.random.default_rng(seed)
         W = cfg.window
-        self._x = np.zeros((N_JOINTS, W, 9))
+        self._x = np.zeros((N_JOINTS, W, p.n_in))
         self._t = np.zeros((N_JOINTS, W, p.n_out))
         self._n = 0
         self._pos = 0

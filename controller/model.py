@@ -9,11 +9,13 @@ increment targets, and works in physical units (rad, rad/s, V). The trainer is
 Model artefact (a directory, written atomically):
 
 * ``weights.safetensors`` — the nets' state dict (float64), keys ``nets.<i>.layers.<l>.weight|bias``;
-* ``model.json`` — ``format``, ``n_joints``, ``input_layout``, architecture
+* ``model.json`` — ``format``, ``n_joints``, ``input_layout`` (the input names of
+  ``[model] inputs``; a file without it is the paper's layout), ``inputs``, architecture
   (``hidden``, ``activation``, ``predict_velocity``, ``increment_target``), ``Ts``,
   normalisation statistics, and whatever the trainer adds (training config,
   seed, dataset sha256, package version, metrics);
-* ``model.onnx`` (optional) — the four nets as one graph ``x (N, 4, 9) -> y (N, 4, n_out)``
+* ``model.onnx`` (optional) — the four nets as one graph ``x (N, 4, n_in) -> y (N, 4, n_out)``
+  (``n_in`` 9 for the paper layout, 12 for ``all_voltages``)
   on normalised data (the statistics are in ``model.json``).
 """
 
@@ -28,7 +30,14 @@ import torch
 from torch import nn
 
 from nmpc import NmpcError, __version__
-from nmpc.controller.fastpred import INPUT_LAYOUT, N_INPUTS, N_JOINTS, FastPredictor, NetParams
+from nmpc.controller.fastpred import (
+    INPUT_LAYOUTS,
+    N_INPUTS,
+    N_JOINTS,
+    FastPredictor,
+    NetParams,
+    input_layout,
+)
 from nmpc.data.artefact import atomic_dir
 from nmpc.workflows.schema import ModelConfig, Workflow
 
@@ -75,7 +84,7 @@ def _check_stats(name: str, arr: np.ndarray, positive: bool) -> None:
 
 
 class JointMLP(nn.Module):
-    """A bare MLP on normalised data: 9 inputs -> tanh hidden layers -> linear ``n_out``."""
+    """A bare MLP on normalised data: ``n_in`` inputs -> tanh hidden layers -> linear ``n_out``."""
 
     def __init__(
         self, hidden: tuple[int, ...] = (10,), n_out: int = 1, n_in: int = N_INPUTS
@@ -99,10 +108,10 @@ class NeuralModel(nn.Module):
     Parameters
     ----------
     cfg : ModelConfig
-        Architecture (``hidden``, ``predict_velocity``, ``increment_target``).
+        Architecture (``inputs``, ``hidden``, ``predict_velocity``, ``increment_target``).
     Ts : float
         Sampling time the model predicts over [s].
-    x_mean, x_std : (4, 9) arrays, optional
+    x_mean, x_std : (4, n_in) arrays, optional
         Input statistics per net (default 0 / 1).
     y_mean, y_std : (4, n_out) arrays, optional
         Target statistics per net (default 0 / 1).
@@ -127,7 +136,11 @@ class NeuralModel(nn.Module):
         self.cfg = cfg
         self.Ts = float(Ts)
         self.n_out = 2 if cfg.predict_velocity else 1
-        self.nets = nn.ModuleList(JointMLP(tuple(cfg.hidden), self.n_out) for _ in range(N_JOINTS))
+        self.layout = input_layout(cfg.inputs)
+        self.n_in = len(self.layout)
+        self.nets = nn.ModuleList(
+            JointMLP(tuple(cfg.hidden), self.n_out, self.n_in) for _ in range(N_JOINTS)
+        )
         no = self.n_out
 
         def stat(a: np.ndarray | None, shape: tuple[int, int], fill: float) -> torch.Tensor:
@@ -144,18 +157,24 @@ class NeuralModel(nn.Module):
             if a is not None:
                 _check_stats(name, np.asarray(a, dtype=np.float64), name.endswith("std"))
 
-        self.register_buffer("x_mean", stat(x_mean, (N_JOINTS, N_INPUTS), 0.0), persistent=False)
-        self.register_buffer("x_std", stat(x_std, (N_JOINTS, N_INPUTS), 1.0), persistent=False)
+        ni = self.n_in
+        self.register_buffer("x_mean", stat(x_mean, (N_JOINTS, ni), 0.0), persistent=False)
+        self.register_buffer("x_std", stat(x_std, (N_JOINTS, ni), 1.0), persistent=False)
         self.register_buffer("y_mean", stat(y_mean, (N_JOINTS, no), 0.0), persistent=False)
         self.register_buffer("y_std", stat(y_std, (N_JOINTS, no), 1.0), persistent=False)
 
     # -- torch forward (physical units) ---------------------------------------
     def inputs(self, q: torch.Tensor, dq: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
-        """Normalised inputs (N, 4, 9) from physical (N, 4) tensors."""
+        """Normalised inputs (N, 4, n_in) from physical (N, 4) tensors."""
         n = q.shape[0]
+        volts = (
+            V.unsqueeze(1).expand(n, N_JOINTS, 4)
+            if self.cfg.inputs == "all_voltages"
+            else V.unsqueeze(-1)
+        )
         x = torch.cat(
             [
-                V.unsqueeze(-1),
+                volts,
                 q.unsqueeze(1).expand(n, N_JOINTS, 4),
                 dq.unsqueeze(1).expand(n, N_JOINTS, 4),
             ],
@@ -164,7 +183,7 @@ class NeuralModel(nn.Module):
         return (x - self.x_mean) / self.x_std
 
     def forward_norm(self, x: torch.Tensor) -> torch.Tensor:
-        """Normalised outputs (N, 4, n_out) for normalised inputs (N, 4, 9)."""
+        """Normalised outputs (N, 4, n_out) for normalised inputs (N, 4, n_in)."""
         return torch.stack([net(x[:, i]) for i, net in enumerate(self.nets)], dim=1)
 
     def forward(
@@ -234,6 +253,7 @@ class NeuralModel(nn.Module):
             Ts=self.Ts,
             increment=self.cfg.increment_target,
             predict_velocity=self.cfg.predict_velocity,
+            layout=self.cfg.inputs,
         )
 
     def _linears(self) -> list[list[nn.Linear]]:
@@ -245,7 +265,15 @@ class NeuralModel(nn.Module):
         return [n for n in self.nets if isinstance(n, JointMLP)]
 
     def load_params(self, p: NetParams) -> None:
-        """Copy stacked numpy weights (same architecture) into the nets."""
+        """Copy stacked numpy weights (same architecture) into the nets.
+
+        An online linear term (``p.linear``) has no place in the nets and is refused."""
+        if p.linear is not None:
+            raise ModelError("parameter set has a linear term, which the torch nets cannot hold")
+        if p.layout != self.cfg.inputs:
+            raise ModelError(
+                f"parameter set has inputs {p.layout!r}, the model {self.cfg.inputs!r}"
+            )
         linears = self._linears()
         if len(p.weights) != len(linears[0]):
             raise ModelError("parameter set has a different number of layers")
@@ -263,7 +291,8 @@ class NeuralModel(nn.Module):
     def architecture(self) -> dict[str, Any]:
         return {
             "n_joints": N_JOINTS,
-            "input_layout": list(INPUT_LAYOUT),
+            "input_layout": list(self.layout),
+            "inputs": self.cfg.inputs,
             "hidden": list(self.cfg.hidden),
             "activation": self.cfg.activation,
             "predict_velocity": self.cfg.predict_velocity,
@@ -284,6 +313,7 @@ def _check_compatible(arch: dict[str, Any], workflow: Workflow) -> None:
         )
     m = workflow.model
     for key, want in (
+        ("inputs", m.inputs),
         ("hidden", list(m.hidden)),
         ("activation", m.activation),
         ("predict_velocity", m.predict_velocity),
@@ -361,10 +391,21 @@ def read_model_meta(path: str | Path) -> dict[str, Any]:
         )
     if doc.get("n_joints") != N_JOINTS:
         raise ModelError(f"{p}: model is for {doc.get('n_joints')} joints, this arm has {N_JOINTS}")
-    if doc.get("input_layout") != list(INPUT_LAYOUT):
+    layout = doc.get("input_layout", list(INPUT_LAYOUTS["paper"]))
+    names = {tuple(v): k for k, v in INPUT_LAYOUTS.items()}
+    if (
+        not isinstance(layout, list)
+        or not all(isinstance(v, str) for v in layout)
+        or tuple(layout) not in names
+    ):
+        known = "; ".join(f"{k}: {list(v)}" for k, v in INPUT_LAYOUTS.items())
+        raise ModelError(f"{p}: model input layout {layout} is not one of: {known}")
+    inputs = names[tuple(layout)]
+    if doc.get("inputs", inputs) != inputs:
         raise ModelError(
-            f"{p}: model input layout {doc.get('input_layout')} differs from {list(INPUT_LAYOUT)}"
+            f"{p}: model inputs {doc.get('inputs')!r} contradict its input layout {layout}"
         )
+    doc["input_layout"], doc["inputs"] = layout, inputs
     return doc
 
 
@@ -380,6 +421,7 @@ def load_model(path: str | Path, workflow: Workflow | None = None) -> NeuralMode
         if not isinstance(hidden, list):
             raise TypeError(f"hidden must be a list, got {type(hidden).__name__}")
         cfg = ModelConfig(
+            inputs=doc["inputs"],
             hidden=tuple(hidden),
             activation=doc["activation"],
             predict_velocity=doc["predict_velocity"],
@@ -437,9 +479,9 @@ class _OnnxNets(nn.Module):
 
 
 def export_onnx(model: NeuralModel, path: str | Path) -> Path:
-    """Export the four nets (normalised data, ``x (N, 4, 9) -> y (N, 4, n_out)``) as ONNX."""
+    """Export the four nets (normalised data, ``x (N, 4, n_in) -> y (N, 4, n_out)``) as ONNX."""
     _require_onnx()
-    x = torch.zeros((1, N_JOINTS, N_INPUTS), dtype=torch.float64)
+    x = torch.zeros((1, N_JOINTS, model.n_in), dtype=torch.float64)
     try:
         torch.onnx.export(
             _OnnxNets(model),

@@ -137,7 +137,8 @@ def split_by_episode(
 
 
 def fit_normalisation(tr: Transitions, cfg: ModelConfig) -> tuple[np.ndarray, ...]:
-    """(x_mean, x_std (4, 9), y_mean, y_std (4, n_out)) from training rows, physical units."""
+    """(x_mean, x_std (4, n_in), y_mean, y_std (4, n_out)) from training rows, physical units
+    (``n_in`` of the layout ``cfg.inputs``)."""
 
     def ms(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         s = a.std(axis=0)
@@ -146,8 +147,12 @@ def fit_normalisation(tr: Transitions, cfg: ModelConfig) -> tuple[np.ndarray, ..
     vm, vs = ms(tr.V)
     qm, qs = ms(tr.q)
     dm, ds = ms(tr.dq)
-    x_mean = np.stack([np.concatenate([[vm[i]], qm, dm]) for i in range(N_JOINTS)])
-    x_std = np.stack([np.concatenate([[vs[i]], qs, ds]) for i in range(N_JOINTS)])
+    if cfg.inputs == "all_voltages":
+        x_mean = np.tile(np.concatenate([vm, qm, dm]), (N_JOINTS, 1))
+        x_std = np.tile(np.concatenate([vs, qs, ds]), (N_JOINTS, 1))
+    else:
+        x_mean = np.stack([np.concatenate([[vm[i]], qm, dm]) for i in range(N_JOINTS)])
+        x_std = np.stack([np.concatenate([[vs[i]], qs, ds]) for i in range(N_JOINTS)])
     cols = [tr.q_next - tr.q if cfg.increment_target else tr.q_next]
     if cfg.predict_velocity:
         cols.append(tr.dq_next - tr.dq if cfg.increment_target else tr.dq_next)
@@ -159,7 +164,7 @@ def fit_normalisation(tr: Transitions, cfg: ModelConfig) -> tuple[np.ndarray, ..
 
 @dataclass
 class _Data:
-    x: np.ndarray  # (4, N, 9) normalised inputs
+    x: np.ndarray  # (4, N, n_in) normalised inputs
     t: np.ndarray  # (4, N, O) normalised targets
 
 

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 
 from nmpc import NmpcError
+from nmpc.controller.fastpred import FastPredictor
 from nmpc.controller.model import NeuralModel
 from nmpc.workflows.schema import ModelConfig
 
@@ -18,6 +21,10 @@ CONFIGS = [
     ModelConfig(predict_velocity=True),
     ModelConfig(predict_velocity=True, increment_target=False),
     ModelConfig(hidden=(7, 5)),
+    ModelConfig(inputs="all_voltages"),
+    ModelConfig(inputs="all_voltages", predict_velocity=True),
+    ModelConfig(inputs="all_voltages", predict_velocity=True, increment_target=False),
+    ModelConfig(inputs="all_voltages", hidden=(6, 5)),
 ]
 
 
@@ -25,11 +32,12 @@ def _random_model(cfg: ModelConfig, seed: int, Ts: float = 0.5) -> NeuralModel:
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     no = 2 if cfg.predict_velocity else 1
+    ni = 12 if cfg.inputs == "all_voltages" else 9
     m = NeuralModel(
         cfg,
         Ts,
-        rng.normal(size=(4, 9)) * 0.3,
-        rng.uniform(0.5, 2.0, (4, 9)),
+        rng.normal(size=(4, ni)) * 0.3,
+        rng.uniform(0.5, 2.0, (4, ni)),
         rng.normal(size=(4, no)) * 0.01,
         rng.uniform(0.01, 0.1, (4, no)),
     )
@@ -102,7 +110,7 @@ def test_jacobians_match_autograd(ci: int, rng: np.random.Generator) -> None:
         assert np.all(dq_dV[j, :, j + 1 :] == 0.0)
 
 
-@pytest.mark.parametrize("ci", [0, 2, 4])
+@pytest.mark.parametrize("ci", [0, 2, 4, 5, 6])
 def test_parameter_jacobian_matches_autograd(ci: int, rng: np.random.Generator) -> None:
     cfg = CONFIGS[ci]
     m = _random_model(cfg, 30 + ci)
@@ -131,3 +139,76 @@ def test_bad_shapes_are_refused() -> None:
     fp = _random_model(ModelConfig(), 0).predictor()
     with pytest.raises(NmpcError, match="shape"):
         fp.rollout(np.zeros(4), np.zeros(4), np.zeros((5, 3)))
+
+
+def _fd_jacobian(fp, q0, dq0, Vs, h=1e-6):
+    """Central finite differences of the rollout w.r.t. every input V[l, m]."""
+    npred = Vs.shape[0]
+    Jq, Jd = np.zeros((npred, 4, npred, 4)), np.zeros((npred, 4, npred, 4))
+    for ll in range(npred):
+        for mm in range(4):
+            Vp, Vm = Vs.copy(), Vs.copy()
+            Vp[ll, mm] += h
+            Vm[ll, mm] -= h
+            (qp, dp), (qm, dm) = fp.rollout(q0, dq0, Vp), fp.rollout(q0, dq0, Vm)
+            Jq[:, :, ll, mm] = (qp - qm) / (2 * h)
+            Jd[:, :, ll, mm] = (dp - dm) / (2 * h)
+    return Jq, Jd
+
+
+@pytest.mark.parametrize("velocity", [False, True])
+def test_all_voltages_couple_the_joints_and_jacobians_match_finite_differences(
+    velocity: bool, rng: np.random.Generator
+) -> None:
+    cfg = ModelConfig(inputs="all_voltages", predict_velocity=velocity)
+    fp = _random_model(cfg, 40 + velocity, Ts=0.1).predictor()
+    q0, dq0, Vs = _inputs(rng, 4)
+    _, _, dq_dV, ddq_dV = fp.rollout_jac(q0, dq0, Vs)
+    Jq, Jd = _fd_jacobian(fp, q0, dq0, Vs)
+    np.testing.assert_allclose(dq_dV, Jq, atol=1e-7, rtol=1e-6)
+    np.testing.assert_allclose(ddq_dV, Jd, atol=1e-6, rtol=1e-6)
+    # the first step of joint i depends on every voltage, not only V_i
+    cross = np.abs(dq_dV[0, :, 0, :])[~np.eye(4, dtype=bool)]
+    assert cross.min() > 1e-9  # (random nets saturate: small, but not zero)
+    # the paper's layout: the first step of joint i sees V_i only
+    fpp = _random_model(ModelConfig(predict_velocity=velocity), 42, Ts=0.1).predictor()
+    _, _, jp, _ = fpp.rollout_jac(q0, dq0, Vs)
+    np.testing.assert_array_equal(jp[0, :, 0, :][~np.eye(4, dtype=bool)], 0.0)
+
+
+@pytest.mark.parametrize("ci", [0, 2, 5, 6])
+def test_linear_term_is_folded_into_the_fast_path(ci: int, rng: np.random.Generator) -> None:
+    cfg = CONFIGS[ci]
+    m = _random_model(cfg, 50 + ci, Ts=0.1)
+    p0 = m.params()
+    c = rng.normal(0, 0.3, (4, p0.n_out, p0.n_in))
+    p = replace(p0, linear=c)
+    fp = FastPredictor(p)
+    q, dq, V = rng.normal(size=(20, 4)), rng.normal(size=(20, 4)), rng.uniform(-24, 24, (20, 4))
+    # oracle: the nets' normalised outputs plus c x, by hand from the torch model
+    with torch.no_grad():
+        x = m.inputs(torch.as_tensor(q), torch.as_tensor(dq), torch.as_tensor(V))
+        yn = m.forward_norm(x).numpy() + np.einsum("iok,nik->nio", c, x.numpy())
+    y = yn * p0.y_std + p0.y_mean
+    qn_ref = y[..., 0] + q
+    fq, fdq = fp.step(q, dq, V)
+    np.testing.assert_allclose(fq, qn_ref, atol=1e-12, rtol=0)
+    if cfg.predict_velocity:
+        np.testing.assert_allclose(fdq, y[..., 1] + dq, atol=1e-12, rtol=0)
+    pq, pdq = p.predict(q, dq, V)
+    np.testing.assert_allclose(pq, fq, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(pdq, fdq, atol=1e-12, rtol=0)
+    # rollout = repeated steps; Jacobians = finite differences
+    q0, dq0, Vs = _inputs(rng, 4)
+    rq, rdq = fp.rollout(q0, dq0, Vs)
+    sq, sdq = q0[None], dq0[None]
+    for j in range(4):
+        sq, sdq = fp.step(sq, sdq, Vs[j : j + 1])
+        np.testing.assert_allclose(rq[j], sq[0], atol=1e-12, rtol=0)
+        np.testing.assert_allclose(rdq[j], sdq[0], atol=1e-10, rtol=0)
+    _, _, dq_dV, ddq_dV = fp.rollout_jac(q0, dq0, Vs)
+    Jq, Jd = _fd_jacobian(fp, q0, dq0, Vs)
+    np.testing.assert_allclose(dq_dV, Jq, atol=1e-7, rtol=1e-6)
+    np.testing.assert_allclose(ddq_dV, Jd, atol=1e-6, rtol=1e-6)
+    with pytest.raises(NmpcError, match="linear term"):
+        FastPredictor(replace(p0, linear=np.zeros((4, 3, 2))))

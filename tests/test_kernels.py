@@ -28,22 +28,31 @@ HORIZONS = [(1, 1), (5, 1), (5, 2), (5, 5), (10, 3)]
 
 
 def _params(
-    rng: np.random.Generator, hidden=(10,), increment=True, velocity=False, Ts=0.5
+    rng: np.random.Generator,
+    hidden=(10,),
+    increment=True,
+    velocity=False,
+    Ts=0.5,
+    inputs="paper",
+    linear=False,
 ) -> NetParams:
     no = 2 if velocity else 1
-    sizes = (9, *hidden, no)
+    ni = 12 if inputs == "all_voltages" else 9
+    sizes = (ni, *hidden, no)
     ws = tuple(rng.normal(0, 0.5, (4, o, i)) for i, o in zip(sizes[:-1], sizes[1:], strict=True))
     bs = tuple(rng.normal(0, 0.1, (4, o)) for o in sizes[1:])
     return NetParams(
         weights=ws,
         biases=bs,
-        x_mean=rng.normal(0, 0.1, (4, 9)),
-        x_std=rng.uniform(0.5, 10.0, (4, 9)),
+        x_mean=rng.normal(0, 0.1, (4, ni)),
+        x_std=rng.uniform(0.5, 10.0, (4, ni)),
         y_mean=rng.normal(0, 0.01, (4, no)),
         y_std=rng.uniform(0.01, 0.1, (4, no)),
         Ts=Ts,
         increment=increment,
         predict_velocity=velocity,
+        layout=inputs,
+        linear=rng.normal(0, 0.3, (4, no, ni)) if linear else None,
     )
 
 
@@ -64,11 +73,14 @@ def _state(rng: np.random.Generator):
     "increment,velocity", [(True, False), (False, False), (True, True), (False, True)]
 )
 @pytest.mark.parametrize("Np", [1, 5, 10])
+@pytest.mark.parametrize("inputs,linear", [("paper", False), ("all_voltages", False), ("all_voltages", True), ("paper", True)])
 def test_rollout_kernel_equals_numpy(
-    rng: np.random.Generator, increment: bool, velocity: bool, Np: int
+    rng: np.random.Generator, increment: bool, velocity: bool, Np: int, inputs: str, linear: bool
 ) -> None:
     for _ in range(3):
-        pred = FastPredictor(_params(rng, increment=increment, velocity=velocity))
+        pred = FastPredictor(
+            _params(rng, increment=increment, velocity=velocity, inputs=inputs, linear=linear)
+        )
         q0, dq0 = _state(rng)
         V = rng.uniform(-24, 24, (Np, 4))
         s, Vc = pred._check(q0, dq0, V)
@@ -131,8 +143,17 @@ def test_fused_evaluate_equals_numpy(rng: np.random.Generator, case: int, Np: in
     )
     cfg = ControllerConfig(Np=Np, Nc=Nc, Q=1.0, R=0.3, hard_clearance=c["hard_clearance"], **kw)
     cost = NmpcCost(cfg, Arm(), c["obs"])
-    for variant in [(True, False), (False, False), (True, True)]:
-        pred = FastPredictor(_params(rng, increment=variant[0], velocity=variant[1]))
+    variants = [
+        (True, False, "paper", False),
+        (False, False, "paper", False),
+        (True, True, "paper", False),
+        (True, False, "all_voltages", True),
+        (True, True, "all_voltages", True),
+    ]
+    for inc, vel, inputs, linear in variants:
+        pred = FastPredictor(
+            _params(rng, increment=inc, velocity=vel, inputs=inputs, linear=linear)
+        )
         fused = cost.fused(pred, Nc)
         assert fused is not None
         for _ in range(3):

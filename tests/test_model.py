@@ -20,17 +20,25 @@ def _model(cfg: ModelConfig = ModelConfig(), Ts: float = 0.5) -> NeuralModel:
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     no = 2 if cfg.predict_velocity else 1
+    ni = 12 if cfg.inputs == "all_voltages" else 9
     return NeuralModel(
         cfg,
         Ts,
-        rng.normal(size=(4, 9)),
-        rng.uniform(0.5, 2, (4, 9)),
+        rng.normal(size=(4, ni)),
+        rng.uniform(0.5, 2, (4, ni)),
         rng.normal(size=(4, no)) * 0.1,
         rng.uniform(0.1, 1, (4, no)),
     )
 
 
-@pytest.mark.parametrize("cfg", [ModelConfig(), ModelConfig(hidden=(6, 4), predict_velocity=True)])
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        ModelConfig(),
+        ModelConfig(hidden=(6, 4), predict_velocity=True),
+        ModelConfig(inputs="all_voltages", predict_velocity=True),
+    ],
+)
 def test_round_trip_gives_identical_predictions(
     cfg: ModelConfig, tmp_path: Path, rng: np.random.Generator
 ) -> None:
@@ -46,7 +54,36 @@ def test_round_trip_gives_identical_predictions(
     np.testing.assert_array_equal(
         m.predictor().rollout(q[0], dq[0], V[:5])[0], m2.predictor().rollout(q[0], dq[0], V[:5])[0]
     )
-    assert json.loads((out / "model.json").read_text())["note"] == "x"
+    doc = json.loads((out / "model.json").read_text())
+    assert doc["note"] == "x"
+    assert doc["inputs"] == cfg.inputs and len(doc["input_layout"]) == m.n_in
+    assert m2.cfg == cfg
+
+
+def test_model_json_without_layout_is_the_paper_layout(tmp_path: Path) -> None:
+    """Artefacts written before ``[model] inputs`` existed have neither key."""
+    out = save_model(_model(), tmp_path / "m")
+    doc = json.loads((out / "model.json").read_text())
+    assert doc.pop("input_layout")[0] == "V_i"
+    del doc["inputs"]
+    (out / "model.json").write_text(json.dumps(doc))
+    m = load_model(out)
+    assert m.cfg.inputs == "paper" and m.n_in == 9
+    wf = builtin_workflow("paper")
+    m.check_compatible(wf)
+    wf12 = wf.model_copy(update={"model": wf.model.model_copy(update={"inputs": "all_voltages"})})
+    with pytest.raises(NmpcError, match="inputs"):
+        m.check_compatible(wf12)
+
+
+def test_contradictory_layout_keys_are_refused(tmp_path: Path) -> None:
+    out = save_model(_model(), tmp_path / "m")
+    doc = json.loads((out / "model.json").read_text())
+    doc["inputs"] = "all_voltages"
+    (out / "model.json").write_text(json.dumps(doc))
+    with pytest.raises(NmpcError, match="contradict") as ei:
+        load_model(out)
+    assert "\n" not in str(ei.value)
 
 
 def test_existing_output_needs_force(tmp_path: Path) -> None:
@@ -121,3 +158,20 @@ def test_files_get_the_umask_mode(umask: int, tmp_path: Path) -> None:
         os.umask(old)
     for f in ("weights.safetensors", "model.json"):
         assert (out / f).stat().st_mode & 0o777 == 0o666 & ~umask, f
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [ModelConfig(inputs="all_voltages"), ModelConfig(inputs="all_voltages", predict_velocity=True)],
+)
+def test_onnx_graph_equals_torch(cfg: ModelConfig, tmp_path: Path, rng: np.random.Generator) -> None:
+    ort = pytest.importorskip("onnxruntime")
+    m = _model(cfg)
+    out = save_model(m, tmp_path / "m", onnx=True)
+    x = rng.normal(size=(7, 4, m.n_in))
+    sess = ort.InferenceSession(str(out / "model.onnx"), providers=["CPUExecutionProvider"])
+    (y,) = sess.run(None, {"x": x})
+    with torch.no_grad():
+        ref = m.forward_norm(torch.as_tensor(x)).numpy()
+    assert y.shape == (7, 4, m.n_out)
+    np.testing.assert_allclose(y, ref, atol=1e-12, rtol=0)

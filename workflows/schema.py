@@ -207,6 +207,10 @@ class ModelConfig(_Section):
 
     hidden: tuple[int, ...] = Field((10,), description="hidden layer widths [-]")
     activation: Literal["tanh"] = "tanh"
+    inputs: Literal["paper", "all_voltages"] = Field(
+        "paper",
+        description="net i sees [V_i, q, dq] (paper, 9) or [V1..V4, q, dq] (all_voltages, 12)",
+    )
     predict_velocity: bool = Field(False, description="nets also predict dq(k+1)")
     increment_target: bool = Field(True, description="train on q(k+1) - q(k)")
 
@@ -251,8 +255,22 @@ class OnlineConfig(_Section):
         0, ge=0, le=100_000, description="offline samples mixed into each update [-]"
     )
     guard: bool = Field(True, description="reject an update that worsens the window loss")
-    method: Literal["gd", "lm"] = Field(
-        "gd", description="gradient descent or damped Gauss-Newton steps"
+    method: Literal["gd", "lm", "rls", "ekf"] = Field(
+        "gd",
+        description="gradient descent, damped Gauss-Newton steps, recursive least squares on "
+        "the output layer, or a decoupled extended Kalman filter over all weights",
+    )
+    forgetting: float = Field(
+        0.99, gt=0.0, le=1.0, description="forgetting factor lambda of 'rls' [-]"
+    )
+    covariance_init: float = Field(
+        1.0, gt=0.0, description="initial (and reset) parameter covariance of 'rls'/'ekf' [-]"
+    )
+    process_noise: float = Field(
+        1e-4, ge=0.0, description="process noise Q per weight of 'ekf' (its forgetting) [-]"
+    )
+    measurement_noise: float = Field(
+        1e-2, gt=0.0, description="measurement noise variance R of 'ekf' (normalised) [-]"
     )
     damping: float = Field(
         1e-2, gt=0.0, le=1e10, description="Gauss-Newton damping per sample ('lm') [-]"
