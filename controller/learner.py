@@ -11,7 +11,52 @@ Step rules (``[online] method``):
 
 * ``gd`` — gradient descent, step ``learning_rate`` on the normalised loss;
 * ``lm`` — damped Gauss-Newton (Levenberg-Marquardt with a fixed damping):
-  ``(J^T J + damping * N * I) d = -J^T e`` scaled by ``learning_rate``.
+  ``(J^T J + damping * N * I) d = -J^T e`` scaled by ``learning_rate``;
+* ``rls`` — recursive least squares with exponential forgetting on the output
+  layer of each net, over the last hidden activations ``h`` augmented with the
+  net's raw normalised inputs ``x`` (its voltage(s), q, dq) and 1. The
+  regressor of net ``i`` is ``phi = [h, 1, x]`` and its outputs are
+  ``y = theta phi`` with ``theta = [W_out, b_out, C]``; the block ``C`` starts
+  at 0 and is the linear term ``NetParams.linear`` (added to the outputs,
+  folded into the fast path). After a plant change the hidden features of the
+  offline nets need not span the new behaviour; the raw regressors add an
+  affine model of it. One step per measured sample ``(phi, t)``, with the
+  forgetting factor ``lambda`` (``[online] forgetting``)::
+
+      e     = t - theta phi
+      k     = P phi / (lambda + phi^T P phi)
+      theta = theta + e k^T
+      P     = (P - k phi^T P) / lambda
+
+  ``P`` (one per net, shared by its outputs) starts at ``covariance_init * I``;
+  with ``lambda = 1`` the result is the least-squares fit with the prior
+  ``|theta - theta0|^2 / covariance_init``, with ``lambda < 1`` the fit that
+  weighs the sample ``j`` steps back by ``lambda^j`` (the prior by
+  ``lambda^n``). Its trace is kept at most that of ``covariance_init * I``
+  (without excitation ``P`` grows like ``lambda^-n``: "covariance wind-up").
+* ``ekf`` — decoupled extended Kalman filter (Puskorius & Feldkamp): the
+  weights ``w`` of each net (all layers, :meth:`NetParams.flat`) are the state
+  of a random walk observed through the net. One step per sample, with the
+  output Jacobian ``H = dy/dw`` at the sample, ``R = measurement_noise * I``
+  and ``Q = process_noise * I``::
+
+      S = H P H^T + R
+      K = P H^T S^-1
+      w = w + K (t - y)
+      P = P - K H P + Q
+
+  ``P`` (per net) starts at ``covariance_init * I``; the process noise keeps
+  it from vanishing, so the filter keeps following (its forgetting). The
+  trace bound of ``rls`` applies.
+
+Both recursive rules take one step per ``update`` on the newest sample
+(``steps_per_update`` only switches them off at 0; ``learning_rate``,
+``window`` and ``replay`` do not enter the step). A detected change (below)
+resets their covariance to ``covariance_init * I``, which restarts the fit from
+the current weights with the post-change samples weighted as fresh data. Their
+guard is on non-finite values: a net whose new weights or covariance are not
+finite (or whose covariance lost its positive diagonal) keeps its old weights
+and restarts its covariance.
 
 Divergence guard (``[online] guard``): per net, an update whose window loss is
 worse than before (or not finite) is halved up to twice and otherwise rejected,
@@ -31,12 +76,14 @@ next ``change_boost_updates`` updates, the step rule is the one of
 ``change_method``/``change_layers`` (by default Gauss-Newton steps on the
 output layer, a least-squares refit of the last layer to the post-change
 samples). Replay is suspended during the boost, as the offline samples
-describe the plant before the change.
+describe the plant before the change. For ``rls`` and ``ekf`` a change resets
+the covariance instead (the step rule stays).
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -46,7 +93,42 @@ from nmpc.controller.fastpred import N_JOINTS, FastPredictor, NetParams
 from nmpc.data.types import Transitions
 from nmpc.workflows.schema import OnlineConfig
 
-__all__ = ["OnlineLearner"]
+__all__ = ["OnlineLearner", "rls_step", "ekf_step"]
+
+
+def rls_step(
+    theta: np.ndarray, P: np.ndarray, phi: np.ndarray, t: np.ndarray, lam: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """One recursive-least-squares step with forgetting, batched over a leading axis.
+
+    ``theta`` (B, O, m) maps the regressor ``phi`` (B, m) to ``O`` outputs, ``P`` (B, m, m)
+    is the (shared) covariance, ``t`` (B, O) the measured targets, ``lam`` in (0, 1].
+    Returns the new ``theta`` and ``P`` (see the module docstring).
+    """
+    Pphi = np.einsum("bij,bj->bi", P, phi)
+    den = lam + np.einsum("bi,bi->b", phi, Pphi)
+    k = Pphi / den[:, None]
+    e = t - np.einsum("boi,bi->bo", theta, phi)
+    theta = theta + e[:, :, None] * k[:, None, :]
+    P = (P - k[:, :, None] * Pphi[:, None, :]) / lam
+    return theta, 0.5 * (P + P.transpose(0, 2, 1))
+
+
+def ekf_step(
+    w: np.ndarray, P: np.ndarray, H: np.ndarray, e: np.ndarray, r: float, q: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """One (decoupled) extended-Kalman-filter step, batched over a leading axis.
+
+    ``w`` (B, n) weights, ``P`` (B, n, n) their covariance, ``H`` (B, O, n) the output
+    Jacobian at the sample, ``e`` (B, O) the innovation ``t - y``, ``r`` the measurement
+    noise variance, ``q`` the process noise per weight. Returns the new ``w`` and ``P``.
+    """
+    PHt = P @ H.transpose(0, 2, 1)  # (B, n, O)
+    S = H @ PHt + r * np.eye(H.shape[1])
+    K = np.linalg.solve(S, PHt.transpose(0, 2, 1)).transpose(0, 2, 1)  # P H^T S^-1 (S symmetric)
+    w = w + np.einsum("bno,bo->bn", K, e)
+    P = P - K @ PHt.transpose(0, 2, 1) + q * np.eye(P.shape[1])
+    return w, 0.5 * (P + P.transpose(0, 2, 1))
 
 
 class OnlineLearner:
@@ -100,6 +182,13 @@ class OnlineLearner:
         self._cols_all = np.arange(P)
         self._cols_out = np.arange(P - n_last, P)
         self._cols_bias = np.arange(P - p.biases[-1].shape[1], P)
+        self._P: np.ndarray | None = None  # covariance of the recursive rules
+        if cfg.method == "rls":
+            if p.linear is None:
+                self._p = self._p0 = p = replace(p, linear=np.zeros((N_JOINTS, p.n_out, p.n_in)))
+                self.predictor.set_params(p)
+            self._n_rls = p.weights[-1].shape[2] + 1 + p.n_in
+        self._reset_cov()
 
     @property
     def params(self) -> NetParams:
@@ -113,6 +202,18 @@ class OnlineLearner:
         self._n = self._pos = 0
         self.n_updates = self.n_rejected = self.n_changes = 0
         self._boost = 0
+        self._reset_cov()
+
+    def _reset_cov(self, nets: np.ndarray | None = None) -> None:
+        """(Re)start the covariance of the recursive rules, of all nets or of ``nets`` (bool (4,))."""
+        m = {"rls": getattr(self, "_n_rls", 0), "ekf": self._cols_all.size}.get(self.cfg.method)
+        if m is None:
+            return
+        P0 = np.broadcast_to(self.cfg.covariance_init * np.eye(m), (N_JOINTS, m, m))
+        if self._P is None or nets is None:
+            self._P = P0.copy()
+        else:
+            self._P[nets] = P0[nets]
 
     def window_loss(self) -> np.ndarray:
         """Mean squared normalised one-step error per net (4,) on the window."""
@@ -166,6 +267,12 @@ class OnlineLearner:
                 "change": change,
                 "time_s": time.perf_counter() - t0,
             }
+        if cfg.method in ("rls", "ekf"):
+            if self._boost > 0:
+                self._boost -= 1
+            if change:
+                self._reset_cov()
+            return self._recursive_update(change, loss0, t0)
         boost = self._boost > 0
         if boost:
             self._boost -= 1
@@ -228,6 +335,70 @@ class OnlineLearner:
         else:
             self._p = p
             self.predictor.set_params(p)
+        return {
+            "accepted": accepted,
+            "loss_before": float(loss0.mean()),
+            "loss_after": float(loss1.mean()),
+            "change": change,
+            "time_s": time.perf_counter() - t0,
+        }
+
+    def _recursive_update(self, change: bool, loss0: np.ndarray, t0: float) -> dict[str, Any]:
+        """One ``rls`` / ``ekf`` step on the newest sample (see the module docstring)."""
+        cfg = self.cfg
+        i = self._pos_newest
+        x, t = self._x[:, i], self._t[:, i]  # (4, n_in), (4, n_out)
+        p_old = self._p
+        P_old = self._P
+        assert P_old is not None
+        if cfg.method == "rls":
+            h = p_old.features(x[:, None])[:, 0]  # (4, H)
+            phi = np.concatenate([h, np.ones((N_JOINTS, 1)), x], axis=1)
+            nh = h.shape[1]
+            lin = p_old.linear
+            assert lin is not None
+            theta0 = np.concatenate([p_old.weights[-1], p_old.biases[-1][:, :, None], lin], axis=2)
+            theta, P = rls_step(theta0, P_old, phi, t, cfg.forgetting)
+            ok = np.isfinite(theta).all(axis=(1, 2))
+        else:
+            y, J = p_old.jacobian(x[:, None])
+            theta0 = p_old.flat()
+            theta, P = ekf_step(
+                theta0,
+                P_old,
+                J[:, 0],
+                t - y[:, 0],
+                cfg.measurement_noise,
+                cfg.process_noise,
+            )
+            ok = np.isfinite(theta).all(axis=1)
+        diag = np.diagonal(P, axis1=1, axis2=2)
+        ok &= np.isfinite(P).all(axis=(1, 2)) & (diag > 0.0).all(axis=1)
+        theta = np.where(ok.reshape((-1,) + (1,) * (theta.ndim - 1)), theta, theta0)
+        P = np.where(ok[:, None, None], P, P_old)
+        # covariance wind-up: at most the trace of the initial covariance
+        tr_max = cfg.covariance_init * P.shape[1]
+        tr = np.trace(P, axis1=1, axis2=2)
+        P = P * np.minimum(1.0, tr_max / np.maximum(tr, 1e-300))[:, None, None]
+        self._P = P
+        if not ok.all():
+            self._reset_cov(~ok)
+        if cfg.method == "rls":
+            ws = (*p_old.weights[:-1], theta[:, :, :nh].copy())
+            bs = (*p_old.biases[:-1], theta[:, :, nh].copy())
+            p = replace(p_old, weights=ws, biases=bs, linear=theta[:, :, nh + 1 :].copy())
+        else:
+            p = p_old.with_flat(theta)
+        xw, tw = self._window()
+        loss1 = ((p.forward(xw) - tw) ** 2).mean(axis=(1, 2))
+        accepted = bool(ok.any())
+        self.n_updates += 1
+        if accepted:
+            self._p = p
+            self.predictor.set_params(p)
+        else:
+            self.n_rejected += 1
+            loss1 = loss0
         return {
             "accepted": accepted,
             "loss_before": float(loss0.mean()),
