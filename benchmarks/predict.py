@@ -100,6 +100,30 @@ def main() -> None:
         f"window {paper.window}): {t_paper:.1f} us ({t_paper / t_upd:.2f} of the default; target <= 500 us)"
     )
 
+    # the recursive rules, per layout and output count: one update of the four nets
+    # (the window only serves change detection and the reported losses)
+    for inputs in ("paper", "all_voltages"):
+        for vel in (False, True):
+            mc = NeuralModel(ModelConfig(inputs=inputs, predict_velocity=vel), 0.1)
+            for method in ("rls", "ekf"):
+                Lr = OnlineLearner(mc, OnlineConfig(method=method, window=20))
+
+                def upd_rec(Lr: OnlineLearner = Lr) -> None:
+                    d = data[i[0] % 5000]
+                    i[0] += 1
+                    Lr.update(d[:, 0], d[:, 1], d[:, 2] * 20, d[:, 3], d[:, 4])
+
+                t_rec = _median_us(upd_rec, n=1000)
+                print(
+                    f"online update {method} ({inputs}, predict_velocity {vel}, "
+                    f"{Lr.params.n_params} weights per net): {t_rec:.1f} us (target <= 300 us)"
+                )
+    # the rollout with the linear term of the rls rule (kernel path when numba is there)
+    L12 = OnlineLearner(NeuralModel(ModelConfig(inputs="all_voltages"), 0.1), OnlineConfig(method="rls"))
+    fp12 = L12.predictor
+    t12 = _median_us(lambda: fp12.rollout_jac(q0, dq0, V))
+    print(f"rollout_jac Np=5, all_voltages + rls linear term: {t12:.1f} us (paper layout {t_np:.1f} us)")
+
 
 if __name__ == "__main__":
     main()

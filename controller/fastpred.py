@@ -291,6 +291,27 @@ class NetParams:
         return qn, dqn
 
 
+_STATE_UPDATE: dict[tuple[bool, bool], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _state_update(vel: bool, increment: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) of the internal state update ``s' = A s + B y`` (shared: do not modify)."""
+    key = (bool(vel), bool(increment))
+    if key not in _STATE_UPDATE:
+        I4, Z4 = np.eye(4), np.zeros((4, 4))
+        if vel:
+            A = np.eye(8) if increment else np.zeros((8, 8))
+            B = np.eye(8)
+        elif increment:
+            A = np.block([[I4, Z4], [Z4, Z4]])
+            B = np.vstack([I4, I4])
+        else:
+            A = np.block([[Z4, Z4], [-I4, Z4]])
+            B = np.vstack([I4, I4])
+        _STATE_UPDATE[key] = (np.ascontiguousarray(A), np.ascontiguousarray(B))
+    return _STATE_UPDATE[key]
+
+
 def _block_diag(w: np.ndarray) -> np.ndarray:
     """(4, o, i) stacked weights -> (4 o, 4 i) block-diagonal matrix."""
     nj, o, i = w.shape
@@ -338,22 +359,36 @@ class FastPredictor:
         return self._kernel_params
 
     def set_params(self, p: NetParams) -> None:
-        """Use new weights (folds the normalisation again; a few microseconds)."""
-        self._p = p
+        """Use new weights (folds the normalisation again; a few microseconds). The fold of
+        the first layer is reused when its arrays and the normalisation are the same objects
+        as before (the output-layer rules of the online learner change only the last layer)."""
         nj = N_JOINTS
         if p.x_mean.shape != (nj, p.n_in) or p.weights[0].shape[2] != p.n_in:
             raise NmpcError(
                 f"weights do not fit the input layout {p.layout!r} ({p.n_in} inputs per net)"
             )
-        w1 = p.weights[0] / p.x_std[:, None, :]  # physical inputs
-        b1 = p.biases[0] - np.einsum("ihk,ik->ih", w1, p.x_mean)
-        h = w1.shape[1]
+        prev = getattr(self, "_p", None)
         vel = p.predict_velocity
         d_scale = 1.0 if vel else 1.0 / p.Ts  # d -> dq
-        wa = np.zeros((nj * h, 13))
-        wa[:, :12] = _fold_u(w1, p.layout, d_scale).reshape(nj * h, 12)
-        wa[:, 12] = b1.reshape(-1)
-        self._wa = wa
+        if (
+            prev is not None
+            and p.weights[0] is prev.weights[0]
+            and p.biases[0] is prev.biases[0]
+            and p.x_mean is prev.x_mean
+            and p.x_std is prev.x_std
+            and (p.Ts, vel, p.layout) == (prev.Ts, prev.predict_velocity, prev.layout)
+        ):
+            wa, waT = self._wa, self._waT
+        else:
+            w1 = p.weights[0] / p.x_std[:, None, :]  # physical inputs
+            b1 = p.biases[0] - np.einsum("ihk,ik->ih", w1, p.x_mean)
+            h = w1.shape[1]
+            wa = np.zeros((nj * h, 13))
+            wa[:, :12] = _fold_u(w1, p.layout, d_scale).reshape(nj * h, 12)
+            wa[:, 12] = b1.reshape(-1)
+            waT = np.ascontiguousarray(wa.T)
+        self._p = p
+        self._wa, self._waT = wa, waT
         self._hidden = [
             (_block_diag(w), b.reshape(-1))
             for w, b in zip(p.weights[1:-1], p.biases[1:-1], strict=True)
@@ -361,15 +396,13 @@ class FastPredictor:
         wo = p.weights[-1] * p.y_std[:, :, None]  # (4, O, H)
         bo = p.biases[-1] * p.y_std + p.y_mean  # (4, O)
         no = p.n_out
-        # output rows ordered [q-part of joints 1..4, dq-part of joints 1..4]
-        wo_bd = np.zeros((no * nj, wo.shape[2] * nj))
-        bo_v = np.zeros(no * nj)
         hl = wo.shape[2]
-        for i in range(nj):
-            for o in range(no):
-                wo_bd[o * nj + i, i * hl : (i + 1) * hl] = wo[i, o]
-                bo_v[o * nj + i] = bo[i, o]
-        self._wo, self._bo = wo_bd, bo_v
+        # output rows ordered [q-part of joints 1..4, dq-part of joints 1..4]
+        wo_bd = np.zeros((no, nj, nj, hl))
+        ar = np.arange(nj)
+        wo_bd[:, ar, ar, :] = wo.transpose(1, 0, 2)
+        self._wo = wo_bd.reshape(no * nj, nj * hl)
+        self._bo = np.ascontiguousarray(bo.T.reshape(-1))
         # the linear term: y += wl u, rows ordered as the outputs
         wl = np.zeros((no * nj, 13))
         self._has_linear = p.linear is not None
@@ -381,41 +414,20 @@ class FastPredictor:
             wl_p = p.linear * p.y_std[:, :, None] / p.x_std[:, None, :]  # physical inputs
             bl = -np.einsum("iok,ik->io", wl_p, p.x_mean)
             f = _fold_u(wl_p, p.layout, d_scale)  # (4, O, 12)
-            for i in range(nj):
-                for o in range(no):
-                    wl[o * nj + i, :12] = f[i, o]
-                    wl[o * nj + i, 12] = bl[i, o]
+            wl[:, :12] = f.transpose(1, 0, 2).reshape(no * nj, 12)
+            wl[:, 12] = bl.T.reshape(-1)
         self._wl = wl
         # next internal state s' = A s + B y
-        I4, Z4 = np.eye(4), np.zeros((4, 4))
-        if vel:
-            A = np.eye(8) if p.increment else np.zeros((8, 8))
-            B = np.eye(8)
-        elif p.increment:
-            A = np.block([[I4, Z4], [Z4, Z4]])
-            B = np.vstack([I4, I4])
-        else:
-            A = np.block([[Z4, Z4], [-I4, Z4]])
-            B = np.vstack([I4, I4])
+        A, B = _state_update(vel, p.increment)
         self._A, self._B = A, B
         self._simple = (not vel) and p.increment
         # compact arguments of the compiled kernels (one hidden layer only): output row r
         # reads the hidden block of joint r % 4
         self._kernel_params = None
         if len(p.weights) == 2:
-            wo_c = np.ascontiguousarray(np.concatenate([wo[:, o] for o in range(no)], axis=0))
+            wo_c = np.ascontiguousarray(wo.transpose(1, 0, 2).reshape(no * nj, hl))
             mode = np.array([int(self._simple), int(vel)], dtype=np.int64)
-            self._kernel_params = (
-                np.ascontiguousarray(wa.T),
-                np.ascontiguousarray(wa),
-                wo_c,
-                np.ascontiguousarray(bo_v),
-                np.ascontiguousarray(A, dtype=np.float64),
-                np.ascontiguousarray(B, dtype=np.float64),
-                mode,
-                float(p.Ts),
-                np.ascontiguousarray(wl),
-            )
+            self._kernel_params = (waT, wa, wo_c, self._bo, A, B, mode, float(p.Ts), wl)
 
     def _check(
         self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray

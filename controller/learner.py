@@ -119,16 +119,25 @@ def ekf_step(
 ) -> tuple[np.ndarray, np.ndarray]:
     """One (decoupled) extended-Kalman-filter step, batched over a leading axis.
 
-    ``w`` (B, n) weights, ``P`` (B, n, n) their covariance, ``H`` (B, O, n) the output
-    Jacobian at the sample, ``e`` (B, O) the innovation ``t - y``, ``r`` the measurement
-    noise variance, ``q`` the process noise per weight. Returns the new ``w`` and ``P``.
+    ``w`` (B, n) weights, ``P`` (B, n, n) their (symmetric) covariance, ``H`` (B, O, n) the
+    output Jacobian at the sample, ``e`` (B, O) the innovation ``t - y``, ``r`` the
+    measurement noise variance, ``q`` the process noise per weight. Returns the new ``w``
+    and ``P`` (new arrays; the inputs are not modified).
     """
     PHt = P @ H.transpose(0, 2, 1)  # (B, n, O)
-    S = H @ PHt + r * np.eye(H.shape[1])
-    K = np.linalg.solve(S, PHt.transpose(0, 2, 1)).transpose(0, 2, 1)  # P H^T S^-1 (S symmetric)
+    S = H @ PHt
+    no = S.shape[1]
+    S[:, range(no), range(no)] += r
+    if no == 1:
+        K = PHt / S[:, :, 0][:, None, :]
+    else:
+        K = np.linalg.solve(S, PHt.transpose(0, 2, 1)).transpose(0, 2, 1)  # P H^T S^-1
     w = w + np.einsum("bno,bo->bn", K, e)
-    P = P - K @ PHt.transpose(0, 2, 1) + q * np.eye(P.shape[1])
-    return w, 0.5 * (P + P.transpose(0, 2, 1))
+    KHP = K @ PHt.transpose(0, 2, 1)
+    P = np.subtract(P, KHP, out=KHP)  # into the fresh product: far cheaper than a new array
+    n = P.shape[1]
+    P.reshape(P.shape[0], -1)[:, :: n + 1] += q
+    return w, P
 
 
 class OnlineLearner:
@@ -372,14 +381,22 @@ class OnlineLearner:
                 cfg.process_noise,
             )
             ok = np.isfinite(theta).all(axis=1)
-        diag = np.diagonal(P, axis1=1, axis2=2)
-        ok &= np.isfinite(P).all(axis=(1, 2)) & (diag > 0.0).all(axis=1)
-        theta = np.where(ok.reshape((-1,) + (1,) * (theta.ndim - 1)), theta, theta0)
-        P = np.where(ok[:, None, None], P, P_old)
+        m = P.shape[1]
+        diag = P.reshape(N_JOINTS, -1)[:, :: m + 1]
+        ok &= (diag > 0.0).all(axis=1)
+        if not np.isfinite(P.sum()):  # rare: find the nets at fault
+            ok &= np.isfinite(P).all(axis=(1, 2))
+        if not ok.all():
+            theta = np.where(ok.reshape((-1,) + (1,) * (theta.ndim - 1)), theta, theta0)
+            P = np.where(ok[:, None, None], P, P_old)
         # covariance wind-up: at most the trace of the initial covariance
-        tr_max = cfg.covariance_init * P.shape[1]
-        tr = np.trace(P, axis1=1, axis2=2)
-        P = P * np.minimum(1.0, tr_max / np.maximum(tr, 1e-300))[:, None, None]
+        tr_max = cfg.covariance_init * m
+        tr = diag.sum(axis=1)
+        if (tr > tr_max).any():
+            P *= np.minimum(1.0, tr_max / np.where(ok, tr, tr_max))[:, None, None]
+        self.n_updates += 1
+        if self.n_updates % 16 == 0:  # rounding makes P drift from symmetric
+            P = 0.5 * (P + P.transpose(0, 2, 1))
         self._P = P
         if not ok.all():
             self._reset_cov(~ok)
@@ -392,7 +409,6 @@ class OnlineLearner:
         xw, tw = self._window()
         loss1 = ((p.forward(xw) - tw) ** 2).mean(axis=(1, 2))
         accepted = bool(ok.any())
-        self.n_updates += 1
         if accepted:
             self._p = p
             self.predictor.set_params(p)
