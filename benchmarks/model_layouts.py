@@ -21,7 +21,13 @@ import numpy as np
 import torch
 
 from nmpc.controller.model import NeuralModel
-from nmpc.controller.train import evaluate, fit, fit_normalisation, load_transitions, split_by_episode
+from nmpc.controller.train import (
+    evaluate,
+    fit,
+    fit_normalisation,
+    load_transitions,
+    split_by_episode,
+)
 from nmpc.data.collect import collect
 from nmpc.workflows.schema import builtin_workflow
 
@@ -65,7 +71,7 @@ def main() -> None:
     for payload in (0.0, 20.0):
         path = _dataset(wf, payload, data, a.episodes, a.steps)
         tr, _, _ = load_transitions(path)
-        m_tr, m_va = split_by_episode(tr, wf.train.val_fraction, wf.train.seed)
+        m_tr, m_va = split_by_episode(tr, wf.train.val_fraction, wf.seed)
         tr_train, tr_val = tr.select(m_tr), tr.select(m_va)
         tcfg = wf.train.model_copy(update={"max_epochs": a.epochs})
         for inputs in ("paper", "all_voltages"):

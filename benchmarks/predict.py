@@ -119,10 +119,14 @@ def main() -> None:
                     f"{Lr.params.n_params} weights per net): {t_rec:.1f} us (target <= 300 us)"
                 )
     # the rollout with the linear term of the rls rule (kernel path when numba is there)
-    L12 = OnlineLearner(NeuralModel(ModelConfig(inputs="all_voltages"), 0.1), OnlineConfig(method="rls"))
+    L12 = OnlineLearner(
+        NeuralModel(ModelConfig(inputs="all_voltages"), 0.1), OnlineConfig(method="rls")
+    )
     fp12 = L12.predictor
     t12 = _median_us(lambda: fp12.rollout_jac(q0, dq0, V))
-    print(f"rollout_jac Np=5, all_voltages + rls linear term: {t12:.1f} us (paper layout {t_np:.1f} us)")
+    print(
+        f"rollout_jac Np=5, all_voltages + rls linear term: {t12:.1f} us (paper layout {t_np:.1f} us)"
+    )
 
 
 if __name__ == "__main__":

@@ -340,6 +340,9 @@ class FastPredictor:
         The weights; :meth:`set_params` swaps them (the online learner does).
     """
 
+    _wa: np.ndarray  # first layer on u = [s, V, 1] and its transpose, set by set_params
+    _waT: np.ndarray
+
     def __init__(self, params: NetParams) -> None:
         self.set_params(params)
 

@@ -73,7 +73,10 @@ def _state(rng: np.random.Generator):
     "increment,velocity", [(True, False), (False, False), (True, True), (False, True)]
 )
 @pytest.mark.parametrize("Np", [1, 5, 10])
-@pytest.mark.parametrize("inputs,linear", [("paper", False), ("all_voltages", False), ("all_voltages", True), ("paper", True)])
+@pytest.mark.parametrize(
+    "inputs,linear",
+    [("paper", False), ("all_voltages", False), ("all_voltages", True), ("paper", True)],
+)
 def test_rollout_kernel_equals_numpy(
     rng: np.random.Generator, increment: bool, velocity: bool, Np: int, inputs: str, linear: bool
 ) -> None:

@@ -117,7 +117,9 @@ def test_nmpc_runs_on_the_adapting_predictor(trained, stream20, rule: str) -> No
     m = load_model(out, wf)
     L = OnlineLearner(m, RULES[rule])
     for i in range(10):
-        L.update(stream20.q[i], stream20.dq[i], stream20.V[i], stream20.q_next[i], stream20.dq_next[i])
+        L.update(
+            stream20.q[i], stream20.dq[i], stream20.V[i], stream20.q_next[i], stream20.dq_next[i]
+        )
     cfg = ControllerConfig(Np=5, Nc=1)
     obs = Spheres(np.zeros((0, 3)), np.zeros(0))
     q, dq = stream20.q[10], stream20.dq[10]

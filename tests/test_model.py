@@ -164,7 +164,9 @@ def test_files_get_the_umask_mode(umask: int, tmp_path: Path) -> None:
     "cfg",
     [ModelConfig(inputs="all_voltages"), ModelConfig(inputs="all_voltages", predict_velocity=True)],
 )
-def test_onnx_graph_equals_torch(cfg: ModelConfig, tmp_path: Path, rng: np.random.Generator) -> None:
+def test_onnx_graph_equals_torch(
+    cfg: ModelConfig, tmp_path: Path, rng: np.random.Generator
+) -> None:
     ort = pytest.importorskip("onnxruntime")
     m = _model(cfg)
     out = save_model(m, tmp_path / "m", onnx=True)
