@@ -96,3 +96,9 @@ def test_plant_defaults_are_the_fmu_table(fmu_path):
     assert set(ours) - {"solver_step"} == set(fmu) - {"solver_step"}
     for k, v in fmu.items():
         assert ours[k] == pytest.approx(v, rel=0, abs=0), k
+
+
+def test_builtin_name_wins_over_a_directory_of_that_name(tmp_path, monkeypatch):
+    (tmp_path / "paper").mkdir()  # e.g. a pipeline output folder named after the workflow
+    monkeypatch.chdir(tmp_path)
+    assert load_workflow("paper") == builtin_workflow("paper")

@@ -664,7 +664,7 @@ def load_workflow(path: str | Path) -> Workflow:
     if "\0" in str(path):
         raise WorkflowError("workflow path must not contain a NUL character")
     p = Path(path)
-    if not p.exists() and str(path) in builtin_workflow_names():
+    if not p.is_file() and str(path) in builtin_workflow_names():
         return builtin_workflow(str(path))
     if not p.is_file():
         raise WorkflowError(f"workflow file not found: {p}")
