@@ -224,3 +224,12 @@ def test_truncated_run_metrics_cover_what_was_logged(tmp_path):
     k = run.reference.t.size
     kept = [e for e, t in zip(a["err"][:k], a["tc"][:k], strict=True) if t >= WARMUP]
     assert m["rms_tracking_error_m"] == pytest.approx(_rms(kept))
+
+
+def test_sweep_table_has_a_column_for_every_metric(synthetic):
+    """`nmpc sweep` keeps every metric of compute_metrics (``status`` as ``run_status``)."""
+    from nmpc.workflows.sweep import METRIC_COLUMNS
+
+    _, got = synthetic
+    keys = {"run_status" if k == "status" else k for k in got}
+    assert keys == set(METRIC_COLUMNS)

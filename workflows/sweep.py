@@ -112,6 +112,7 @@ METRIC_COLUMNS: dict[str, pa.DataType] = {
     "clearance_below_min_count": pa.int64(),
     "voltage_violation_count": pa.int64(),
     "velocity_violation_count": pa.int64(),
+    "joint_limit_violation_count": pa.int64(),
     "violation_count": pa.int64(),
     "fallback_count": pa.int64(),
     "runtime_median_s": pa.float64(),
