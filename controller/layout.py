@@ -437,7 +437,7 @@ def random_layout(seed: int, rules: LayoutRules | None = None, base: Any = None)
         def p3(v: Any) -> tuple[float, float, float]:
             return (round(float(v[0]), 6), round(float(v[1]), 6), round(float(v[2]), 6))
 
-        qd = np.degrees(q0)
+        qd = (np.degrees(q0) + 180.0) % 360.0 - 180.0  # the same posture, angles in [-180, 180)
         return Layout(
             waypoints=tuple(p3(w) for w in wps),
             closed=closed,

@@ -95,6 +95,7 @@ def test_random_layout_reproducible_feasible_and_forces_redundancy(paper) -> Non
     assert a == b
     assert random_layout(3, rules) != a
     assert len(a.obstacles) == 2 and len(a.waypoints) == 4
+    assert all(-180.0 <= v < 180.0 for v in a.q0_deg)  # a posture, not a winding number
     wf = layout_workflow(paper, a.waypoints, a.closed, a.obstacles, a.q0_deg)
     geom = G.ArmGeometry.from_config(wf.plant, wf.controller.link_radius, wf.obstacles)
     assert np.linalg.norm(a.waypoints, axis=1).max() <= geom.arm.reach
