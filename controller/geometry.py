@@ -226,11 +226,13 @@ def inverse_kinematics(
     min_clearance_m: float = 0.0,
     q_init: Sequence[float] | np.ndarray | None = None,
     tol_m: float = 1e-7,
+    q_limits: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """A posture (4,) [rad] with the end-effector on ``target`` [m], closest to ``q_pref``.
 
     Minimises |q - q_pref|² subject to ee(q) = target and, with ``obstacles``, to a
-    clearance of at least ``min_clearance_m`` for every link/obstacle pair. Starts
+    clearance of at least ``min_clearance_m`` for every link/obstacle pair and, with
+    ``q_limits`` (lower, upper) [rad], within those joint limits. Starts
     from ``q_init`` (default ``q_pref``). Raises :class:`NmpcError` when the target is
     out of reach or no such posture is found.
     """
@@ -244,6 +246,7 @@ def inverse_kinematics(
             f"beyond the reach l2+l3+l4 = {arm.reach:.3f} m"
         )
     x0 = qp.copy() if q_init is None else np.asarray(q_init, dtype=float).copy()
+    bounds = None if q_limits is None else list(zip(q_limits[0], q_limits[1], strict=True))
 
     def f(q: np.ndarray) -> tuple[float, np.ndarray]:
         e = q - qp
@@ -284,10 +287,13 @@ def inverse_kinematics(
             jac=True,
             method="SLSQP",
             constraints=cons,
+            bounds=bounds,
             options={"maxiter": 300, "ftol": 1e-12},
         )
         q = res.x
         ok = bool(np.linalg.norm(end_effector(q, arm) - tgt) <= max(tol_m, 1e-6))
+        if q_limits is not None:
+            ok = ok and bool(np.all(q >= q_limits[0] - 1e-9) and np.all(q <= q_limits[1] + 1e-9))
         if obstacles is not None and len(obstacles) > 0:
             ok = ok and bool(min_clearance(q, obstacles, arm) >= min_clearance_m - 1e-6)
         if ok:
@@ -348,10 +354,12 @@ def _natural_preference(target: np.ndarray) -> np.ndarray:
 
 def start_posture(wf: Workflow) -> np.ndarray:
     """The start posture (4,) [rad] of a workflow: end-effector on the first waypoint,
-    closest to :data:`NATURAL_POSTURE_DEG` with clearance >= min_clearance + START_MARGIN_M.
+    within the joint limits, closest to :data:`NATURAL_POSTURE_DEG` with clearance
+    >= min_clearance + START_MARGIN_M.
     Raises :class:`NmpcError` when there is none."""
     geom = ArmGeometry.from_config(wf.plant, wf.controller.link_radius, wf.obstacles)
     target = np.asarray(wf.path.waypoints[0], dtype=float)
+    lo, hi = (np.radians(np.asarray(b, dtype=float)) for b in wf.joint_limits_deg())
     try:
         return inverse_kinematics(
             target,
@@ -359,6 +367,7 @@ def start_posture(wf: Workflow) -> np.ndarray:
             geom.arm,
             geom.obstacles,
             float(wf.controller.min_clearance) + START_MARGIN_M,
+            q_limits=(lo, hi),
         )
     except NmpcError as err:
         raise NmpcError(f"no collision-free start posture on the first waypoint: {err}") from None

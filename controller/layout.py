@@ -79,11 +79,16 @@ def _geometry(wf: Any):
 
 
 def _ik_step(
-    target: np.ndarray, q_prev: np.ndarray, geom: Any, need: float, thorough: bool = True
+    target: np.ndarray,
+    q_prev: np.ndarray,
+    geom: Any,
+    need: float,
+    thorough: bool = True,
+    q_limits: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
-    """The posture closest to ``q_prev`` on ``target`` with clearance >= ``need``: one
-    short SLSQP from ``q_prev`` (the common case along a path), else the multi-start
-    :func:`~nmpc.controller.geometry.inverse_kinematics`."""
+    """The posture closest to ``q_prev`` on ``target`` with clearance >= ``need`` (within
+    ``q_limits`` [rad] when given): one short SLSQP from ``q_prev`` (the common case along
+    a path), else the multi-start :func:`~nmpc.controller.geometry.inverse_kinematics`."""
     from scipy.optimize import minimize
 
     from nmpc.controller import geometry as G
@@ -115,16 +120,22 @@ def _ik_step(
         jac=True,
         method="SLSQP",
         constraints=cons,
+        bounds=None if q_limits is None else list(zip(q_limits[0], q_limits[1], strict=True)),
         options={"maxiter": 60, "ftol": 1e-10},
     )
     q = res.x
-    if np.linalg.norm(G.end_effector(q, arm) - target) <= 1e-6 and (
-        not len(obs) or float(G.min_clearance(q, obs, arm)) >= need - 1e-6
+    inside = q_limits is None or bool(
+        np.all(q >= q_limits[0] - 1e-9) and np.all(q <= q_limits[1] + 1e-9)
+    )
+    if (
+        inside
+        and np.linalg.norm(G.end_effector(q, arm) - target) <= 1e-6
+        and (not len(obs) or float(G.min_clearance(q, obs, arm)) >= need - 1e-6)
     ):
         return q
     if not thorough:
         raise NmpcError(f"no posture found with the end-effector on {target.tolist()}")
-    return G.inverse_kinematics(target, q_prev, arm, obs, need, q_init=q_prev)
+    return G.inverse_kinematics(target, q_prev, arm, obs, need, q_init=q_prev, q_limits=q_limits)
 
 
 def check_layout(
@@ -170,6 +181,15 @@ def check_layout(
             f"l2+l3+l4 = {geom.arm.reach:.3f} m",
             pts,
         )
+    lo, hi = (np.radians(np.asarray(b, dtype=float)) for b in wf.joint_limits_deg())
+    limits = (lo, hi)
+    if np.any(q < lo - 1e-9) or np.any(q > hi + 1e-9):
+        return LayoutCheck(
+            False,
+            f"the start posture {np.round(np.degrees(q), 1).tolist()} deg is outside the joint "
+            f"limits {list(wf.joint_limits_deg()[0])} .. {list(wf.joint_limits_deg()[1])} deg",
+            pts,
+        )
     qs, clear = [q], [float(geom.min_clearance(q))]
     if clear[0] < need - 1e-6:
         return LayoutCheck(
@@ -183,11 +203,12 @@ def check_layout(
     top = 0.0
     for i in range(1, samples):
         try:
-            q_new = _ik_step(pts[i], q, geom, need, thorough)
+            q_new = _ik_step(pts[i], q, geom, need, thorough, limits)
         except NmpcError:
             return LayoutCheck(
                 False,
-                f"no posture with clearance >= {need:.3f} m (min_clearance + margin) reaches "
+                f"no posture within the joint limits with clearance >= {need:.3f} m "
+                "(min_clearance + margin) reaches "
                 f"path point {np.round(pts[i], 3).tolist()} (s = {s[i]:.2f} m of {path.length:.2f})"
                 " near the previous one",
                 pts[:i],
@@ -342,11 +363,13 @@ def _natural_branch(wf: Any, pts: np.ndarray) -> np.ndarray:
     from nmpc.controller import geometry as G
 
     arm = G.Arm.from_config(wf.plant, wf.controller.link_radius)
+    lo, hi = (np.radians(np.asarray(b, dtype=float)) for b in wf.joint_limits_deg())
+    limits = (lo, hi)
     qs, qn = [], None
     for p in pts:
         pref = np.radians(G.NATURAL_POSTURE_DEG)
         pref[0] = math.atan2(p[1], p[0])
-        qn = G.inverse_kinematics(p, pref, arm, q_init=qn)
+        qn = G.inverse_kinematics(p, pref, arm, q_init=qn, q_limits=limits)
         qs.append(qn)
     return np.array(qs)
 

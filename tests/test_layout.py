@@ -75,7 +75,7 @@ def test_layout_without_collision_free_posture_is_refused(paper, tmp_path) -> No
     assert np.allclose(geom.end_effector(fam), p, atol=1e-9)
     assert geom.min_clearance(fam).max() < wf.controller.min_clearance  # independent: none exists
     res = check_layout(wf, q0, samples=25, margin_m=0.0)
-    assert not res.ok and "no posture with clearance" in res.reason
+    assert not res.ok and "no posture within the joint limits with clearance" in res.reason
     with pytest.raises(NmpcError, match="infeasible layout: no posture"):
         preflight(wf, None, "nominal", "jacobian", tmp_path / "run.mcap")
     assert not (tmp_path / "run.mcap").exists()
@@ -118,3 +118,20 @@ def test_layout_rules_validate() -> None:
         LayoutRules(radius=(0.06, 0.04))
     with pytest.raises(ValueError):
         LayoutRules(bogus=1)
+
+
+def test_a_path_that_needs_postures_beyond_the_joint_limits_is_refused():
+    """Every controller honours the joint limits, so a layout is feasible only if its
+    collision-free branch stays inside them: the paper rectangle spans azimuths of
+    -31 .. +31 deg, which joint 1 limited to -35 .. 10 deg cannot follow."""
+    paper = builtin_workflow("paper")
+    d = paper.to_dict()
+    lo, hi = list(paper.collect.q_low_deg), list(paper.collect.q_high_deg)
+    d["controller"]["q_min_deg"] = [-35.0] + lo[1:]
+    d["controller"]["q_max_deg"] = [10.0] + hi[1:]
+    res = check_layout(parse_workflow(d), np.radians(paper.simulate.q0_deg), samples=41)
+    assert not res.ok and "within the joint limits" in res.reason
+    d["controller"]["q_min_deg"] = [-20.0] + lo[1:]  # the start posture (-31 deg) is outside
+    res = check_layout(parse_workflow(d), np.radians(paper.simulate.q0_deg), samples=41)
+    assert not res.ok and "outside the joint limits" in res.reason
+    assert check_layout(paper, np.radians(paper.simulate.q0_deg), samples=41).ok
