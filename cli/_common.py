@@ -47,7 +47,14 @@ _CLICK_EXC = sys.modules[typer.BadParameter.__module__]
 # click >= 8.2: a group called without arguments prints its help through this error
 _NO_ARGS_IS_HELP: Any = getattr(_CLICK_EXC, "NoArgsIsHelpError", ())
 
-WORKFLOW_HELP = "Workflow file, or a built-in name: paper, fast, smoke."
+
+def _builtin_names() -> str:
+    from nmpc.workflows.schema import builtin_workflow_names
+
+    return ", ".join(builtin_workflow_names())
+
+
+WORKFLOW_HELP = f"Workflow file, or a built-in name: {_builtin_names()}."
 
 
 def workflow_argument(default: Any = ..., extra_help: str = "") -> Any:

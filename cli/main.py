@@ -12,7 +12,7 @@ import typer
 
 from nmpc import __version__
 from nmpc.cli import collect, fmu, layout, pipeline, report, simulate, sweep, train
-from nmpc.cli._common import OneLineErrorGroup
+from nmpc.cli._common import OneLineErrorGroup, _builtin_names
 
 app = typer.Typer(
     name="nmpc",
@@ -22,7 +22,7 @@ app = typer.Typer(
         "co-simulation, reports.\n\n"
         "Stages: collect -> train -> simulate -> report; `nmpc pipeline` chains them. "
         "WORKFLOW is always the first positional argument (a file or a built-in name: "
-        "paper, fast, smoke). Results and their paths go to stdout; progress bars to "
+        f"{_builtin_names()}). Results and their paths go to stdout; progress bars to "
         "stderr, only on a terminal."
     ),
     no_args_is_help=True,
