@@ -79,6 +79,11 @@ def seed_option(default_help: str = "the workflow's seed") -> Any:
     )
 
 
+def out_option(metavar: str, help: str) -> Any:
+    """``--out/-o``: where a command writes (``help`` states the default)."""
+    return typer.Option(None, "--out", "-o", metavar=metavar, help=help, show_default=False)
+
+
 def force_option(what: str) -> Any:
     return typer.Option(False, "--force", help=f"Overwrite {what}.")
 

@@ -11,6 +11,7 @@ from nmpc.cli._common import (
     console,
     force_option,
     handle_errors,
+    out_option,
     quiet_option,
     seed_option,
     workflow_argument,
@@ -22,13 +23,8 @@ __all__ = ["register"]
 @handle_errors
 def _collect(
     workflow: str = workflow_argument(),
-    out: Path | None = typer.Option(
-        None,
-        "--out",
-        "-o",
-        metavar="FILE",
-        help="Dataset to write [default: data/datasets/NAME.parquet, NAME: the workflow's name].",
-        show_default=False,
+    out: Path | None = out_option(
+        "FILE", "Dataset to write [default: data/datasets/NAME.parquet, NAME: the workflow's name]."
     ),
     seed: int | None = seed_option(),
     force: bool = force_option("an existing dataset"),

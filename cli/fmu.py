@@ -6,7 +6,14 @@ from pathlib import Path
 
 import typer
 
-from nmpc.cli._common import PlainCommand, console, err_console, force_option, handle_errors
+from nmpc.cli._common import (
+    PlainCommand,
+    console,
+    err_console,
+    force_option,
+    handle_errors,
+    out_option,
+)
 
 __all__ = ["app"]
 
@@ -24,13 +31,9 @@ def _default_fmu(fmu: Path | None) -> Path:
 @app.command("build", cls=PlainCommand)
 @handle_errors
 def _build(
-    out: Path | None = typer.Option(
-        None,
-        "--out",
-        "-o",
-        metavar="DIR",
-        help="Directory for NmpcArm.fmu [default: the cache, ~/.cache/nmpc-arm/fmu or $NMPC_CACHE_DIR/fmu].",
-        show_default=False,
+    out: Path | None = out_option(
+        "DIR",
+        "Directory for NmpcArm.fmu [default: the cache, ~/.cache/nmpc-arm/fmu or $NMPC_CACHE_DIR/fmu].",
     ),
     force: bool = force_option("an existing FMU (rebuild)"),
 ) -> None:

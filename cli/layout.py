@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from nmpc.cli._common import PlainCommand, handle_errors
+from nmpc.cli._common import PlainCommand, handle_errors, out_option
 
 app = typer.Typer(
     help="Random task layouts and the layout feasibility check.", no_args_is_help=True
@@ -31,13 +31,8 @@ def random_cmd(
         metavar="WORKFLOW",
         help="Workflow the layout is for and extends.",
     ),
-    out: Path | None = typer.Option(
-        None,
-        "--out",
-        "-o",
-        metavar="FILE",
-        help="Write the workflow TOML here [default: print it on stdout].",
-        show_default=False,
+    out: Path | None = out_option(
+        "FILE", "Write the workflow TOML here [default: print it on stdout]."
     ),
     shape: str = typer.Option(
         "rectangle", "--shape", metavar="SHAPE", help="rectangle, polyline or any."

@@ -13,6 +13,7 @@ from nmpc.cli._common import (
     console,
     err_console,
     handle_errors,
+    out_option,
     quiet_option,
     seed_option,
     workflow_argument,
@@ -22,13 +23,8 @@ from nmpc.cli._common import (
 @handle_errors
 def pipeline(
     workflow: str | None = workflow_argument(None, "[default: paper]"),
-    out: Path | None = typer.Option(
-        None,
-        "--out",
-        "-o",
-        metavar="DIR",
-        help="Output directory [default: data/pipeline/NAME, NAME: the workflow's name].",
-        show_default=False,
+    out: Path | None = out_option(
+        "DIR", "Output directory [default: data/pipeline/NAME, NAME: the workflow's name]."
     ),
     only: str | None = typer.Option(
         None,

@@ -12,6 +12,7 @@ from nmpc.cli._common import (
     err_console,
     force_option,
     handle_errors,
+    out_option,
     quiet_option,
     seed_option,
 )
@@ -46,13 +47,8 @@ def _report(
         "Or one sweep directory from `nmpc sweep`.",
         show_default=False,
     ),
-    out: Path | None = typer.Option(
-        None,
-        "--out",
-        "-o",
-        metavar="DIR",
-        help="Report directory to write [default: data/reports/NAME, NAME from the run files].",
-        show_default=False,
+    out: Path | None = out_option(
+        "DIR", "Report directory to write [default: data/reports/NAME, NAME from the run files]."
     ),
     formats: str | None = typer.Option(
         None,

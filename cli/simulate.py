@@ -11,6 +11,7 @@ from nmpc.cli._common import (
     console,
     force_option,
     handle_errors,
+    out_option,
     quiet_option,
     seed_option,
     workflow_argument,
@@ -65,13 +66,8 @@ def simulate(
         metavar="KIND",
         help="Controller: " + ", ".join(CONTROLLERS) + ".",
     ),
-    out: Path | None = typer.Option(
-        None,
-        "--out",
-        "-o",
-        metavar="FILE",
-        help="MCAP run log to write [default: data/runs/NAME-SCENARIO-KIND.mcap].",
-        show_default=False,
+    out: Path | None = out_option(
+        "FILE", "MCAP run log to write [default: data/runs/NAME-SCENARIO-KIND.mcap]."
     ),
     seed: int | None = seed_option(),
     force: bool = force_option("an existing run log"),

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from nmpc.cli._common import PlainCommand, console, err_console, handle_errors
+from nmpc.cli._common import PlainCommand, console, err_console, handle_errors, out_option
 
 
 def _summary(df, title: str):
@@ -45,21 +45,22 @@ _METRIC_LABELS = [
 _METRIC_KEYS = {k for _l, k in _METRIC_LABELS}
 
 
+def _builtin_sweeps() -> str:
+    from nmpc.workflows.schema import builtin_sweep_names
+
+    return ", ".join(builtin_sweep_names())
+
+
 @handle_errors
 def sweep(
     sweep_file: str = typer.Argument(
         ...,
         metavar="SWEEP",
-        help="Sweep TOML file, or a built-in sweep: robustness, horizon, layouts.",
+        help=f"Sweep TOML file, or a built-in sweep: {_builtin_sweeps()}.",
         show_default=False,
     ),
-    out: Path | None = typer.Option(
-        None,
-        "--out",
-        "-o",
-        metavar="DIR",
-        help="Sweep directory [default: data/sweeps/NAME, NAME: the sweep's name].",
-        show_default=False,
+    out: Path | None = out_option(
+        "DIR", "Sweep directory [default: data/sweeps/NAME, NAME: the sweep's name]."
     ),
     workers: int | None = typer.Option(
         None,

@@ -12,6 +12,7 @@ from nmpc.cli._common import (
     console,
     force_option,
     handle_errors,
+    out_option,
     quiet_option,
     seed_option,
     workflow_argument,
@@ -59,13 +60,8 @@ def _train(
         help="Parquet dataset from `nmpc collect` [default: data/datasets/NAME.parquet].",
         show_default=False,
     ),
-    out: Path | None = typer.Option(
-        None,
-        "--out",
-        "-o",
-        metavar="DIR",
-        help="Model directory to write [default: data/models/NAME, NAME: the workflow's name].",
-        show_default=False,
+    out: Path | None = out_option(
+        "DIR", "Model directory to write [default: data/models/NAME, NAME: the workflow's name]."
     ),
     seed: int | None = seed_option("the workflow's seed"),
     force: bool = force_option("an existing model directory"),

@@ -232,12 +232,9 @@ def preflight(
     q0 = start_posture(wf)
     check_task(wf, q0)
     if wf.obstacles:
-        from nmpc.controller.layout import PREFLIGHT_SAMPLES, check_layout
+        from nmpc.controller.layout import require_feasible_for_run
 
-        # coarse: a collision-free IK branch along the path at the run's own min_clearance
-        res = check_layout(wf, q0, samples=PREFLIGHT_SAMPLES, margin_m=0.0)
-        if not res.ok:
-            raise NmpcError(f"infeasible layout: {res.reason}")
+        require_feasible_for_run(wf, q0)
     return RunSetup(
         kind=kind,
         q0=q0,

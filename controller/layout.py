@@ -38,6 +38,7 @@ __all__ = [
     "Layout",
     "check_layout",
     "require_feasible",
+    "require_feasible_for_run",
     "random_layout",
     "layout_workflow",
     "layout_toml",
@@ -241,6 +242,30 @@ def require_feasible(wf: Any, q0: np.ndarray | None = None, **kwargs: Any) -> La
     if not res.ok:
         raise NmpcError(f"infeasible layout: {res.reason}")
     return res
+
+
+_RUN_VERDICTS: dict[str, str] = {}  # geometry key -> "" (feasible) or the reason
+
+
+def require_feasible_for_run(wf: Any, q0: np.ndarray) -> None:
+    """The coarse check every run makes before it starts (:data:`PREFLIGHT_SAMPLES`, at the
+    run's own ``min_clearance``), remembered per layout for this process: the runs of a
+    pipeline or of a sweep worker share a layout and pay for the check once."""
+    from nmpc.workflows.schema import section_hash
+
+    key = section_hash(
+        wf.plant,
+        wf.controller,
+        wf.joint_limits_deg(),
+        wf.path,
+        list(wf.obstacles),
+        [float(v) for v in q0],
+    )
+    if key not in _RUN_VERDICTS:
+        res = check_layout(wf, q0, samples=PREFLIGHT_SAMPLES, margin_m=0.0)
+        _RUN_VERDICTS[key] = "" if res.ok else res.reason
+    if _RUN_VERDICTS[key]:
+        raise NmpcError(f"infeasible layout: {_RUN_VERDICTS[key]}")
 
 
 Range = tuple[float, float]

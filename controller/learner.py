@@ -339,11 +339,24 @@ class OnlineLearner:
                 theta, p, loss1 = theta0, p_old, loss0
             accepted = bool(np.isfinite(loss1).all())
         self.n_updates += 1
-        if not accepted:
-            self.n_rejected += 1
-        else:
+        return self._finish(accepted, p, loss0, loss1, change, t0)
+
+    def _finish(
+        self,
+        accepted: bool,
+        p: NetParams,
+        loss0: np.ndarray,
+        loss1: np.ndarray,
+        change: bool,
+        t0: float,
+    ) -> dict[str, Any]:
+        """Use ``p`` if the update is accepted (count it as rejected otherwise); the result
+        dict of :meth:`update`."""
+        if accepted:
             self._p = p
             self.predictor.set_params(p)
+        else:
+            self.n_rejected += 1
         return {
             "accepted": accepted,
             "loss_before": float(loss0.mean()),
@@ -409,19 +422,7 @@ class OnlineLearner:
         xw, tw = self._window()
         loss1 = ((p.forward(xw) - tw) ** 2).mean(axis=(1, 2))
         accepted = bool(ok.any())
-        if accepted:
-            self._p = p
-            self.predictor.set_params(p)
-        else:
-            self.n_rejected += 1
-            loss1 = loss0
-        return {
-            "accepted": accepted,
-            "loss_before": float(loss0.mean()),
-            "loss_after": float(loss1.mean()),
-            "change": change,
-            "time_s": time.perf_counter() - t0,
-        }
+        return self._finish(accepted, p, loss0, loss1 if accepted else loss0, change, t0)
 
     def _columns(self, layers: str) -> np.ndarray:
         """Trainable columns of :meth:`NetParams.flat` for an ``[online] layers`` value."""

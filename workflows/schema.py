@@ -672,6 +672,12 @@ def load_workflow(path: str | Path) -> Workflow:
     return parse_workflow(data, source=str(p))
 
 
+def builtin_sweep_names() -> list[str]:
+    """Names of the sweeps shipped with the package (``workflows/sweeps/NAME.toml``)."""
+    root = resources.files("nmpc.workflows").joinpath("sweeps")
+    return sorted(f.name[:-5] for f in root.iterdir() if f.name.endswith(".toml"))
+
+
 def builtin_workflow_names() -> list[str]:
     root = resources.files("nmpc.workflows")
     return sorted(f.name[:-5] for f in root.iterdir() if f.name.endswith(".toml"))

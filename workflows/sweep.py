@@ -54,7 +54,7 @@ import tomllib
 from nmpc import NmpcError, __version__
 from nmpc.controller.kinds import CONTROLLERS, KINDS
 from nmpc.data.artefact import atomic_path, ensure_dir, sha256_file
-from nmpc.workflows.schema import section_hash
+from nmpc.workflows.schema import builtin_sweep_names, section_hash
 
 __all__ = [
     "Job",
@@ -183,11 +183,6 @@ class Job:
 
 def _err(source: str, msg: str) -> NmpcError:
     return NmpcError(f"{source}: {msg}")
-
-
-def builtin_sweep_names() -> list[str]:
-    root = resources.files("nmpc.workflows").joinpath("sweeps")
-    return sorted(f.name[:-5] for f in root.iterdir() if f.name.endswith(".toml"))
 
 
 def load_sweep(path: str | Path) -> Sweep:
