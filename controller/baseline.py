@@ -81,6 +81,7 @@ __all__ = [
     "BaselineGains",
     "BaselineResult",
     "JacobianController",
+    "MotorServo",
     "clearance_potential",
     "damped_pinv",
 ]
@@ -171,41 +172,28 @@ def clearance_potential(
     return 0.5 * float(np.sum(pen**2)), -np.einsum("sm,smq->q", pen, dd)
 
 
-class JacobianController:
-    """Resolved-rate pseudo-inverse control with null-space obstacle avoidance (see module doc).
+class MotorServo:
+    """Joint velocities -> motor voltages (steps 5-6 of the module doc), shared by the
+    Jacobian baseline and :class:`~nmpc.controller.qpik.QpIkController`.
 
-    Parameters
-    ----------
-    wf : Workflow
-        Uses ``Ts``, ``plant`` (link lengths, motor constants, ``V_max``),
-        ``controller`` (``link_radius``, ``V_max``, ``dq_max_deg_s``, eq. 10 ranges)
-        and ``obstacles``.
-    path : Reference
-        Anything with ``reference(t)`` -> (3,) [m].
-    gains : BaselineGains, optional
+    Knows the motor and gear constants ``Ra, KT, KE, Bm, r``, the joint viscous friction
+    ``Dv``, ``g`` and the link lengths (gravity regressor); estimates the masses online.
+    Uses the servo fields of :class:`BaselineGains` (``kp``, ``ki``, ``end_velocity``,
+    ``adapt_gravity``, ``forgetting``, ``mass_prior_kg``).
     """
 
-    def __init__(self, wf: Workflow, path: Reference, gains: BaselineGains | None = None) -> None:
-        self.Ts = float(wf.Ts)
+    def __init__(self, wf: Workflow, gains: BaselineGains | None = None) -> None:
         self.gains = gains or BaselineGains()
         p = wf.plant
+        self.Ts = float(wf.Ts)
         self.arm = Arm.from_config(p, wf.controller.link_radius)
-        self.obstacles = Spheres.from_config(wf.obstacles)
         self._Vg_per_Nm = p.r * p.Ra / p.KT  # joint torque -> voltage [V/(N m)]
         self._g = p.g
         self.Kv = (p.KE + p.Ra * (p.Bm + p.r**2 * p.Dv) / p.KT) / p.r
         self.V_max = float(min(p.V_max, wf.controller.V_max))
-        self.dq_max = float(np.deg2rad(wf.controller.dq_max_deg_s))
-        lo, hi = wf.joint_limits_deg()
-        self.q_lo, self.q_hi = np.radians(np.asarray(lo)), np.radians(np.asarray(hi))
-        c = wf.controller
-        self._Q, self._dp_min, self._dp_max = c.Q, c.DP_min, c.DP_max
-        if not isinstance(path, Reference):
-            raise NmpcError("baseline: the path must provide reference(t)")
-        self._ref = path.reference
         self.reset()
 
-    def reset(self, *_: Any) -> None:
+    def reset(self) -> None:
         """Forget the integral state, the mass estimate and the last command."""
         self._I = np.zeros(4)
         self.theta = np.zeros(4)
@@ -237,6 +225,91 @@ class JacobianController:
         self.theta = self.theta + K @ (y - Y @ self.theta)
         self._P = (self._P - K @ Y @ self._P) / lam
         self._P = 0.5 * (self._P + self._P.T)
+
+    def voltages(self, q: np.ndarray, dq: np.ndarray, dq_cmd: np.ndarray) -> np.ndarray:
+        """Voltages (4,) [V] that drive the joints at ``dq_cmd`` [rad/s] over the next period,
+        from the measurement ``q`` [rad], ``dq`` [rad/s] (velocity feed-forward, joint-level
+        correction of the last period's velocity error, integral and adaptive gravity load)."""
+        g = self.gains
+        dq_m = np.asarray(dq, dtype=float).reshape(4)
+        e = np.zeros(4)
+        I_new = self._I
+        if self._V_prev is not None and self._q_prev is not None:
+            v = dq_m if g.end_velocity else (q - self._q_prev) / self.Ts
+            e = self._dq_cmd_prev - v
+            y_load = self._V_prev - self.Kv * v  # load voltage the plant showed [V]
+            model = np.zeros(4)
+            if g.adapt_gravity:
+                self._update_masses(q, y_load - self._I)
+                model = self.gravity_regressor(q) @ self.theta
+            I_new = self._I + g.ki * (y_load - model - self._I)
+        V_g = (
+            self.gravity_regressor(q + 0.5 * dq_cmd * self.Ts) @ self.theta
+            if g.adapt_gravity
+            else np.zeros(4)
+        )
+        V_raw = self.Kv * dq_cmd + V_g + g.kp * self.Kv * e + I_new
+        V = np.clip(V_raw, -self.V_max, self.V_max)
+        # Anti-windup: the integral moves only on joints that are not driven into saturation.
+        self._I = np.where(np.abs(V_raw) < self.V_max, I_new, self._I)
+        self._q_prev = np.array(q, dtype=float)
+        self._V_prev = V.copy()
+        self._dq_cmd_prev = np.array(dq_cmd, dtype=float)
+        return V
+
+
+class JacobianController:
+    """Resolved-rate pseudo-inverse control with null-space obstacle avoidance (see module doc).
+
+    Parameters
+    ----------
+    wf : Workflow
+        Uses ``Ts``, ``plant`` (link lengths, motor constants, ``V_max``),
+        ``controller`` (``link_radius``, ``V_max``, ``dq_max_deg_s``, eq. 10 ranges)
+        and ``obstacles``.
+    path : Reference
+        Anything with ``reference(t)`` -> (3,) [m].
+    gains : BaselineGains, optional
+    """
+
+    def __init__(self, wf: Workflow, path: Reference, gains: BaselineGains | None = None) -> None:
+        self.Ts = float(wf.Ts)
+        self.gains = gains or BaselineGains()
+        p = wf.plant
+        self.arm = Arm.from_config(p, wf.controller.link_radius)
+        self.obstacles = Spheres.from_config(wf.obstacles)
+        self.servo = MotorServo(wf, self.gains)
+        self.dq_max = float(np.deg2rad(wf.controller.dq_max_deg_s))
+        lo, hi = wf.joint_limits_deg()
+        self.q_lo, self.q_hi = np.radians(np.asarray(lo)), np.radians(np.asarray(hi))
+        c = wf.controller
+        self._Q, self._dp_min, self._dp_max = c.Q, c.DP_min, c.DP_max
+        if not isinstance(path, Reference):
+            raise NmpcError("baseline: the path must provide reference(t)")
+        self._ref = path.reference
+        self.reset()
+
+    def reset(self, *_: Any) -> None:
+        """Forget the integral state, the mass estimate and the last command."""
+        self.servo.reset()
+
+    @property
+    def Kv(self) -> float:
+        """Steady-state motor gain [V s/rad] (see :class:`MotorServo`)."""
+        return self.servo.Kv
+
+    @property
+    def theta(self) -> np.ndarray:
+        """Estimated masses (m2, m3, m4, m_tip) [kg]."""
+        return self.servo.theta
+
+    def gravity_regressor(self, q: np.ndarray) -> np.ndarray:
+        """See :meth:`MotorServo.gravity_regressor`."""
+        return self.servo.gravity_regressor(q)
+
+    def load_voltage(self, q: np.ndarray) -> np.ndarray:
+        """See :meth:`MotorServo.load_voltage`."""
+        return self.servo.load_voltage(q)
 
     # -- kinematic layers --------------------------------------------------------
     def aim_point(self, t: float, ee: np.ndarray) -> np.ndarray:
@@ -297,30 +370,7 @@ class JacobianController:
         d_null = self.null_increment(q)
         dq_cmd = self.limit_velocity(self.limit_joints(q, (d_task + d_null) / self.Ts))
 
-        dq_m = np.asarray(dq, dtype=float).reshape(4)
-        e = np.zeros(4)
-        I_new = self._I
-        if self._V_prev is not None and self._q_prev is not None:
-            v = dq_m if g.end_velocity else (q - self._q_prev) / self.Ts
-            e = self._dq_cmd_prev - v
-            y_load = self._V_prev - self.Kv * v  # load voltage the plant showed [V]
-            model = np.zeros(4)
-            if g.adapt_gravity:
-                self._update_masses(q, y_load - self._I)
-                model = self.gravity_regressor(q) @ self.theta
-            I_new = self._I + g.ki * (y_load - model - self._I)
-        V_g = (
-            self.gravity_regressor(q + 0.5 * dq_cmd * self.Ts) @ self.theta
-            if g.adapt_gravity
-            else np.zeros(4)
-        )
-        V_raw = self.Kv * dq_cmd + V_g + g.kp * self.Kv * e + I_new
-        V = np.clip(V_raw, -self.V_max, self.V_max)
-        # Anti-windup: the integral moves only on joints that are not driven into saturation.
-        self._I = np.where(np.abs(V_raw) < self.V_max, I_new, self._I)
-        self._q_prev = q.copy()
-        self._V_prev = V.copy()
-        self._dq_cmd_prev = dq_cmd.copy()
+        V = self.servo.voltages(q, dq, dq_cmd)
 
         dp = float(
             np.linalg.norm(
