@@ -152,6 +152,10 @@ def make_controller(
         from nmpc.controller.baseline import JacobianController
 
         return ClosedLoopController(JacobianController(wf, setup.path)), None
+    if kind.name == "qpik":
+        from nmpc.controller.qpik import QpIkController
+
+        return ClosedLoopController(QpIkController(wf, setup.path, q_posture=setup.q0)), None
     if kind.name == "oracle":
         from nmpc.controller.predictors import OraclePredictor
 

@@ -10,6 +10,7 @@ neuro     yes          yes     no           the paper's method: NMPC on the MLPs
 frozen    yes          no      no           the same NMPC on the pretrained MLPs, no learning
 oracle    no           no      yes          the same NMPC on the true plant (FMU rollouts)
 jacobian  no           no      motors+kin.  classical pseudo-inverse with null-space avoidance
+qpik      no           no      motors+kin.  QP differential IK with velocity-damper collision constraints
 ========  ===========  ======  ===========  =================================================
 
 This module imports nothing heavy: :mod:`nmpc.workflows.schema` validates against it.
@@ -55,7 +56,7 @@ class ControllerKind:
 
     ``needs_model``: reads a trained model directory; ``learns``: trains it online
     (the ``[online]`` section matters); ``knows_plant``: reads plant parameters (the
-    oracle all of them, the Jacobian baseline the motor constants and kinematics);
+    oracle all of them, the Jacobian and QP-IK baselines the motor constants and kinematics);
     ``nmpc``: an NMPC (logs the NMPC cost and solver statistics).
     """
 
@@ -75,6 +76,9 @@ KINDS: dict[str, ControllerKind] = {
         ControllerKind("oracle", False, False, True, True, "NMPC on the true plant (FMU)"),
         ControllerKind(
             "jacobian", False, False, True, False, "pseudo-inverse with null-space avoidance"
+        ),
+        ControllerKind(
+            "qpik", False, False, True, False, "QP differential IK, hard collision constraints"
         ),
     )
 }

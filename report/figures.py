@@ -5,7 +5,7 @@ Each :class:`FigureSpec` builds one figure from a group of runs: the figures mar
 compared in one plot), the others once for all runs, as small multiples with one
 row of panels per scenario. A controller has the same colour in every figure;
 legends sit below the axes, never on the data. Figures about the NMPC itself
-(runtime, cost) leave out the controllers that are not an NMPC (the Jacobian baseline).
+(runtime, cost) leave out the controllers that are not an NMPC (the Jacobian and QP-IK baselines).
 
 Units on the axes: mm for errors and clearances, deg and deg/s for joints, V, ms.
 Scenario events (the payload change) are dashed grey verticals; a truncated run
@@ -57,12 +57,13 @@ _CONTROLLER_COLORS = {
     "frozen": "#ff7f0e",
     "oracle": "#2ca02c",
     "jacobian": "#9467bd",
+    "qpik": "#8c564b",
 }
 #: controllers that are not an NMPC: no NMPC cost, no NMPC solve time
 NON_NMPC_CONTROLLERS = frozenset(k.name for k in KINDS.values() if not k.nmpc)
 #: at most this many controllers in the 3-D path figures (so the reference stays visible)
 _PATH_CONTROLLERS = 3
-_PATH_PREFERENCE = ("neuro", "oracle", "jacobian", "frozen")
+_PATH_PREFERENCE = ("neuro", "oracle", "jacobian", "qpik", "frozen")
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,7 @@ CONTROLLER_TEXT = {
     "frozen": "the same NMPC on the pretrained MLPs without online learning",
     "oracle": "the same NMPC predicting with the true plant (FMU rollouts): what the formulation itself reaches",
     "jacobian": "classical pseudo-inverse tracking with null-space obstacle avoidance (knows the motor constants; not an NMPC)",
+    "qpik": "QP differential inverse kinematics with hard velocity-damper collision constraints (knows the motor constants; not an NMPC)",
 }
 
 #: summary table: (header, metric key, scale, better: "min" | "max" | None)
@@ -101,7 +102,7 @@ _ORDER = tuple(CONTROLLER_TEXT)
 
 
 def _by_controller(runs: list[RunLog], idx: list[int]) -> list[int]:
-    """``idx`` in the canonical controller order (neuro, frozen, oracle, jacobian, others)."""
+    """``idx`` in the canonical controller order (neuro, frozen, oracle, jacobian, qpik, others)."""
 
     def key(i: int) -> tuple[int, int]:
         c = _controller(runs[i])
@@ -297,7 +298,7 @@ separately ("samples below min_clearance").</dd>
 under its pre-event value; <em>never</em>: not within the run; —: the scenario has no
 plant change.</dd>
 <dt>step time</dt><dd>wall time of one control step (NMPC solve + online update; for the Jacobian
-baseline its velocity computation), median and 99th percentile.</dd>
+baseline its velocity computation; for QP-IK its QPs), median and 99th percentile.</dd>
 </dl></details>"""
 
 

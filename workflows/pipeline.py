@@ -112,9 +112,12 @@ def artefact_keys(wf: Workflow, fmu_sha256: str, seed: int) -> dict[str, str]:
             kind = KINDS[ctrl]
             model_key = keys["train"] if kind.needs_model else None
             online = wf.online if kind.learns else None
+            # a controller's own section joins its key (none for the others: their keys stay)
+            own = (wf.qpik,) if ctrl == "qpik" else ()
             keys[f"simulate:{scen}:{ctrl}"] = _key(
                 "simulate",
                 ctrl,
+                *own,
                 wf.Ts,
                 wf.plant,
                 wf.controller,

@@ -36,6 +36,7 @@ __all__ = [
     "TrainConfig",
     "OnlineConfig",
     "ControllerConfig",
+    "QpikConfig",
     "PathConfig",
     "Obstacle",
     "Event",
@@ -374,6 +375,60 @@ class ControllerConfig(_Section):
         return self
 
 
+class QpikConfig(_Section):
+    """The QP differential-IK controller (``--controller qpik``,
+    :mod:`nmpc.controller.qpik`); it also reads ``[controller]`` ``min_clearance``,
+    ``link_radius``, ``dq_max_deg_s``, ``V_max`` and the joint limits."""
+
+    position_gain: float = Field(
+        1.0,
+        gt=0.0,
+        le=1.0,
+        description="fraction of the end-effector error removed per control period [-]",
+    )
+    max_correction_m: float = Field(
+        0.1, gt=0.0, le=10.0, description="cap on the position correction per period [m]"
+    )
+    posture_weight: float = Field(
+        1e-3,
+        ge=0.0,
+        le=1e3,
+        description="weight of the posture task in the null space of the end-effector task "
+        "[m^2/rad^2]",
+    )
+    posture_gain: float = Field(
+        1.0, ge=0.0, le=1e3, description="posture task: joint speed per rad of offset [1/s]"
+    )
+    damping: float = Field(
+        1e-6, gt=0.0, le=1.0, description="Tikhonov weight on the joint velocities [m^2/rad^2]"
+    )
+    influence_distance_m: float = Field(
+        0.15,
+        gt=0.0,
+        le=10.0,
+        description="clearance below which a link/obstacle pair is constrained (d_i) [m]",
+    )
+    safety_margin_m: float = Field(
+        0.01,
+        ge=0.0,
+        le=1.0,
+        description="the damper's security distance d_s is min_clearance plus this [m]",
+    )
+    damper_speed: float = Field(
+        0.1,
+        gt=0.0,
+        le=100.0,
+        description="velocity damper gain xi: largest approach speed, at d_i [m/s]",
+    )
+    substeps: int = Field(
+        1,
+        ge=1,
+        le=100,
+        description="QP + velocity-integration sub-steps per control period (inner loop) [-]",
+    )
+    solver: Literal["daqp", "proxqp"] = Field("daqp", description="QP solver (via qpsolvers)")
+
+
 class PathConfig(_Section):
     """Reference path: a polyline through waypoints, traversed at constant speed."""
 
@@ -483,6 +538,7 @@ class Workflow(_Section):
     train: TrainConfig = TrainConfig()
     online: OnlineConfig = OnlineConfig()
     controller: ControllerConfig = ControllerConfig()
+    qpik: QpikConfig = QpikConfig()
     path: PathConfig = PathConfig()
     obstacles: tuple[Obstacle, ...] = Field((), max_length=100)
     scenarios: dict[str, Scenario] = Field(
@@ -526,6 +582,12 @@ class Workflow(_Section):
             )
         if self.plant.solver_step > self.Ts:
             raise ValueError("plant.solver_step must not exceed Ts")
+        d_s = self.controller.min_clearance + self.qpik.safety_margin_m
+        if self.qpik.influence_distance_m <= d_s:
+            raise ValueError(
+                f"qpik.influence_distance_m = {self.qpik.influence_distance_m:g} m must exceed "
+                f"controller.min_clearance + qpik.safety_margin_m = {d_s:g} m"
+            )
         sub = self.Ts * self.simulate.log_rate_hz
         if sub > MAX_SUBSTEPS:
             raise ValueError(
