@@ -77,6 +77,7 @@ from nmpc.controller.kinds import ControlStep
 from nmpc.controller.path import Reference
 
 if TYPE_CHECKING:
+    from nmpc.controller.qpik_pink import PinkQp
     from nmpc.workflows.schema import QpikConfig, Workflow
 
 __all__ = ["QpIkController", "QpIkResult", "QpStep", "SLACK_WEIGHT"]
@@ -175,6 +176,20 @@ class QpIkController:
 
             q_posture = start_posture(wf)
         self.q_posture = np.asarray(q_posture, dtype=float).reshape(4)
+        self._pink: PinkQp | None = None
+        if c.backend == "pink":
+            from nmpc.controller.qpik_pink import PinkQp
+
+            self._pink = PinkQp(
+                wf,
+                self.q_posture,
+                posture_weight=c.posture_weight,
+                posture_gain=c.posture_gain,
+                damping=c.damping,
+                d_s=self.d_s,
+                d_i=self.d_i,
+                damper_rate=self.gamma / self.dt,
+            )
         self.reset()
 
     def reset(self, *_: Any) -> None:
@@ -207,9 +222,12 @@ class QpIkController:
         ub = np.maximum(ub, -self.dq_max)
         return lb, np.maximum(ub, lb)
 
-    def task_velocity(self, t: float, q: np.ndarray, gain: float) -> np.ndarray:
-        """End-effector velocity (3,) [m/s] the task asks for over ``[t, t + dt]``."""
-        ee = end_effector(q, self.arm)
+    def task_velocity(
+        self, t: float, q: np.ndarray, gain: float, ee: np.ndarray | None = None
+    ) -> np.ndarray:
+        """End-effector velocity (3,) [m/s] the task asks for over ``[t, t + dt]``
+        (``ee``: the end-effector at ``q`` when already known)."""
+        ee = end_effector(q, self.arm) if ee is None else ee
         p_now = np.asarray(self._ref(t), dtype=float)
         p_next = np.asarray(self._ref(t + self.dt), dtype=float)
         corr = gain * (p_now - ee)
@@ -219,12 +237,9 @@ class QpIkController:
             corr *= cap / n
         return (p_next - p_now + corr) / self.dt
 
-    def solve(self, t: float, q: np.ndarray, gain: float | None = None) -> QpStep:
-        """The QP of one (sub-)step at time ``t`` [s] and posture ``q`` [rad]."""
+    def _own_problem(self, q: np.ndarray, v: np.ndarray, J: np.ndarray) -> tuple[Any, ...]:
+        """The QP in ``dq`` on the project's kinematics: ``P, f, G, h, lb, ub``."""
         c = self.cfg
-        q = np.asarray(q, dtype=float).reshape(4)
-        v = self.task_velocity(t, q, self.gain_per_substep if gain is None else gain)
-        _, J = end_effector_jac(q, self.arm)
         N = np.eye(4) - damped_pinv(J) @ J
         NtN = N.T @ N
         v_post = c.posture_gain * (self.q_posture - q)
@@ -232,50 +247,81 @@ class QpIkController:
         f = -(J.T @ v + c.posture_weight * NtN @ v_post)
         G, h, dmin = self.collision_rows(q)
         lb, ub = self.velocity_bounds(q)
-        dq = self._qp.solve_qp(
-            P,
-            f,
-            G if len(h) else None,
-            h if len(h) else None,
-            lb=lb,
-            ub=ub,
-            solver=c.solver,
+        return P, f, G, h, lb, ub, dmin
+
+    def solve(self, t: float, q: np.ndarray, gain: float | None = None) -> QpStep:
+        """The QP of one (sub-)step at time ``t`` [s] and posture ``q`` [rad]."""
+        q = np.asarray(q, dtype=float).reshape(4)
+        gain = self.gain_per_substep if gain is None else gain
+        G_hard: np.ndarray | None = None
+        h_hard: np.ndarray | None = None
+        lb: np.ndarray | None = None
+        ub: np.ndarray | None = None
+        if self._pink is not None:
+            pk = self._pink
+            pk.update(q)
+            ee, J = pk.end_effector(), pk.ee_jacobian()
+            v = self.task_velocity(t, q, gain, ee=ee)
+            prob, nb = pk.problem(ee + v * self.dt, self.dt)
+            P, f = prob.P, prob.q
+            G_all = np.zeros((0, 4)) if prob.G is None else prob.G
+            h_all = np.zeros(0) if prob.h is None else prob.h
+            G_hard, h_hard = G_all[: len(h_all) - nb], h_all[: len(h_all) - nb]
+            d = pk.distances()
+            near = d < self.d_i
+            # the barrier rows of the pairs beyond d_i are inactive: leave them out
+            G_soft, h_soft = G_all[len(h_all) - nb :][near], h_all[len(h_all) - nb :][near]
+            dmin = float(d.min()) if len(d) else float("inf")
+            scale, slack_weight = self.dt, SLACK_WEIGHT * self.dt**2  # x = Delta q = dt dq
+        else:
+            ee, J = end_effector_jac(q, self.arm)
+            v = self.task_velocity(t, q, gain, ee=ee)
+            P, f, G_soft, h_soft, lb, ub, dmin = self._own_problem(q, v, J)
+            scale, slack_weight = 1.0, SLACK_WEIGHT
+        G = G_soft if G_hard is None else np.vstack([G_hard, G_soft])
+        h = h_soft if h_hard is None else np.concatenate([h_hard, h_soft])
+        x = self._qp.solve_qp(
+            P, f, G if len(h) else None, h if len(h) else None, lb=lb, ub=ub, solver=self.cfg.solver
         )
         relaxed = failed = False
-        if dq is None and len(h):
-            dq = self._solve_relaxed(P, f, G, h, lb, ub)
+        if x is None and len(h_soft):
+            x = self._solve_relaxed(P, f, G_hard, h_hard, G_soft, h_soft, lb, ub, slack_weight)
             relaxed = True
-        if dq is None or not np.all(np.isfinite(dq)):
-            dq, failed = np.zeros(4), True
-        dq = np.asarray(dq, dtype=float)
-        obj = float(0.5 * dq @ P @ dq + f @ dq + 0.5 * v @ v)
-        return QpStep(dq, obj, relaxed, failed, int(len(h)), dmin)
+        if x is None or not np.all(np.isfinite(x)):
+            x, failed = np.zeros(4), True
+        dq = np.asarray(x, dtype=float) / scale
+        r = J @ dq - v
+        return QpStep(dq, float(0.5 * r @ r), relaxed, failed, int(len(h_soft)), dmin)
 
     def _solve_relaxed(
         self,
         P: np.ndarray,
         f: np.ndarray,
+        G_hard: np.ndarray | None,
+        h_hard: np.ndarray | None,
         G: np.ndarray,
         h: np.ndarray,
-        lb: np.ndarray,
-        ub: np.ndarray,
+        lb: np.ndarray | None,
+        ub: np.ndarray | None,
+        slack_weight: float,
     ) -> np.ndarray | None:
-        """The QP with a slack ``s >= 0`` per collision row: ``G dq - s <= h``."""
-        r = len(h)
-        Pz = np.zeros((4 + r, 4 + r))
-        Pz[:4, :4] = P
-        Pz[4:, 4:] = SLACK_WEIGHT * np.eye(r)
+        """The QP with a slack ``s >= 0`` per collision row: ``G x - s <= h``; the hard rows
+        ``G_hard x <= h_hard`` and the bounds stay."""
+        r, n = len(h), P.shape[0]
+        Pz = np.zeros((n + r, n + r))
+        Pz[:n, :n] = P
+        Pz[n:, n:] = slack_weight * np.eye(r)
         Gz = np.hstack([G, -np.eye(r)])
+        hz = h
+        if G_hard is not None and h_hard is not None and len(h_hard):
+            Gz = np.vstack([np.hstack([G_hard, np.zeros((len(h_hard), r))]), Gz])
+            hz = np.concatenate([h_hard, h])
+        lo = np.concatenate([np.full(n, -np.inf) if lb is None else lb, np.zeros(r)])
+        hi = np.concatenate([np.full(n, np.inf) if ub is None else ub, np.full(r, np.inf)])
         x = self._qp.solve_qp(
-            Pz,
-            np.concatenate([f, np.zeros(r)]),
-            Gz,
-            h,
-            lb=np.concatenate([lb, np.zeros(r)]),
-            ub=np.concatenate([ub, np.full(r, np.inf)]),
-            solver=self.cfg.solver,
+            Pz, np.concatenate([f, np.zeros(r)]), Gz, hz, lb=lo, ub=hi, solver=self.cfg.solver
         )
-        return None if x is None else np.asarray(x[:4], dtype=float)
+        return None if x is None else np.asarray(x[:n], dtype=float)
 
     # -- the loop interface -----------------------------------------------------
     def plan(self, t: float, q: np.ndarray) -> tuple[np.ndarray, list[QpStep]]:

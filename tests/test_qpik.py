@@ -1,5 +1,6 @@
-"""QP differential-IK controller (``--controller qpik``): the QP against its closed form,
-the velocity dampers, the velocity and joint limits, and short runs on a kinematic
+"""QP differential-IK controller (``--controller qpik``), on both backends (pink on the
+Pinocchio/coal model, qpsolvers on the project's kinematics): the QP against its closed
+form, the velocity dampers, the velocity and joint limits, and short runs on a kinematic
 integrator and on the FMU with an obstacle on the way of link 3 (a run without the
 collision rows hits it)."""
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip("qpsolvers")
+pytest.importorskip("pink")
 
 from nmpc import NmpcError
 from nmpc.controller import geometry as G
@@ -20,6 +22,18 @@ from nmpc.workflows.schema import Obstacle, QpikConfig, builtin_workflow
 # An obstacle where link 3 passes at t ~ 3 s when the fast workflow's first edge is tracked
 # without obstacles (measured: a run that ignores it reaches -49 mm of clearance).
 ON_THE_WAY = Obstacle(center=(0.12, 0.02, 0.6), radius=0.05)
+
+
+BACKENDS = ("pink", "qpsolvers")
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request) -> str:
+    return request.param
+
+
+def _cfg(backend: str, **kw) -> QpikConfig:
+    return QpikConfig(backend=backend, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -52,10 +66,10 @@ def _kinematic_run(wf, ctrl: QpIkController, q0: np.ndarray, steps: int, judge: 
     return np.array(qs), np.array(dqs), np.array(errs), np.array(clear)
 
 
-def test_unconstrained_qp_is_the_pseudo_inverse_plus_null_space_posture(free, rng) -> None:
+def test_unconstrained_qp_is_the_pseudo_inverse_plus_null_space_posture(free, backend, rng) -> None:
     path = PolylinePath.from_config(free.path)
     q0 = G.start_posture(free)
-    ctrl = QpIkController(free, path, q0, cfg=QpikConfig(damping=1e-12))
+    ctrl = QpIkController(free, path, q0, cfg=_cfg(backend, damping=1e-12))
     for _ in range(5):
         q = q0 + rng.normal(0.0, 0.05, 4)
         s = ctrl.solve(1.0, q)
@@ -70,7 +84,7 @@ def test_unconstrained_qp_is_the_pseudo_inverse_plus_null_space_posture(free, rn
 
 def test_velocity_dampers_hold_at_the_solution(blocked) -> None:
     path = PolylinePath.from_config(blocked.path)
-    ctrl = QpIkController(blocked, path)
+    ctrl = QpIkController(blocked, path, cfg=_cfg("qpsolvers"))
     # a posture with link 3 inside the influence distance of the obstacle
     qs, _, _, _ = _kinematic_run(blocked, ctrl, G.start_posture(blocked), 40, ctrl.obstacles)
     d = G.clearances(qs, ctrl.obstacles, ctrl.arm).min(axis=(1, 2))
@@ -87,17 +101,27 @@ def test_velocity_dampers_hold_at_the_solution(blocked) -> None:
     ).ravel() / (2 * eps)
     near = G.clearances(q, ctrl.obstacles, ctrl.arm).ravel() < ctrl.d_i
     assert np.allclose(-G_rows @ s.dq, dd[near], atol=1e-7)
+    # pink's SelfCollisionBarrier rows (in Delta q = dt dq) are the same dampers
+    pink = QpIkController(blocked, path, cfg=_cfg("pink"))._pink
+    pink.update(q)
+    prob, nb = pink.problem(G.end_effector(q, ctrl.arm), ctrl.dt)
+    Gp, hp = prob.G[-nb:] * ctrl.dt, prob.h[-nb:]
+    keep = pink.distances() < ctrl.d_i
+    order_p, order_o = np.argsort(hp[keep]), np.argsort(h)
+    assert np.allclose(hp[keep][order_p], h[order_o], atol=1e-12)
+    assert np.allclose(Gp[keep][order_p], G_rows[order_o], atol=1e-12)
 
 
-def test_collision_constraints_hold_with_an_obstacle_on_the_way(free, blocked) -> None:
+def test_collision_constraints_hold_with_an_obstacle_on_the_way(free, blocked, backend) -> None:
     """Kinematic integrator, 10 s of the fast workflow: the obstacle is on the way of the
     obstacle-blind QP (it collides), and the constrained one keeps d >= d_s at every step."""
     q0 = G.start_posture(blocked)
     spheres = G.Spheres.from_config(blocked.obstacles)
     path = PolylinePath.from_config(free.path)
-    _, _, _, clear_blind = _kinematic_run(free, QpIkController(free, path, q0), q0, 100, spheres)
+    blind = QpIkController(free, path, q0, cfg=_cfg(backend))
+    _, _, _, clear_blind = _kinematic_run(free, blind, q0, 100, spheres)
     assert clear_blind.min() < -0.02  # without the rows the links go through the sphere
-    ctrl = QpIkController(blocked, path, q0)
+    ctrl = QpIkController(blocked, path, q0, cfg=_cfg(backend))
     _, _, errs, clear = _kinematic_run(blocked, ctrl, q0, 100, spheres)
     assert ctrl.d_s == pytest.approx(blocked.controller.min_clearance + 0.01)
     assert clear.min() >= ctrl.d_s - 1e-3  # first-order dampers: d_s to within a millimetre
@@ -105,14 +129,14 @@ def test_collision_constraints_hold_with_an_obstacle_on_the_way(free, blocked) -
     assert errs[3:].max() < 1e-3  # the redundant DOF goes around, the end-effector tracks
 
 
-def test_joint_velocity_and_position_limits_are_respected(free) -> None:
+def test_joint_velocity_and_position_limits_are_respected(free, backend) -> None:
     lo, hi = (np.radians(b) for b in free.joint_limits_deg())
     slow = free.model_copy(
         update={"controller": free.controller.model_copy(update={"dq_max_deg_s": 20.0})}
     )
     path = PolylinePath.from_config(free.path)
     q_post = G.start_posture(free)
-    ctrl = QpIkController(slow, path, q_post)
+    ctrl = QpIkController(slow, path, q_post, cfg=_cfg(backend))
     q0 = q_post + np.radians([25.0, -20.0, 15.0, 0.0])  # far off: the QP wants to be fast
     qs, dqs, _, _ = _kinematic_run(slow, ctrl, q0, 40, G.Spheres(np.zeros((0, 3)), np.zeros(0)))
     assert np.abs(dqs).max() <= np.radians(20.0) + 1e-9
@@ -120,16 +144,16 @@ def test_joint_velocity_and_position_limits_are_respected(free) -> None:
     # a posture task pulling joint 4 beyond its upper limit: the limit stops it
     q_far = q_post.copy()
     q_far[3] = hi[3] + 0.5
-    pulled = QpIkController(free, path, q_far, cfg=QpikConfig(posture_weight=1.0))
+    pulled = QpIkController(free, path, q_far, cfg=_cfg(backend, posture_weight=1.0))
     qs, _, _, _ = _kinematic_run(free, pulled, q_post, 60, G.Spheres(np.zeros((0, 3)), np.zeros(0)))
     assert np.all(qs >= lo - 1e-9) and np.all(qs <= hi + 1e-9)
     assert qs[:, 3].max() > hi[3] - 1e-3  # it went there and stayed on it
 
 
-def test_tracking_converges_from_an_offset_start(free) -> None:
+def test_tracking_converges_from_an_offset_start(free, backend) -> None:
     path = PolylinePath.from_config(free.path)
     q_post = G.start_posture(free)
-    ctrl = QpIkController(free, path, q_post)
+    ctrl = QpIkController(free, path, q_post, cfg=_cfg(backend))
     q0 = q_post + np.radians([3.0, -3.0, 3.0, 0.0])
     _, _, errs, _ = _kinematic_run(free, ctrl, q0, 30, G.Spheres(np.zeros((0, 3)), np.zeros(0)))
     e0 = np.linalg.norm(G.end_effector(q0, ctrl.arm) - path.reference(0.0))
@@ -148,15 +172,15 @@ def test_inner_loop_substeps(blocked) -> None:
     assert np.allclose(dq, np.mean([s.dq for s in steps], axis=0))
 
 
-def test_infeasible_dampers_are_relaxed_and_logged(blocked) -> None:
+def test_infeasible_dampers_are_relaxed_and_logged(blocked, backend) -> None:
     """Inside d_s with a tiny velocity bound the dampers cannot be met: softened, flagged."""
     tight = blocked.model_copy(
         update={"controller": blocked.controller.model_copy(update={"dq_max_deg_s": 0.01})}
     )
     path = PolylinePath.from_config(tight.path)
-    ctrl = QpIkController(tight, path, G.start_posture(blocked))
+    ctrl = QpIkController(tight, path, G.start_posture(blocked), cfg=_cfg(backend))
     c = np.asarray(ON_THE_WAY.center)
-    q = G.inverse_kinematics(c + np.array([0.0, 0.0, 0.0]), G.start_posture(blocked), ctrl.arm)
+    q = G.inverse_kinematics(c, G.start_posture(blocked), ctrl.arm)  # the hand in the sphere
     assert ctrl.min_clearance(q) < ctrl.d_s
     res = ctrl.step(0.0, q, np.zeros(4))
     assert res.fallback and res.status == "infeasible" and "relaxed" in res.solver_status
@@ -193,7 +217,7 @@ Plant = pytest.importorskip("nmpc.plant_fmu.plant").Plant
 
 
 def test_fmu_closed_loop_keeps_clearance_with_an_obstacle_on_the_way(blocked) -> None:
-    """8 s of the fast workflow on the plant, clearance checked every 20 ms."""
+    """8 s of the fast workflow on the plant (default backend), clearance every 20 ms."""
     path = PolylinePath.from_config(blocked.path)
     q0 = G.start_posture(blocked)
     ctrl = QpIkController(blocked, path, q0)
@@ -212,3 +236,63 @@ def test_fmu_closed_loop_keeps_clearance_with_an_obstacle_on_the_way(blocked) ->
     assert rows >= 1  # the dampers were active
     assert min(clear) >= blocked.controller.min_clearance
     assert max(errs[5:]) < 0.005
+
+
+def test_pinocchio_model_agrees_with_the_project_kinematics(blocked, rng) -> None:
+    """The pink backend's model (DH chain in Pinocchio, coal capsules and spheres) against
+    the closed forms of :mod:`nmpc.controller.geometry`."""
+    pin = pytest.importorskip("pinocchio")
+    from nmpc.controller.qpik_pink import pinocchio_arm
+
+    model, geom = pinocchio_arm(blocked)
+    data, gdata = model.createData(), pin.GeometryData(geom)
+    arm = G.Arm.from_config(blocked.plant, blocked.controller.link_radius)
+    spheres = G.Spheres.from_config(blocked.obstacles)
+    lo, hi = (np.radians(b) for b in blocked.joint_limits_deg())
+    assert np.allclose(model.lowerPositionLimit, lo) and np.allclose(model.upperPositionLimit, hi)
+    ee_id = model.getFrameId("ee")
+    for q in rng.uniform(lo, hi, (20, 4)):
+        pin.framesForwardKinematics(model, data, q)
+        pin.computeJointJacobians(model, data, q)
+        ee, J = G.end_effector_jac(q, arm)
+        assert np.allclose(data.oMf[ee_id].translation, ee, atol=1e-12)
+        Jp = pin.getFrameJacobian(model, data, ee_id, pin.LOCAL_WORLD_ALIGNED)[:3]
+        assert np.allclose(Jp, J, atol=1e-12)
+        pin.updateGeometryPlacements(model, data, geom, gdata, q)
+        pin.computeDistances(geom, gdata)
+        d = np.array([r.min_distance for r in gdata.distanceResults])
+        assert np.allclose(d, G.clearances(q, spheres, arm).T.ravel(), atol=1e-9)
+
+
+def test_pipeline_key_of_qpik_follows_its_section_only() -> None:
+    from nmpc.workflows.pipeline import artefact_keys
+    from nmpc.workflows.schema import parse_workflow
+
+    data = builtin_workflow("paper").to_dict()
+    data["simulate"]["controllers"] = ["jacobian", "qpik"]
+    k0 = artefact_keys(parse_workflow(data), "f" * 64, 0)
+    data["qpik"]["substeps"] = 3
+    k1 = artefact_keys(parse_workflow(data), "f" * 64, 0)
+    assert k0["simulate:nominal:qpik"] != k1["simulate:nominal:qpik"]
+    assert k0["simulate:nominal:jacobian"] == k1["simulate:nominal:jacobian"]
+
+
+def test_simulate_runs_qpik_end_to_end(tmp_path) -> None:
+    """``nmpc simulate smoke -c qpik`` (the closed loop builds it from the kind table)."""
+    from nmpc.controller.closed_loop import simulate
+    from nmpc.data.runlog import read_run
+    from nmpc.report.metrics import compute_metrics
+
+    wf = builtin_workflow("smoke")
+    wf = wf.model_copy(
+        update={
+            "scenarios": {"nominal": wf.scenarios["nominal"].model_copy(update={"duration_s": 4.0})}
+        }
+    )
+    out = simulate(wf, None, "nominal", "qpik", tmp_path / "r.mcap", quiet=True)
+    run = read_run(out)
+    m = compute_metrics(run)
+    assert run.metadata["controller"] == "qpik"
+    assert m["collision_count"] == 0 and m["violation_count"] == 0
+    assert m["fallback_count"] == 0
+    assert m["min_clearance_m"] >= wf.controller.min_clearance

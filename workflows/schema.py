@@ -427,6 +427,11 @@ class QpikConfig(_Section):
         description="QP + velocity-integration sub-steps per control period (inner loop) [-]",
     )
     solver: Literal["daqp", "proxqp"] = Field("daqp", description="QP solver (via qpsolvers)")
+    backend: Literal["pink", "qpsolvers"] = Field(
+        "pink",
+        description="pink: Pinocchio/coal model and pin-pink's QP; qpsolvers: the QP on the "
+        "project's own kinematics",
+    )
 
 
 class PathConfig(_Section):
