@@ -61,8 +61,8 @@ def pinocchio_arm(wf: Workflow) -> tuple[Any, Any]:
     model = pin.Model()
     placement = pin.SE3.Identity()
     parent = 0
-    joints = []
-    lengths = []
+    joints: list[int] = []
+    lengths: list[float] = []
     for i, (alpha, a, d) in enumerate(dh_rows(wf)):
         parent = model.addJoint(parent, pin.JointModelRZ(), placement, f"j{i + 1}")
         model.appendBodyToJoint(parent, pin.Inertia.Zero(), pin.SE3.Identity())
@@ -77,7 +77,7 @@ def pinocchio_arm(wf: Workflow) -> tuple[Any, Any]:
 
     geom = pin.GeometryModel()
     along_x = pin.utils.rotate("y", np.pi / 2)  # coal's capsule axis is z; the links lie along x
-    links = []
+    links: list[int] = []
     for jid, length in zip(joints[1:], lengths[1:], strict=True):
         links.append(
             geom.addGeometryObject(
@@ -188,7 +188,7 @@ class PinkQp:
             ConfigurationLimit(self.model, config_limit_gain=1.0),
             VelocityLimit(self.model),
         ]
-        self.barriers = []
+        self.barriers: list[Any] = []
         if self.n_pairs:
             barrier = SelfCollisionBarrier(
                 n_collision_pairs=self.n_pairs,
