@@ -42,8 +42,8 @@ The QP of one (sub-)step of length ``dt`` at the posture ``q`` (settings: ``[qpi
   ``gamma = min(1, xi dt / (d_i - d_s))`` of the gap to ``d_s``; ``xi`` is reduced to
   ``gamma = 1`` when ``dt`` is long so that the discrete step cannot jump past ``d_s``.
   A pair already inside ``d_s`` must move away.
-* **Inner loop.** With ``substeps = n > 1`` the controller solves ``n`` QPs of
-  ``dt = Ts / n`` while integrating its own kinematic model ``q <- q + dt dq`` and commands
+* **Inner loop.** With ``inner_rate_hz > 0`` the controller solves
+  ``n = ceil(Ts inner_rate_hz)`` QPs of ``dt = Ts / n`` (a rate independent of ``Ts``) while integrating its own kinematic model ``q <- q + dt dq`` and commands
   the mean velocity ``(q_n - q_0) / Ts``, held for ``Ts`` like every input of the loop.
 * **Failure.** If the QP is infeasible (constraints that contradict each other, e.g. an
   obstacle pressing the arm against a joint limit), it is solved again with the collision
@@ -80,7 +80,19 @@ if TYPE_CHECKING:
     from nmpc.controller.qpik_pink import PinkQp
     from nmpc.workflows.schema import QpikConfig, Workflow
 
-__all__ = ["QpIkController", "QpIkResult", "QpStep", "SLACK_WEIGHT"]
+__all__ = ["QpIkController", "QpIkResult", "QpStep", "SLACK_WEIGHT", "MAX_SUBSTEPS", "substeps"]
+
+MAX_SUBSTEPS = 100
+"""Most QPs per control period."""
+
+
+def substeps(Ts: float, inner_rate_hz: float) -> int:
+    """QPs per control period of ``Ts`` [s]: ``ceil(Ts inner_rate_hz)``, 1 for rate 0, at most
+    :data:`MAX_SUBSTEPS`."""
+    if inner_rate_hz <= 0.0:
+        return 1
+    return int(min(MAX_SUBSTEPS, max(1, np.ceil(Ts * inner_rate_hz - 1e-9))))
+
 
 SLACK_WEIGHT = 1e6
 """Penalty [s^2/m^2 per (m/s)^2 of slack] on a softened collision row (the fallback QP)."""
@@ -159,7 +171,8 @@ class QpIkController:
             raise NmpcError("qpik: the path must provide reference(t)")
         self._ref = path.reference
         self.Ts = float(wf.Ts)
-        self.dt = self.Ts / c.substeps
+        self.substeps = substeps(self.Ts, c.inner_rate_hz)
+        self.dt = self.Ts / self.substeps
         self.arm = Arm.from_config(wf.plant, wf.controller.link_radius)
         self.obstacles = Spheres.from_config(wf.obstacles)
         self.servo = MotorServo(wf)
@@ -170,7 +183,7 @@ class QpIkController:
         self.d_i = float(c.influence_distance_m)
         # the fraction of the gap to d_s that one step may close, at most 1
         self.gamma = min(1.0, c.damper_speed * self.dt / (self.d_i - self.d_s))
-        self.gain_per_substep = 1.0 - (1.0 - c.position_gain) ** (1.0 / c.substeps)
+        self.gain_per_substep = 1.0 - (1.0 - c.position_gain) ** (1.0 / self.substeps)
         if q_posture is None:
             from nmpc.controller.geometry import start_posture
 
@@ -328,7 +341,7 @@ class QpIkController:
         """Joint velocity (4,) [rad/s] to hold over ``[t, t + Ts]`` and the sub-step QPs."""
         qi = np.asarray(q, dtype=float).reshape(4).copy()
         steps = []
-        for i in range(self.cfg.substeps):
+        for i in range(self.substeps):
             s = self.solve(t + i * self.dt, qi)
             steps.append(s)
             qi = qi + self.dt * s.dq

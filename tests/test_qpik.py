@@ -164,8 +164,8 @@ def test_tracking_converges_from_an_offset_start(free, backend) -> None:
 
 def test_inner_loop_substeps(blocked) -> None:
     path = PolylinePath.from_config(blocked.path)
-    ctrl = QpIkController(blocked, path, cfg=QpikConfig(substeps=4))
-    assert ctrl.dt == pytest.approx(blocked.Ts / 4)
+    ctrl = QpIkController(blocked, path, cfg=QpikConfig(inner_rate_hz=35.0))
+    assert ctrl.substeps == 4 and ctrl.dt == pytest.approx(blocked.Ts / 4)  # ceil(0.1 * 35)
     q = G.start_posture(blocked)
     dq, steps = ctrl.plan(0.0, q)
     assert len(steps) == 4
@@ -271,7 +271,7 @@ def test_pipeline_key_of_qpik_follows_its_section_only() -> None:
     data = builtin_workflow("paper").to_dict()
     data["simulate"]["controllers"] = ["jacobian", "qpik"]
     k0 = artefact_keys(parse_workflow(data), "f" * 64, 0)
-    data["qpik"]["substeps"] = 3
+    data["qpik"]["inner_rate_hz"] = 20.0
     k1 = artefact_keys(parse_workflow(data), "f" * 64, 0)
     assert k0["simulate:nominal:qpik"] != k1["simulate:nominal:qpik"]
     assert k0["simulate:nominal:jacobian"] == k1["simulate:nominal:jacobian"]
@@ -296,3 +296,18 @@ def test_simulate_runs_qpik_end_to_end(tmp_path) -> None:
     assert m["collision_count"] == 0 and m["violation_count"] == 0
     assert m["fallback_count"] == 0
     assert m["min_clearance_m"] >= wf.controller.min_clearance
+
+
+def test_inner_loop_lands_the_long_period_on_the_reference() -> None:
+    """At Ts = 0.5 s one linearised QP misses the curved joint-space chord by millimetres;
+    ten sub-steps at 20 Hz (integrating the kinematic model) land within a fraction of it."""
+    paper = builtin_workflow("paper").model_copy(update={"obstacles": ()})
+    path = PolylinePath.from_config(paper.path)
+    q0 = G.start_posture(paper)
+    none = G.Spheres(np.zeros((0, 3)), np.zeros(0))
+    err = {}
+    for rate in (0.0, 20.0):
+        ctrl = QpIkController(paper, path, q0, cfg=_cfg("qpsolvers", inner_rate_hz=rate))
+        _, _, e, _ = _kinematic_run(paper, ctrl, q0, 20, none)
+        err[rate] = float(np.sqrt(np.mean(e[3:] ** 2)))
+    assert err[0.0] > 1e-3 and err[20.0] < 0.1 * err[0.0]

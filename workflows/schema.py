@@ -420,11 +420,12 @@ class QpikConfig(_Section):
         le=100.0,
         description="velocity damper gain xi: largest approach speed, at d_i [m/s]",
     )
-    substeps: int = Field(
-        1,
-        ge=1,
-        le=100,
-        description="QP + velocity-integration sub-steps per control period (inner loop) [-]",
+    inner_rate_hz: float = Field(
+        0.0,
+        ge=0.0,
+        le=1000.0,
+        description="rate of the inner loop of QP + velocity-integration sub-steps, "
+        "ceil(Ts * inner_rate_hz) per control period, at most 100 (0: one QP per period) [Hz]",
     )
     solver: Literal["daqp", "proxqp"] = Field("daqp", description="QP solver (via qpsolvers)")
     backend: Literal["pink", "qpsolvers"] = Field(
