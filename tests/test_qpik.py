@@ -271,7 +271,7 @@ def test_pipeline_key_of_qpik_follows_its_section_only() -> None:
     data = builtin_workflow("paper").to_dict()
     data["simulate"]["controllers"] = ["jacobian", "qpik"]
     k0 = artefact_keys(parse_workflow(data), "f" * 64, 0)
-    data["qpik"]["inner_rate_hz"] = 20.0
+    data["qpik"]["inner_rate_hz"] = 40.0
     k1 = artefact_keys(parse_workflow(data), "f" * 64, 0)
     assert k0["simulate:nominal:qpik"] != k1["simulate:nominal:qpik"]
     assert k0["simulate:nominal:jacobian"] == k1["simulate:nominal:jacobian"]

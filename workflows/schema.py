@@ -421,7 +421,7 @@ class QpikConfig(_Section):
         description="velocity damper gain xi: largest approach speed, at d_i [m/s]",
     )
     inner_rate_hz: float = Field(
-        0.0,
+        20.0,
         ge=0.0,
         le=1000.0,
         description="rate of the inner loop of QP + velocity-integration sub-steps, "
