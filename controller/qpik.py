@@ -17,7 +17,7 @@ The QP of one (sub-)step of length ``dt`` at the posture ``q`` (settings: ``[qpi
     min_dq  |J dq - v|^2 + w_p |N (dq - k_p (q_post - q))|^2 + lam |dq|^2
     s.t.    -dq_max <= dq <= dq_max                                   (eq. 13)
             q_lo <= q + dt dq <= q_hi                                  (eq. 9, joint limits)
-            d_ij + dt * grad d_ij . dq >= ... (velocity damper, below)  every pair with d_ij < d_i
+            grad d_ij . dq >= -xi (d_ij - d_s) / (d_i - d_s)   every pair with d_ij < d_i
 
 * **End-effector task.** ``J`` (3, 4) the end-effector Jacobian, ``v = [p(t+dt) - p(t)]/dt
   + c / dt`` the feed-forward of the moving reference plus the correction
@@ -42,16 +42,32 @@ The QP of one (sub-)step of length ``dt`` at the posture ``q`` (settings: ``[qpi
   ``gamma = min(1, xi dt / (d_i - d_s))`` of the gap to ``d_s``; ``xi`` is reduced to
   ``gamma = 1`` when ``dt`` is long so that the discrete step cannot jump past ``d_s``.
   A pair already inside ``d_s`` must move away.
-* **Inner loop.** With ``inner_rate_hz > 0`` the controller solves
-  ``n = ceil(Ts inner_rate_hz)`` QPs of ``dt = Ts / n`` (a rate independent of ``Ts``) while integrating its own kinematic model ``q <- q + dt dq`` and commands
-  the mean velocity ``(q_n - q_0) / Ts``, held for ``Ts`` like every input of the loop.
+* **Inner loop.** With ``inner_rate_hz > 0`` (default 20 Hz) the controller solves
+  ``n = ceil(Ts inner_rate_hz)`` QPs of ``dt = Ts / n`` (a rate independent of ``Ts``)
+  while integrating its own kinematic model ``q <- q + dt dq``, and commands the mean
+  velocity ``(q_n - q_0) / Ts``, held for ``Ts`` like every input of the loop. At the
+  paper's Ts = 0.5 s one linearised QP misses the reference at ``t + Ts`` by millimetres
+  (the joint-space chord is curved in Cartesian space); the sub-steps land on it.
 * **Failure.** If the QP is infeasible (constraints that contradict each other, e.g. an
   obstacle pressing the arm against a joint limit), it is solved again with the collision
   rows softened by a slack (weight ``1e6``) and the step is logged as a fallback; if that
   fails too the command is zero velocity (the servo holds the arm).
 
-Solved with ``qpsolvers`` (DAQP by default, ProxQP optional) on the project's own
-kinematics; ``benchmarks/qpik_backend.py`` measures why this and not ``pin-pink``.
+Two backends (``[qpik] backend``), the same QP to rounding:
+
+* ``pink`` (default): the SPEC's DH chain in Pinocchio, link capsules and obstacle spheres in
+  coal, the QP assembled by ``pin-pink`` (:mod:`nmpc.controller.qpik_pink`);
+* ``qpsolvers``: the QP assembled here on :mod:`nmpc.controller.geometry`.
+
+Both are solved by ``qpsolvers`` (DAQP by default, ProxQP optional).
+``benchmarks/qpik_backend.py`` measures their agreement (joint trajectories to 1e-13 deg)
+and cost (the same CPU time per QP).
+
+**Limitation (measured on random layouts, ``benchmarks/qpik_layouts.py``).** The controller
+is reactive and local: the hard constraints keep every link off every obstacle, but where
+the posture family it is in is blocked (the feasible branch needs the wrist flipped before
+the obstacle is reached), it stops at the security distance and the end-effector falls
+behind until the reference comes back into reach; no planner looks ahead.
 All angles in rad, lengths in m, times in s, voltages in V.
 """
 
@@ -180,7 +196,7 @@ class QpIkController:
         lo, hi = wf.joint_limits_deg()
         self.q_lo, self.q_hi = np.radians(np.asarray(lo)), np.radians(np.asarray(hi))
         self.d_s = float(wf.controller.min_clearance + c.safety_margin_m)
-        self.d_i = float(c.influence_distance_m)
+        self.d_i = self.d_s + float(c.influence_band_m)
         # the fraction of the gap to d_s that one step may close, at most 1
         self.gamma = min(1.0, c.damper_speed * self.dt / (self.d_i - self.d_s))
         self.gain_per_substep = 1.0 - (1.0 - c.position_gain) ** (1.0 / self.substeps)

@@ -194,8 +194,9 @@ def test_bad_input_and_configuration_are_user_errors(blocked) -> None:
         ctrl.step(0.0, np.array([0.0, np.nan, 0.0, 0.0]), np.zeros(4))
     with pytest.raises(NmpcError, match="reference"):
         QpIkController(blocked, object())
-    with pytest.raises(ValueError, match="influence_distance_m"):
-        type(blocked).model_validate({**blocked.to_dict(), "qpik": {"influence_distance_m": 0.02}})
+    with pytest.raises(ValueError, match="influence_band_m"):
+        type(blocked).model_validate({**blocked.to_dict(), "qpik": {"influence_band_m": 0.0}})
+    assert ctrl.d_i == pytest.approx(ctrl.d_s + 0.12)
 
 
 def test_voltages_are_the_jacobian_baselines_servo(free) -> None:

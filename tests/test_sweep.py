@@ -87,7 +87,7 @@ def test_builtin_sweeps_expand() -> None:
     for n in names:
         sw = load_sweep(n)
         assert expand_jobs(sw)
-    assert len(expand_jobs(load_sweep("layouts"))) == 40  # 20 layouts x neuro/jacobian
+    assert len(expand_jobs(load_sweep("layouts"))) == 60  # 20 layouts x neuro/jacobian/qpik
 
 
 FOUR = {"controller": ["jacobian"], "scenario": ["nominal", "payload"], "controller.Q": [1.0, 2.0]}

@@ -402,11 +402,12 @@ class QpikConfig(_Section):
     damping: float = Field(
         1e-6, gt=0.0, le=1.0, description="Tikhonov weight on the joint velocities [m^2/rad^2]"
     )
-    influence_distance_m: float = Field(
-        0.15,
+    influence_band_m: float = Field(
+        0.12,
         gt=0.0,
         le=10.0,
-        description="clearance below which a link/obstacle pair is constrained (d_i) [m]",
+        description="a link/obstacle pair is constrained below the influence distance "
+        "d_i = d_s + this [m]",
     )
     safety_margin_m: float = Field(
         0.01,
@@ -588,12 +589,6 @@ class Workflow(_Section):
             )
         if self.plant.solver_step > self.Ts:
             raise ValueError("plant.solver_step must not exceed Ts")
-        d_s = self.controller.min_clearance + self.qpik.safety_margin_m
-        if self.qpik.influence_distance_m <= d_s:
-            raise ValueError(
-                f"qpik.influence_distance_m = {self.qpik.influence_distance_m:g} m must exceed "
-                f"controller.min_clearance + qpik.safety_margin_m = {d_s:g} m"
-            )
         sub = self.Ts * self.simulate.log_rate_hz
         if sub > MAX_SUBSTEPS:
             raise ValueError(
