@@ -16,7 +16,7 @@ The QP of one (sub-)step of length ``dt`` at the posture ``q`` (settings: ``[qpi
 
     min_dq  |J dq - v|^2 + w_p |N (dq - k_p (q_post - q))|^2 + lam |dq|^2
     s.t.    -dq_max <= dq <= dq_max                                   (eq. 13)
-            q_lo <= q + dt dq <= q_hi                                  (eq. 9, joint limits)
+            q_lo + m <= q + dt dq <= q_hi - m              (eq. 9, joint limits, m = joint_margin_deg)
             grad d_ij . dq >= -xi (d_ij - d_s) / (d_i - d_s)   every pair with d_ij < d_i
 
 * **End-effector task.** ``J`` (3, 4) the end-effector Jacobian, ``v = [p(t+dt) - p(t)]/dt
@@ -194,7 +194,8 @@ class QpIkController:
         self.servo = MotorServo(wf)
         self.dq_max = float(np.deg2rad(wf.controller.dq_max_deg_s))
         lo, hi = wf.joint_limits_deg()
-        self.q_lo, self.q_hi = np.radians(np.asarray(lo)), np.radians(np.asarray(hi))
+        m = np.radians(c.joint_margin_deg)
+        self.q_lo, self.q_hi = np.radians(np.asarray(lo)) + m, np.radians(np.asarray(hi)) - m
         self.d_s = float(wf.controller.min_clearance + c.safety_margin_m)
         self.d_i = self.d_s + float(c.influence_band_m)
         # the fraction of the gap to d_s that one step may close, at most 1
@@ -212,6 +213,7 @@ class QpIkController:
             self._pink = PinkQp(
                 wf,
                 self.q_posture,
+                q_limits=(self.q_lo, self.q_hi),
                 posture_weight=c.posture_weight,
                 posture_gain=c.posture_gain,
                 damping=c.damping,

@@ -54,9 +54,12 @@ def dh_rows(wf: Workflow) -> list[tuple[float, float, float]]:
     return [(np.pi / 2, 0.0, 0.0), (0.0, p.l2, 0.0), (0.0, p.l3, 0.0), (0.0, p.l4, 0.0)]
 
 
-def pinocchio_arm(wf: Workflow) -> tuple[Any, Any]:
+def pinocchio_arm(
+    wf: Workflow, q_limits: tuple[np.ndarray, np.ndarray] | None = None
+) -> tuple[Any, Any]:
     """``(model, collision_model)``: the kinematic chain with the frame ``"ee"``, the joint
-    and velocity limits of the workflow, and the capsule/sphere collision pairs."""
+    limits (``q_limits`` [rad], default the workflow's) and velocity limit of the workflow,
+    and the capsule/sphere collision pairs."""
     pin, coal, _ = _imports()
     model = pin.Model()
     placement = pin.SE3.Identity()
@@ -71,7 +74,10 @@ def pinocchio_arm(wf: Workflow) -> tuple[Any, Any]:
         # the next joint sits at Tz(d) Tx(a) Rx(alpha) in this joint's moving frame
         placement = pin.SE3(pin.utils.rotate("x", alpha), np.array([a, 0.0, d]))
     model.addFrame(pin.Frame("ee", parent, placement, pin.FrameType.OP_FRAME))
-    lo, hi = (np.radians(np.asarray(b, dtype=float)) for b in wf.joint_limits_deg())
+    if q_limits is None:
+        lo, hi = (np.radians(np.asarray(b, dtype=float)) for b in wf.joint_limits_deg())
+    else:
+        lo, hi = (np.asarray(b, dtype=float) for b in q_limits)
     model.lowerPositionLimit, model.upperPositionLimit = lo, hi
     model.velocityLimit = np.full(4, np.radians(wf.controller.dq_max_deg_s))
 
@@ -115,6 +121,7 @@ class PinkQp:
         wf: Workflow,
         q_posture: np.ndarray,
         *,
+        q_limits: tuple[np.ndarray, np.ndarray],
         posture_weight: float,
         posture_gain: float,
         damping: float,
@@ -129,7 +136,7 @@ class PinkQp:
 
         self._pin = pin
         self._build_ik = pink.build_ik
-        self.model, self.geom = pinocchio_arm(wf)
+        self.model, self.geom = pinocchio_arm(wf, q_limits)
         self.data = self.model.createData()
         self.gdata = pin.GeometryData(self.geom)
         self.config = pink.Configuration(

@@ -146,8 +146,10 @@ def test_joint_velocity_and_position_limits_are_respected(free, backend) -> None
     q_far[3] = hi[3] + 0.5
     pulled = QpIkController(free, path, q_far, cfg=_cfg(backend, posture_weight=1.0))
     qs, _, _, _ = _kinematic_run(free, pulled, q_post, 60, G.Spheres(np.zeros((0, 3)), np.zeros(0)))
-    assert np.all(qs >= lo - 1e-9) and np.all(qs <= hi + 1e-9)
-    assert qs[:, 3].max() > hi[3] - 1e-3  # it went there and stayed on it
+    m = np.radians(free.qpik.joint_margin_deg)
+    assert m > 0.0
+    assert np.all(qs >= lo + m - 1e-9) and np.all(qs <= hi - m + 1e-9)
+    assert qs[:, 3].max() > hi[3] - m - 1e-3  # it went there and stayed on it
 
 
 def test_tracking_converges_from_an_offset_start(free, backend) -> None:

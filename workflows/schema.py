@@ -421,6 +421,13 @@ class QpikConfig(_Section):
         le=100.0,
         description="velocity damper gain xi: largest approach speed, at d_i [m/s]",
     )
+    joint_margin_deg: float = Field(
+        1.0,
+        ge=0.0,
+        le=10.0,
+        description="the QP keeps the joints this far inside the joint limits (room for the "
+        "servo's overshoot) [deg]",
+    )
     inner_rate_hz: float = Field(
         20.0,
         ge=0.0,
