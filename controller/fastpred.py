@@ -134,6 +134,13 @@ class NetParams:
     linear : (4, n_out, n_in) array or None
         Extra linear map of the normalised inputs added to the normalised outputs
         (not part of :meth:`flat`; None: no such term).
+    context_weights : (4, width_1, k) array or None
+        Weights ``U`` of the ``k`` latent context inputs of a context model
+        (``[model] context``) into the first layer; None: no context.
+    context : (4, k) array or None
+        The current context ``z`` of each net. It is already folded into the first-layer
+        biases (``biases[0] = b1 + U z``), so every consumer of the weights sees the net
+        at this context; :meth:`with_context` moves it.
     """
 
     weights: tuple[np.ndarray, ...]
@@ -147,6 +154,33 @@ class NetParams:
     predict_velocity: bool = False
     layout: str = "paper"
     linear: np.ndarray | None = None
+    context_weights: np.ndarray | None = None
+    context: np.ndarray | None = None
+
+    @property
+    def n_context(self) -> int:
+        """Latent context dimensions per net (0: not a context model)."""
+        return 0 if self.context_weights is None else int(self.context_weights.shape[2])
+
+    def with_context(self, z: np.ndarray) -> NetParams:
+        """A copy at the context ``z`` (4, k): the first-layer biases move by ``U (z - z_now)``."""
+        U = self.context_weights
+        if U is None:
+            raise NmpcError("these nets have no context inputs ([model] context = 0)")
+        z = np.asarray(z, dtype=np.float64).reshape(N_JOINTS, U.shape[2])
+        z_now = self.context if self.context is not None else np.zeros_like(z)
+        b1 = self.biases[0] + np.einsum("ihk,ik->ih", U, z - z_now)
+        return replace(self, biases=(b1, *self.biases[1:]), context=z.copy())
+
+    def context_jacobian(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Outputs (4, N, n_out) and their Jacobian (4, N, n_out, k) w.r.t. the context."""
+        U = self.context_weights
+        if U is None:
+            raise NmpcError("these nets have no context inputs ([model] context = 0)")
+        y, J = self.jacobian(x)
+        h1, n_in = self.weights[0].shape[1], self.weights[0].shape[2]
+        Jb1 = J[..., h1 * n_in : h1 * n_in + h1]  # d y / d b1
+        return y, np.einsum("inoh,ihk->inok", Jb1, U)
 
     @property
     def n_out(self) -> int:

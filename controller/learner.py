@@ -49,7 +49,17 @@ Step rules (``[online] method``):
   it from vanishing, so the filter keeps following (its forgetting). The
   trace bound of ``rls`` applies.
 
-Both recursive rules take one step per ``update`` on the newest sample
+* ``context`` — a Kalman filter over the latent context ``z`` (4, k) of a context
+  model (``[model] context = k``; see :mod:`nmpc.controller.train`): ``z`` of each
+  net is the state of a random walk observed through the net with every weight
+  fixed, ``H = dy/dz`` from the first-layer sensitivities (``dy/db1 U``). The step is
+  the ``ekf`` step above on ``z`` instead of ``w`` (``Q = process_noise * I``,
+  ``R = measurement_noise * I``, ``P`` starts at ``covariance_init * I``: 1 is the
+  spread of the training plants, whose contexts are whitened). A plant change then
+  costs one small filter step per sample: the nets already know the family of
+  plants they were trained across and only have to find where in it they are.
+
+The recursive rules take one step per ``update`` on the newest sample
 (``steps_per_update`` only switches them off at 0; ``learning_rate``,
 ``window`` and ``replay`` do not enter the step). A detected change (below)
 resets their covariance to ``covariance_init * I``, which restarts the fit from
@@ -192,6 +202,11 @@ class OnlineLearner:
         self._cols_out = np.arange(P - n_last, P)
         self._cols_bias = np.arange(P - p.biases[-1].shape[1], P)
         self._P: np.ndarray | None = None  # covariance of the recursive rules
+        if cfg.method == "context" and not p.n_context:
+            raise NmpcError(
+                "[online] method = 'context' needs a context model ([model] context > 0); "
+                "this model has none"
+            )
         if cfg.method == "rls":
             if p.linear is None:
                 self._p = self._p0 = p = replace(p, linear=np.zeros((N_JOINTS, p.n_out, p.n_in)))
@@ -215,7 +230,11 @@ class OnlineLearner:
 
     def _reset_cov(self, nets: np.ndarray | None = None) -> None:
         """(Re)start the covariance of the recursive rules, of all nets or of ``nets`` (bool (4,))."""
-        m = {"rls": getattr(self, "_n_rls", 0), "ekf": self._cols_all.size}.get(self.cfg.method)
+        m = {
+            "rls": getattr(self, "_n_rls", 0),
+            "ekf": self._cols_all.size,
+            "context": self._p0.n_context,
+        }.get(self.cfg.method)
         if m is None:
             return
         P0 = np.broadcast_to(self.cfg.covariance_init * np.eye(m), (N_JOINTS, m, m))
@@ -276,7 +295,7 @@ class OnlineLearner:
                 "change": change,
                 "time_s": time.perf_counter() - t0,
             }
-        if cfg.method in ("rls", "ekf"):
+        if cfg.method in ("rls", "ekf", "context"):
             if self._boost > 0:
                 self._boost -= 1
             if change:
@@ -382,6 +401,19 @@ class OnlineLearner:
             theta0 = np.concatenate([p_old.weights[-1], p_old.biases[-1][:, :, None], lin], axis=2)
             theta, P = rls_step(theta0, P_old, phi, t, cfg.forgetting)
             ok = np.isfinite(theta).all(axis=(1, 2))
+        elif cfg.method == "context":
+            y, Hz = p_old.context_jacobian(x[:, None])
+            assert p_old.context is not None
+            theta0 = p_old.context
+            theta, P = ekf_step(
+                theta0,
+                P_old,
+                Hz[:, 0],
+                t - y[:, 0],
+                cfg.measurement_noise,
+                cfg.process_noise,
+            )
+            ok = np.isfinite(theta).all(axis=1)
         else:
             y, J = p_old.jacobian(x[:, None])
             theta0 = p_old.flat()
@@ -417,6 +449,8 @@ class OnlineLearner:
             ws = (*p_old.weights[:-1], theta[:, :, :nh].copy())
             bs = (*p_old.biases[:-1], theta[:, :, nh].copy())
             p = replace(p_old, weights=ws, biases=bs, linear=theta[:, :, nh + 1 :].copy())
+        elif cfg.method == "context":
+            p = p_old.with_context(theta)
         else:
             p = p_old.with_flat(theta)
         xw, tw = self._window()

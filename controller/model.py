@@ -162,6 +162,13 @@ class NeuralModel(nn.Module):
         self.register_buffer("x_std", stat(x_std, (N_JOINTS, ni), 1.0), persistent=False)
         self.register_buffer("y_mean", stat(y_mean, (N_JOINTS, no), 0.0), persistent=False)
         self.register_buffer("y_std", stat(y_std, (N_JOINTS, no), 1.0), persistent=False)
+        if cfg.context:
+            # U of the latent context inputs (NetParams.context_weights); the first-layer
+            # biases of the nets are those of the context z = 0 (the training mean)
+            self.register_buffer(
+                "context_weights",
+                torch.zeros((N_JOINTS, cfg.hidden[0], cfg.context), dtype=torch.float64),
+            )
 
     # -- torch forward (physical units) ---------------------------------------
     def inputs(self, q: torch.Tensor, dq: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
@@ -254,6 +261,10 @@ class NeuralModel(nn.Module):
             increment=self.cfg.increment_target,
             predict_velocity=self.cfg.predict_velocity,
             layout=self.cfg.inputs,
+            context_weights=(
+                self.context_weights.numpy().copy() if self.cfg.context else None
+            ),
+            context=np.zeros((N_JOINTS, self.cfg.context)) if self.cfg.context else None,
         )
 
     def _linears(self) -> list[list[nn.Linear]]:
@@ -267,9 +278,18 @@ class NeuralModel(nn.Module):
     def load_params(self, p: NetParams) -> None:
         """Copy stacked numpy weights (same architecture) into the nets.
 
-        An online linear term (``p.linear``) has no place in the nets and is refused."""
+        An online linear term (``p.linear``) has no place in the nets and is refused. A
+        context model's biases are stored at the context 0 (``p`` is moved there first)."""
         if p.linear is not None:
             raise ModelError("parameter set has a linear term, which the torch nets cannot hold")
+        if p.n_context != self.cfg.context:
+            raise ModelError(
+                f"parameter set has {p.n_context} context inputs, the model {self.cfg.context}"
+            )
+        if p.context_weights is not None:
+            p = p.with_context(np.zeros((N_JOINTS, p.n_context)))
+            with torch.no_grad():
+                self.context_weights.copy_(torch.as_tensor(p.context_weights))
         if p.layout != self.cfg.inputs:
             raise ModelError(
                 f"parameter set has inputs {p.layout!r}, the model {self.cfg.inputs!r}"
@@ -297,6 +317,7 @@ class NeuralModel(nn.Module):
             "activation": self.cfg.activation,
             "predict_velocity": self.cfg.predict_velocity,
             "increment_target": self.cfg.increment_target,
+            "context": self.cfg.context,
             "n_out": self.n_out,
             "Ts": self.Ts,
         }
@@ -318,8 +339,9 @@ def _check_compatible(arch: dict[str, Any], workflow: Workflow) -> None:
         ("activation", m.activation),
         ("predict_velocity", m.predict_velocity),
         ("increment_target", m.increment_target),
+        ("context", m.context),
     ):
-        if arch[key] != want:
+        if arch.get(key, 0 if key == "context" else None) != want:
             raise ModelError(
                 f"model architecture differs from the workflow's [model]: "
                 f"{key} = {arch[key]!r} in the model, {want!r} in the workflow"
@@ -426,6 +448,7 @@ def load_model(path: str | Path, workflow: Workflow | None = None) -> NeuralMode
             activation=doc["activation"],
             predict_velocity=doc["predict_velocity"],
             increment_target=doc["increment_target"],
+            context=doc.get("context", 0),
         )
         Ts = doc["Ts"]
         if isinstance(Ts, bool) or not isinstance(Ts, (int, float)):

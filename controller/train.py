@@ -18,13 +18,25 @@ Optimisers (``[train] optimizer``):
 * ``lbfgs`` — torch L-BFGS, full batch, strong-Wolfe line search.
 
 The loss is the mean squared error of the normalised targets.
+
+Context models (``[model] context = k``, ours): each net gets ``k`` extra inputs
+``z``, one free value per net and training episode, learned jointly with the
+weights by ``lm`` (an auto-decoder: no episode label is read). On data collected
+across plant variations (``[collect] random_payload``, ``vary``) the nets learn a
+family of plants in which one plant is one ``z``; online, ``[online] method =
+"context"`` estimates ``z`` from the measurements. ``z`` enters the first layer
+through weights ``U`` (``NetParams.context_weights``). After training the
+episodes' ``z`` are whitened per net (mean 0, identity covariance; ``b1`` and
+``U`` absorb the transform), so ``z = 0`` is the average training plant and the
+training plants have unit spread. The validation loss fits each held-out
+episode's ``z`` (weights fixed, a few Gauss-Newton steps) before scoring it.
 """
 
 from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -218,7 +230,11 @@ def fit(
     dtr, dva = _data(p, tr_train), _data(p, tr_val)
     prog = _Progress(cfg.max_epochs, quiet)
     try:
-        if cfg.optimizer == "lm":
+        if p.n_context:
+            if cfg.optimizer != "lm":
+                raise TrainError("a context model ([model] context > 0) trains with 'lm' only")
+            hist = _fit_lm_context(model, p, dtr, dva, tr_train, tr_val, cfg, prog, seed)
+        elif cfg.optimizer == "lm":
             hist = _fit_lm(model, p, dtr, dva, cfg, prog)
         else:
             hist = _fit_torch(model, dtr, dva, cfg, prog, seed)
@@ -289,6 +305,192 @@ def _fit_lm(
         best_epoch=best_epoch.tolist(),
         stopped_early=epoch < cfg.max_epochs,
         best_val_loss=best_val.tolist(),
+    )
+    return hist
+
+
+def _episode_index(tr: Transitions) -> tuple[np.ndarray, np.ndarray]:
+    """(episode ids (E,), index of each row's episode in them (N,))."""
+    eps, inv = np.unique(tr.episode, return_inverse=True)
+    return eps, inv
+
+
+def _with_z(x: np.ndarray, z: np.ndarray, inv: np.ndarray) -> np.ndarray:
+    """Inputs (4, N, n_in) with each row's context (4, E, k)[:, inv] appended."""
+    return np.concatenate([x, z[:, inv, :]], axis=2)
+
+
+def _ctx_jac(pa: NetParams, x: np.ndarray, n_in: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Outputs (4, N, O), Jacobian w.r.t. :meth:`NetParams.flat` (4, N, O, P) and w.r.t. the
+    context inputs (4, N, O, k) of an augmented net whose first layer takes [x, z]."""
+    y, J = pa.jacobian(x)
+    h1 = pa.weights[0].shape[1]
+    n_aug = pa.weights[0].shape[2]
+    Jb1 = J[..., h1 * n_aug : h1 * n_aug + h1]
+    return y, J, np.einsum("inoh,ihk->inok", Jb1, pa.weights[0][:, :, n_in:])
+
+
+def fit_context(
+    pa: NetParams,
+    x: np.ndarray,
+    t: np.ndarray,
+    inv: np.ndarray,
+    z: np.ndarray,
+    n_in: int,
+    steps: int = 4,
+    prior: float = 1e-3,
+) -> np.ndarray:
+    """Per-episode contexts (4, E, k) of an augmented net with fixed weights: ``steps``
+    damped Gauss-Newton steps from ``z`` on the rows of each episode (``inv``), each
+    kept only where it lowers that episode's squared error (else halved, up to 4 times)."""
+    k, E = z.shape[2], z.shape[1]
+
+    def sse(zz: np.ndarray) -> np.ndarray:  # (4, E)
+        r = ((pa.forward(_with_z(x, zz, inv)) - t) ** 2).sum(axis=2)
+        return np.stack([np.bincount(inv, r[i], minlength=E) for i in range(N_JOINTS)])
+
+    cur = sse(z)
+    for _ in range(steps):
+        y, _, Jz = _ctx_jac(pa, _with_z(x, z, inv), n_in)
+        A = np.zeros((N_JOINTS, E, k, k))
+        g = np.zeros((N_JOINTS, E, k))
+        np.add.at(A, (slice(None), inv), np.einsum("inok,inol->inkl", Jz, Jz))
+        np.add.at(g, (slice(None), inv), np.einsum("inok,ino->ink", Jz, y - t))
+        step = -np.linalg.solve(A + prior * np.eye(k), g[..., None])[..., 0]
+        for _ in range(5):
+            zc = z + step
+            new = sse(zc)
+            ok = new < cur
+            z = np.where(ok[..., None], zc, z)
+            cur = np.where(ok, new, cur)
+            if ok.all():
+                break
+            step = np.where(ok[..., None], 0.0, 0.5 * step)
+    return z
+
+
+def _fit_lm_context(
+    model: NeuralModel,
+    p: NetParams,
+    dtr: _Data,
+    dva: _Data,
+    tr_train: Transitions,
+    tr_val: Transitions,
+    cfg: TrainConfig,
+    prog: _Progress,
+    seed: int,
+) -> dict[str, Any]:
+    """Levenberg-Marquardt over the weights and the training episodes' contexts (per net)."""
+    k = p.n_context
+    n_in = p.weights[0].shape[2]
+    rng = np.random.default_rng(seed)
+    eps_tr, inv_tr = _episode_index(tr_train)
+    eps_va, inv_va = _episode_index(tr_val)
+    E = eps_tr.size
+    w0 = np.concatenate(
+        [p.weights[0], rng.normal(0.0, 0.3, (N_JOINTS, p.weights[0].shape[1], k))], axis=2
+    )
+    pa = replace(p, weights=(w0, *p.weights[1:]), context_weights=None, context=None)
+    z = rng.normal(0.0, 0.1, (N_JOINTS, E, k))
+    z_va = np.zeros((N_JOINTS, eps_va.size, k))
+    theta = pa.flat()
+    P = theta.shape[1]
+    mu = np.full(N_JOINTS, cfg.lm_mu)
+
+    def loss(pp: NetParams, zz: np.ndarray) -> np.ndarray:
+        return ((pp.forward(_with_z(dtr.x, zz, inv_tr)) - dtr.t) ** 2).mean(axis=(1, 2))
+
+    def val_loss(pp: NetParams, zz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        zz = fit_context(pp, dva.x, dva.t, inv_va, zz, n_in)
+        return ((pp.forward(_with_z(dva.x, zz, inv_va)) - dva.t) ** 2).mean(axis=(1, 2)), zz
+
+    cur = loss(pa, z)
+    best_val, z_va = val_loss(pa, z_va)
+    best = (theta.copy(), z.copy())
+    best_epoch = np.zeros(N_JOINTS, dtype=int)
+    hist: dict[str, Any] = {"train_loss": [float(cur.mean())], "val_loss": [float(best_val.mean())]}
+    eye = np.eye(P + E * k)
+    rows = None
+    epoch = stale = 0
+    for epoch in range(1, cfg.max_epochs + 1):
+        y, J, Jz_s = _ctx_jac(pa, _with_z(dtr.x, z, inv_tr), n_in)
+        N, O = y.shape[1], y.shape[2]
+        if rows is None:
+            rows = np.arange(N)
+        Jz = np.zeros((N_JOINTS, N, O, E, k))
+        Jz[:, rows, :, inv_tr, :] = Jz_s.transpose(1, 0, 2, 3)
+        Jf = np.concatenate([J.reshape(N_JOINTS, N * O, P), Jz.reshape(N_JOINTS, N * O, E * k)], 2)
+        e = (y - dtr.t).reshape(N_JOINTS, N * O)
+        JtJ = Jf.transpose(0, 2, 1) @ Jf
+        g = np.einsum("inp,in->ip", Jf, e)
+        del Jf, Jz
+        active = mu < _MU_MAX
+        improved = np.zeros(N_JOINTS, dtype=bool)
+        while active.any():
+            try:
+                step = np.linalg.solve(JtJ + mu[:, None, None] * eye, -g[..., None])[..., 0]
+            except np.linalg.LinAlgError:
+                mu = np.where(active, mu * 10.0, mu)
+                continue
+            sel = (active & ~improved)[:, None]
+            cand = np.where(sel, theta + step[:, :P], theta)
+            zc = np.where(sel[:, :, None], z + step[:, P:].reshape(N_JOINTS, E, k), z)
+            lc = loss(pa.with_flat(cand), zc)
+            ok = active & ~improved & np.isfinite(lc) & (lc < cur)
+            theta = np.where(ok[:, None], cand, theta)
+            z = np.where(ok[:, None, None], zc, z)
+            cur = np.where(ok, lc, cur)
+            mu = np.where(ok, np.maximum(mu / 10.0, 1e-20), mu)
+            improved |= ok
+            bad = active & ~improved
+            mu = np.where(bad, mu * 10.0, mu)
+            active = bad & (mu < _MU_MAX)
+        pa = pa.with_flat(theta)
+        vl, z_va = val_loss(pa, z_va)
+        better = vl < best_val
+        best_val = np.where(better, vl, best_val)
+        best = (
+            np.where(better[:, None], theta, best[0]),
+            np.where(better[:, None, None], z, best[1]),
+        )
+        best_epoch = np.where(better, epoch, best_epoch)
+        hist["train_loss"].append(float(cur.mean()))
+        hist["val_loss"].append(float(vl.mean()))
+        prog.update(epoch, float(cur.mean()), float(vl.mean()))
+        stale = 0 if better.any() else stale + 1
+        if stale >= cfg.patience or not improved.any() and (mu >= _MU_MAX).all():
+            break
+    pa = pa.with_flat(best[0])
+    z = best[1]
+    # whiten the episodes' contexts per net: z = m + L w with L L^T = cov(z)
+    m = z.mean(axis=1)  # (4, k)
+    L = np.stack(
+        [
+            np.linalg.cholesky(np.cov(z[i].T, ddof=0).reshape(k, k) + 1e-12 * np.eye(k))
+            for i in range(N_JOINTS)
+        ]
+    )
+    U = pa.weights[0][:, :, n_in:]
+    b1 = pa.biases[0] + np.einsum("ihk,ik->ih", U, m)
+    U_w = U @ L
+    z_w = np.linalg.solve(L[:, None], (z - m[:, None, :])[..., None])[..., 0]
+    out = replace(
+        p,
+        weights=(pa.weights[0][:, :, :n_in].copy(), *pa.weights[1:]),
+        biases=(b1, *pa.biases[1:]),
+        context_weights=U_w,
+        context=np.zeros((N_JOINTS, k)),
+    )
+    model.load_params(out)
+    hist.update(
+        epochs=epoch,
+        best_epoch=best_epoch.tolist(),
+        stopped_early=epoch < cfg.max_epochs,
+        best_val_loss=best_val.tolist(),
+        context={
+            "episodes": eps_tr.tolist(),
+            "z": z_w.transpose(1, 0, 2).tolist(),  # (E, 4, k), whitened
+        },
     )
     return hist
 

@@ -72,6 +72,7 @@ MAX_STEPS = 100_000
 """Largest number of control steps of one scenario (duration_s / Ts)."""
 MAX_SUBSTEPS = 10_000
 """Largest number of logged plant samples per control step (Ts x log_rate_hz)."""
+MAX_CONTEXT = 8
 MAX_HIDDEN_WIDTH = 1024
 MAX_HIDDEN_LAYERS = 8
 _DEG = {"ge": -360.0, "le": 360.0}
@@ -213,6 +214,15 @@ class ModelConfig(_Section):
     )
     predict_velocity: bool = Field(False, description="nets also predict dq(k+1)")
     increment_target: bool = Field(True, description="train on q(k+1) - q(k)")
+    context: int = Field(
+        0,
+        ge=0,
+        le=MAX_CONTEXT,
+        description=(
+            "latent context inputs per net, learned per training episode (ours; needs data "
+            "across plant variations and optimizer 'lm'; 0: none)"
+        ),
+    )
 
     @field_validator("hidden")
     @classmethod
@@ -255,22 +265,23 @@ class OnlineConfig(_Section):
         0, ge=0, le=100_000, description="offline samples mixed into each update [-]"
     )
     guard: bool = Field(True, description="reject an update that worsens the window loss")
-    method: Literal["gd", "lm", "rls", "ekf"] = Field(
+    method: Literal["gd", "lm", "rls", "ekf", "context"] = Field(
         "gd",
         description="gradient descent, damped Gauss-Newton steps, recursive least squares on "
-        "the output layer, or a decoupled extended Kalman filter over all weights",
+        "the output layer, a decoupled extended Kalman filter over all weights, or a Kalman "
+        "filter over the latent context of a context model ([model] context)",
     )
     forgetting: float = Field(
         0.99, gt=0.0, le=1.0, description="forgetting factor lambda of 'rls' [-]"
     )
     covariance_init: float = Field(
-        1.0, gt=0.0, description="initial (and reset) parameter covariance of 'rls'/'ekf' [-]"
+        1.0, gt=0.0, description="initial (and reset) covariance of 'rls'/'ekf'/'context' [-]"
     )
     process_noise: float = Field(
-        1e-4, ge=0.0, description="process noise Q per weight of 'ekf' (its forgetting) [-]"
+        1e-4, ge=0.0, description="process noise Q per weight of 'ekf'/'context' (its forgetting) [-]"
     )
     measurement_noise: float = Field(
-        1e-2, gt=0.0, description="measurement noise variance R of 'ekf' (normalised) [-]"
+        1e-2, gt=0.0, description="measurement noise variance R of 'ekf'/'context' (normalised) [-]"
     )
     damping: float = Field(
         1e-2, gt=0.0, le=1e10, description="Gauss-Newton damping per sample ('lm') [-]"
@@ -526,6 +537,13 @@ class Workflow(_Section):
             )
         if self.plant.solver_step > self.Ts:
             raise ValueError("plant.solver_step must not exceed Ts")
+        if self.model.context and self.train.optimizer != "lm":
+            raise ValueError(
+                f"model.context = {self.model.context} needs train.optimizer = 'lm' "
+                f"(got {self.train.optimizer!r})"
+            )
+        if self.online.method == "context" and not self.model.context:
+            raise ValueError("online.method = 'context' needs a context model (model.context > 0)")
         sub = self.Ts * self.simulate.log_rate_hz
         if sub > MAX_SUBSTEPS:
             raise ValueError(

@@ -1,0 +1,230 @@
+"""Context models (``[model] context``) and their online filter (``[online] method =
+"context"``): the folded first-layer form against the net with extra inputs, the context
+Jacobian against finite differences, training against a known family of plants, and
+the filter after an abrupt change."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from nmpc import NmpcError
+from nmpc.controller.fastpred import NetParams
+from nmpc.controller.learner import OnlineLearner
+from nmpc.controller.model import NeuralModel, load_model, save_model
+from nmpc.controller.train import fit, fit_normalisation
+from nmpc.data.types import Transitions
+from nmpc.workflows.schema import ModelConfig, OnlineConfig, TrainConfig, builtin_workflow
+
+K = 1
+
+
+def _teacher(rng: np.random.Generator, k: int = K, hidden: int = 8) -> tuple[NetParams, np.ndarray]:
+    """Random all-voltage nets (q and dq outputs) whose inputs are normalised for
+    :func:`_samples`, and context weights U (4, hidden, k) of a strong context effect."""
+    ni, no = 12, 2
+    ws = (rng.normal(0, 0.5, (4, hidden, ni)), rng.normal(0, 0.5, (4, no, hidden)))
+    bs = (rng.normal(0, 0.1, (4, hidden)), rng.normal(0, 0.1, (4, no)))
+    U = rng.normal(0, 0.8, (4, hidden, k))
+    p = NetParams(
+        weights=ws,
+        biases=bs,
+        x_mean=np.zeros((4, ni)),
+        x_std=np.tile([10.0] * 4 + [0.8] * 4 + [1.5] * 4, (4, 1)),
+        y_mean=np.zeros((4, no)),
+        y_std=np.full((4, no), 0.02),
+        Ts=0.1,
+        predict_velocity=True,
+        layout="all_voltages",
+        context_weights=U,
+        context=np.zeros((4, k)),
+    )
+    return p, U
+
+
+def _samples(rng: np.random.Generator, n: int):
+    return rng.normal(0, 0.8, (n, 4)), rng.normal(0, 1.5, (n, 4)), rng.uniform(-10, 10, (n, 4))
+
+
+def _augmented(p: NetParams, U: np.ndarray) -> NetParams:
+    """The same nets with the context as k extra (un-normalised) first-layer inputs."""
+    w0 = np.concatenate([p.weights[0], U], axis=2)
+    return replace(p, weights=(w0, *p.weights[1:]), context_weights=None, context=None)
+
+
+def test_folded_context_equals_the_net_with_context_inputs(rng: np.random.Generator) -> None:
+    p, U = _teacher(rng, k=2)
+    pa = _augmented(p, U)
+    x = p.inputs(*_samples(rng, 30))
+    z = rng.normal(size=(4, 2))
+    pz = p.with_context(z)
+    xa = np.concatenate([x, np.broadcast_to(z[:, None, :], (4, 30, 2))], axis=2)
+    np.testing.assert_allclose(pz.forward(x), pa.forward(xa), rtol=0, atol=1e-12)
+    # moving back to z = 0 restores the biases
+    np.testing.assert_allclose(pz.with_context(np.zeros((4, 2))).biases[0], p.biases[0], atol=1e-12)
+    np.testing.assert_array_equal(pz.context, z)
+
+
+def test_context_jacobian_matches_finite_differences(rng: np.random.Generator) -> None:
+    p, _ = _teacher(rng, k=2)
+    x = p.inputs(*_samples(rng, 5))
+    z = rng.normal(size=(4, 2))
+    y, J = p.with_context(z).context_jacobian(x)
+    h = 1e-6
+    for j in range(2):
+        dz = np.zeros((4, 2))
+        dz[:, j] = h
+        fd = (p.with_context(z + dz).forward(x) - p.with_context(z - dz).forward(x)) / (2 * h)
+        np.testing.assert_allclose(J[..., j], fd, rtol=1e-6, atol=1e-9)
+
+
+def test_nets_without_context_refuse_context_calls(rng: np.random.Generator) -> None:
+    p, _ = _teacher(rng)
+    plain = replace(p, context_weights=None, context=None)
+    assert plain.n_context == 0
+    with pytest.raises(NmpcError, match="no context"):
+        plain.with_context(np.zeros((4, 1)))
+    with pytest.raises(NmpcError, match="context model"):
+        OnlineLearner(plain, OnlineConfig(method="context"))
+
+
+def test_filter_one_step_is_the_linearised_kalman_update(rng: np.random.Generator) -> None:
+    p, _ = _teacher(rng)
+    R, P0 = 0.05, 0.7
+    lr = OnlineLearner(
+        p,
+        OnlineConfig(
+            method="context",
+            covariance_init=P0,
+            measurement_noise=R,
+            process_noise=0.0,
+            change_factor=0.0,
+        ),
+    )
+    q, dq, V = (a[0] for a in _samples(rng, 1))
+    qn, dqn = q + 0.01, dq - 0.2
+    x = p.inputs(q, dq, V)
+    t = p.targets(q, dq, qn, dqn)[:, 0]
+    y, H = p.context_jacobian(x)
+    lr.update(q, dq, V, qn, dqn)
+    for i in range(4):
+        Hi = H[i, 0]  # (O, k)
+        S = Hi @ (P0 * Hi.T) + R * np.eye(2)
+        Kg = P0 * Hi.T @ np.linalg.inv(S)
+        z_ref = Kg @ (t[i] - y[i, 0])
+        np.testing.assert_allclose(lr.params.context[i], z_ref, rtol=1e-10, atol=1e-12)
+    # and the nets are those of the new context
+    np.testing.assert_allclose(
+        lr.params.forward(x), p.with_context(lr.params.context).forward(x), atol=1e-12
+    )
+
+
+def test_filter_finds_the_new_plant_within_a_few_samples(rng: np.random.Generator) -> None:
+    """A stream from the teacher at context z_a switches to z_b at sample 60: the filter's
+    one-step error falls below 5 % of the unadapted error within 5 samples."""
+    p, _ = _teacher(rng)
+    z_a, z_b = np.full((4, 1), -0.8), np.full((4, 1), 1.2)
+    lr = OnlineLearner(
+        p,
+        OnlineConfig(
+            method="context", covariance_init=1.0, process_noise=1e-3, measurement_noise=1e-3
+        ),
+    )
+    n, k0 = 120, 60
+    q, dq, V = _samples(rng, n)
+    err, stale = np.zeros(n), np.zeros(n)
+    for k in range(n):
+        truth = p.with_context(z_a if k < k0 else z_b)
+        qn, dqn = truth.predict(q[k], dq[k], V[k])
+        pred, _ = lr.predictor.step(q[k], dq[k], V[k])
+        err[k] = np.abs(pred - qn).max()
+        stale[k] = np.abs(p.with_context(z_a).predict(q[k], dq[k], V[k])[0] - qn).max()
+        lr.update(q[k], dq[k], V[k], qn[0], dqn[0])
+    assert err[k0] > 0.5 * stale[k0] > 0  # the change is seen
+    rms_stale = float(np.sqrt((stale[k0:] ** 2).mean()))
+    assert err[k0 + 5 :].max() < 0.05 * rms_stale, (err[k0 + 5 :].max(), rms_stale)
+    np.testing.assert_allclose(lr.params.context, z_b, atol=0.05)
+    assert np.isfinite(lr._P).all()
+
+
+def _family_data(rng: np.random.Generator, p: NetParams, z_eps: np.ndarray, n: int) -> Transitions:
+    """n transitions per episode of the teacher at each episode's context (plus noise)."""
+    parts = []
+    for e, z in enumerate(z_eps):
+        q, dq, V = _samples(rng, n)
+        qn, dqn = p.with_context(np.full((4, 1), z)).predict(q, dq, V)
+        qn = qn + rng.normal(0, 1e-4, qn.shape)
+        parts.append((np.full(n, e), q, dq, V, qn, dqn))
+    ep, q, dq, V, qn, dqn = (np.concatenate(c) for c in zip(*parts, strict=True))
+    k = np.tile(np.arange(n), len(z_eps))
+    return Transitions(
+        episode=ep.astype(np.int64),
+        k=k.astype(np.int64),
+        t=0.1 * k,
+        q=q,
+        dq=dq,
+        V=V,
+        q_next=qn,
+        dq_next=dqn,
+        payload_mass=np.zeros(len(ep)),
+    )
+
+
+def test_training_learns_the_family_of_plants(rng: np.random.Generator, tmp_path) -> None:
+    """Episodes of a known one-parameter family: training recovers each episode's parameter
+    (up to an affine map) and, with a held-out episode's context fitted, predicts it far
+    better than the average plant does; the artefact keeps the context weights."""
+    p, _ = _teacher(rng, hidden=6)
+    z_tr = np.linspace(-1.5, 1.5, 8)
+    z_va = np.array([-1.0, 1.3])
+    tr = _family_data(rng, p, z_tr, 150)
+    va = _family_data(rng, p, z_va, 150)
+    cfg = ModelConfig(inputs="all_voltages", predict_velocity=True, hidden=(10,), context=1)
+    model = NeuralModel(cfg, 0.1, *fit_normalisation(tr, cfg))
+    hist = fit(model, tr, va, TrainConfig(max_epochs=60, patience=60), seed=0)
+    z_learned = np.asarray(hist["context"]["z"])[:, :, 0]  # (E, 4)
+    for i in range(4):
+        assert abs(np.corrcoef(z_learned[:, i], z_tr)[0, 1]) > 0.97
+        assert abs(z_learned[:, i].mean()) < 1e-9 and abs(z_learned[:, i].std() - 1) < 1e-6
+    m = model.params()
+    # a held-out episode: fit its context with the online filter, compare one-step errors
+    for e, _ in enumerate(z_va):
+        rows = va.episode == e
+        q, dq, V, qn, dqn = (a[rows] for a in (va.q, va.dq, va.V, va.q_next, va.dq_next))
+        lr = OnlineLearner(
+            m,
+            OnlineConfig(
+                method="context", process_noise=0.0, measurement_noise=1e-2, change_factor=0.0
+            ),
+        )
+        for j in range(20):
+            lr.update(q[j], dq[j], V[j], qn[j], dqn[j])
+        err_fit = lr.params.predict(q[20:], dq[20:], V[20:])[0] - qn[20:]
+        err_avg = m.predict(q[20:], dq[20:], V[20:])[0] - qn[20:]
+        assert np.sqrt((err_fit**2).mean()) < 0.3 * np.sqrt((err_avg**2).mean())
+    # round trip through the artefact
+    wf = builtin_workflow("fast")
+    wf = wf.model_copy(update={"model": cfg, "Ts": 0.1})
+    out = save_model(model, tmp_path / "m")
+    back = load_model(out, wf).params()
+    np.testing.assert_array_equal(back.context_weights, m.context_weights)
+    np.testing.assert_array_equal(back.biases[0], m.biases[0])
+
+
+def test_schema_refuses_inconsistent_context_settings() -> None:
+    wf = builtin_workflow("fast").to_dict()
+    with pytest.raises(ValidationError, match="needs train.optimizer = 'lm'"):
+        type(builtin_workflow("fast")).model_validate(
+            {
+                **wf,
+                "model": {**wf["model"], "context": 1},
+                "train": {**wf["train"], "optimizer": "adam"},
+            }
+        )
+    with pytest.raises(ValidationError, match="needs a context model"):
+        type(builtin_workflow("fast")).model_validate(
+            {**wf, "online": {**wf["online"], "method": "context"}}
+        )
