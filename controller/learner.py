@@ -201,13 +201,13 @@ class OnlineLearner:
         self._cols_all = np.arange(P)
         self._cols_out = np.arange(P - n_last, P)
         self._cols_bias = np.arange(P - p.biases[-1].shape[1], P)
-        self._P: np.ndarray | None = None  # covariance of the recursive rules
+        self._Ps: dict[str, np.ndarray] = {}  # covariance of each recursive rule
         if cfg.method == "context" and not p.n_context:
             raise NmpcError(
                 "[online] method = 'context' needs a context model ([model] context > 0); "
                 "this model has none"
             )
-        if cfg.method == "rls":
+        if "rls" in self._stages():
             if p.linear is None:
                 self._p = self._p0 = p = replace(p, linear=np.zeros((N_JOINTS, p.n_out, p.n_in)))
                 self.predictor.set_params(p)
@@ -228,20 +228,28 @@ class OnlineLearner:
         self._boost = 0
         self._reset_cov()
 
-    def _reset_cov(self, nets: np.ndarray | None = None) -> None:
-        """(Re)start the covariance of the recursive rules, of all nets or of ``nets`` (bool (4,))."""
-        m = {
+    def _reset_cov(self, nets: np.ndarray | None = None, stage: str | None = None) -> None:
+        """(Re)start the covariance of the recursive rules (of ``stage``, or all), of all nets
+        or of ``nets`` (bool (4,))."""
+        if self.cfg.method not in ("rls", "ekf", "context"):
+            return
+        sizes = {
             "rls": getattr(self, "_n_rls", 0),
             "ekf": self._cols_all.size,
             "context": self._p0.n_context,
-        }.get(self.cfg.method)
-        if m is None:
-            return
-        P0 = np.broadcast_to(self.cfg.covariance_init * np.eye(m), (N_JOINTS, m, m))
-        if self._P is None or nets is None:
-            self._P = P0.copy()
-        else:
-            self._P[nets] = P0[nets]
+        }
+        for st in self._stages() if stage is None else (stage,):
+            m = sizes[st]
+            P0 = np.broadcast_to(self._stage_p0(st) * np.eye(m), (N_JOINTS, m, m))
+            if st not in self._Ps or nets is None:
+                self._Ps[st] = P0.copy()
+            else:
+                self._Ps[st][nets] = P0[nets]
+
+    @property
+    def _P(self) -> np.ndarray | None:
+        """The covariance of the (first) recursive rule, None for the others."""
+        return self._Ps.get(self._stages()[0])
 
     def window_loss(self) -> np.ndarray:
         """Mean squared normalised one-step error per net (4,) on the window."""
@@ -300,6 +308,16 @@ class OnlineLearner:
                 self._boost -= 1
             if change:
                 self._reset_cov()
+                if "rls" in self._stages() and cfg.method == "context":
+                    # the residual described the plant before the change: back to the
+                    # offline output layer, at the current context
+                    p0, p = self._p0, self._p
+                    self._p = replace(
+                        p,
+                        weights=(*p.weights[:-1], p0.weights[-1]),
+                        biases=(*p.biases[:-1], p0.biases[-1]),
+                        linear=p0.linear,
+                    )
             return self._recursive_update(change, loss0, t0)
         boost = self._boost > 0
         if boost:
@@ -384,15 +402,58 @@ class OnlineLearner:
             "time_s": time.perf_counter() - t0,
         }
 
-    def _recursive_update(self, change: bool, loss0: np.ndarray, t0: float) -> dict[str, Any]:
-        """One ``rls`` / ``ekf`` step on the newest sample (see the module docstring)."""
+    def _stages(self) -> tuple[str, ...]:
+        """The recursive rules applied per update, in order."""
+        m = self.cfg.method
+        return ("context", "rls") if m == "context" and self.cfg.context_residual else (m,)
+
+    def _stage_p0(self, stage: str) -> float:
         cfg = self.cfg
+        if stage == "rls" and cfg.method == "context":
+            return cfg.residual_covariance_init
+        return cfg.covariance_init
+
+    def _recursive_update(self, change: bool, loss0: np.ndarray, t0: float) -> dict[str, Any]:
+        """One ``rls`` / ``ekf`` / ``context`` step on the newest sample (module docstring)."""
         i = self._pos_newest
         x, t = self._x[:, i], self._t[:, i]  # (4, n_in), (4, n_out)
-        p_old = self._p
-        P_old = self._P
-        assert P_old is not None
-        if cfg.method == "rls":
+        p = self._p
+        ok_any = np.zeros(N_JOINTS, dtype=bool)
+        for stage in self._stages():
+            p, ok = self._stage(stage, p, x, t)
+            ok_any |= ok
+        self.n_updates += 1
+        xw, tw = self._window()
+        loss1 = ((p.forward(xw) - tw) ** 2).mean(axis=(1, 2))
+        accepted = bool(ok_any.any())
+        return self._finish(accepted, p, loss0, loss1 if accepted else loss0, change, t0)
+
+    def _context_step(
+        self, p: NetParams, z0: np.ndarray, P0: np.ndarray, x: np.ndarray, t: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The (iterated) extended-Kalman step on the context: ``context_iterations``
+        Gauss-Newton relinearisations of the one-sample MAP problem (1: the plain EKF)."""
+        cfg = self.cfg
+        z = z0
+        for _ in range(cfg.context_iterations):
+            y, H = p.with_context(z).context_jacobian(x[:, None])
+            H = H[:, 0]
+            # innovation linearised at z: t - y(z) - H (z0 - z)
+            e = t - y[:, 0] - np.einsum("iok,ik->io", H, z0 - z)
+            z_new, P = ekf_step(z0, P0, H, e, cfg.measurement_noise, cfg.process_noise)
+            if not np.isfinite(z_new).all():
+                return z_new, P
+            z = z_new
+        return z, P
+
+    def _stage(
+        self, stage: str, p_old: NetParams, x: np.ndarray, t: np.ndarray
+    ) -> tuple[NetParams, np.ndarray]:
+        """One step of the rule ``stage`` from ``p_old`` on the sample (x, t); updates that
+        rule's covariance; returns the new weights and which nets took the step."""
+        cfg = self.cfg
+        P_old = self._Ps[stage]
+        if stage == "rls":
             h = p_old.features(x[:, None])[:, 0]  # (4, H)
             phi = np.concatenate([h, np.ones((N_JOINTS, 1)), x], axis=1)
             nh = h.shape[1]
@@ -401,30 +462,17 @@ class OnlineLearner:
             theta0 = np.concatenate([p_old.weights[-1], p_old.biases[-1][:, :, None], lin], axis=2)
             theta, P = rls_step(theta0, P_old, phi, t, cfg.forgetting)
             ok = np.isfinite(theta).all(axis=(1, 2))
-        elif cfg.method == "context":
-            y, Hz = p_old.context_jacobian(x[:, None])
-            assert p_old.context is not None
-            theta0 = p_old.context
-            theta, P = ekf_step(
-                theta0,
-                P_old,
-                Hz[:, 0],
-                t - y[:, 0],
-                cfg.measurement_noise,
-                cfg.process_noise,
-            )
-            ok = np.isfinite(theta).all(axis=1)
         else:
-            y, J = p_old.jacobian(x[:, None])
-            theta0 = p_old.flat()
-            theta, P = ekf_step(
-                theta0,
-                P_old,
-                J[:, 0],
-                t - y[:, 0],
-                cfg.measurement_noise,
-                cfg.process_noise,
-            )
+            if stage == "context":
+                theta0 = p_old.context
+                assert theta0 is not None
+                theta, P = self._context_step(p_old, theta0, P_old, x, t)
+            else:
+                y, H = p_old.jacobian(x[:, None])
+                theta0 = p_old.flat()
+                theta, P = ekf_step(
+                    theta0, P_old, H[:, 0], t - y[:, 0], cfg.measurement_noise, cfg.process_noise
+                )
             ok = np.isfinite(theta).all(axis=1)
         m = P.shape[1]
         diag = P.reshape(N_JOINTS, -1)[:, :: m + 1]
@@ -435,28 +483,22 @@ class OnlineLearner:
             theta = np.where(ok.reshape((-1,) + (1,) * (theta.ndim - 1)), theta, theta0)
             P = np.where(ok[:, None, None], P, P_old)
         # covariance wind-up: at most the trace of the initial covariance
-        tr_max = cfg.covariance_init * m
+        tr_max = self._stage_p0(stage) * m
         tr = diag.sum(axis=1)
         if (tr > tr_max).any():
             P *= np.minimum(1.0, tr_max / np.where(ok, tr, tr_max))[:, None, None]
-        self.n_updates += 1
-        if self.n_updates % 16 == 0:  # rounding makes P drift from symmetric
+        if (self.n_updates + 1) % 16 == 0:  # rounding makes P drift from symmetric
             P = 0.5 * (P + P.transpose(0, 2, 1))
-        self._P = P
+        self._Ps[stage] = P
         if not ok.all():
-            self._reset_cov(~ok)
-        if cfg.method == "rls":
+            self._reset_cov(~ok, stage)
+        if stage == "rls":
             ws = (*p_old.weights[:-1], theta[:, :, :nh].copy())
             bs = (*p_old.biases[:-1], theta[:, :, nh].copy())
-            p = replace(p_old, weights=ws, biases=bs, linear=theta[:, :, nh + 1 :].copy())
-        elif cfg.method == "context":
-            p = p_old.with_context(theta)
-        else:
-            p = p_old.with_flat(theta)
-        xw, tw = self._window()
-        loss1 = ((p.forward(xw) - tw) ** 2).mean(axis=(1, 2))
-        accepted = bool(ok.any())
-        return self._finish(accepted, p, loss0, loss1 if accepted else loss0, change, t0)
+            return replace(p_old, weights=ws, biases=bs, linear=theta[:, :, nh + 1 :].copy()), ok
+        if stage == "context":
+            return p_old.with_context(theta), ok
+        return p_old.with_flat(theta), ok
 
     def _columns(self, layers: str) -> np.ndarray:
         """Trainable columns of :meth:`NetParams.flat` for an ``[online] layers`` value."""

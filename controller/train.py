@@ -604,6 +604,40 @@ def evaluate(p: NetParams, tr: Transitions, horizon: int = 5) -> dict[str, Any]:
     return out
 
 
+def evaluate_context(p: NetParams, tr: Transitions, horizon: int = 5) -> dict[str, Any]:
+    """:func:`evaluate` for a context model: each held-out episode at its own context, fitted
+    to the whole episode (weights fixed), RMSEs pooled over the episodes; also the metrics
+    at the average training plant (``z = 0``) under ``"at_mean_context"``."""
+    assert p.context_weights is not None
+    n_in = p.weights[0].shape[2]
+    pa = replace(
+        p,
+        weights=(np.concatenate([p.weights[0], p.context_weights], axis=2), *p.weights[1:]),
+        context_weights=None,
+        context=None,
+    )
+    eps, inv = _episode_index(tr)
+    d = _data(p, tr)
+    z = fit_context(pa, d.x, d.t, inv, np.zeros((N_JOINTS, eps.size, p.n_context)), n_in, steps=8)
+    parts = [
+        evaluate(p.with_context(z[:, e]), tr.select(inv == e), horizon) for e in range(eps.size)
+    ]
+
+    def pool(key: str, sub: str) -> list[float]:
+        num = sum(np.square(m[key][sub]) * m["n_samples"] for m in parts if key in m)
+        den = sum(m["n_samples"] for m in parts if key in m)
+        return np.sqrt(np.asarray(num) / den).tolist()
+
+    out: dict[str, Any] = {"n_samples": len(tr)}
+    for key in ("one_step_rmse", f"{horizon}_step_rmse"):
+        if any(key in m for m in parts):
+            out[key] = {sub: pool(key, sub) for sub in ("model", "hold", "velocity")}
+    out[f"{horizon}_step_windows"] = int(sum(m.get(f"{horizon}_step_windows", 0) for m in parts))
+    out["context_fitted_per_episode"] = z.transpose(1, 0, 2).tolist()
+    out["at_mean_context"] = evaluate(p, tr, horizon)
+    return out
+
+
 def train(
     dataset_path: str | Path,
     workflow: Workflow,
@@ -631,7 +665,11 @@ def train(
     torch.manual_seed(seed)
     model = NeuralModel(workflow.model, workflow.Ts, *fit_normalisation(tr_train, workflow.model))
     hist = fit(model, tr_train, tr_val, workflow.train, seed=seed, quiet=quiet)
-    metrics = evaluate(model.params(), tr_val)
+    metrics = (
+        evaluate_context(model.params(), tr_val)
+        if workflow.model.context
+        else evaluate(model.params(), tr_val)
+    )
     meta = {
         "train_config": workflow.train.model_dump(mode="json"),
         "workflow": workflow.to_dict(),

@@ -51,7 +51,10 @@ Design (per episode, ``steps_per_episode`` steps of one held voltage each):
    step actually taken is recorded, so every row is a true transition.
 5. **Payload**: the workflow's ``plant.payload_mass`` in every episode, or with
    ``random_payload`` a mass drawn uniformly in ``[0, payload_max_kg]`` per
-   episode (beyond the paper, which pretrains without payload variety).
+   episode (beyond the paper, which pretrains without payload variety); with
+   ``vary``, other plant parameters scaled per episode by factors drawn
+   log-uniformly in stated ranges, after the payload draw (data across plant
+   variations for context models).
 
 Every episode draws from its own generator, spawned from the seed by
 ``numpy.random.SeedSequence``, so the data depend on the workflow and the seed
@@ -238,6 +241,13 @@ def _episode(
     )
     params = _plant_params(workflow)
     params["payload_mass"] = payload
+    # the factors come from a child of the episode's seed, so the excitation stream (and
+    # every dataset without `vary`) is the same as without them
+    vrng = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0]) if cfg.vary else rng
+    for key, (lo, hi) in cfg.vary.items():
+        factor = float(np.exp(vrng.uniform(np.log(lo), np.log(hi))))
+        for name in key.split("+"):
+            params[name] *= factor
     m = plant.reset(q0, np.zeros(4), params=params)
     policy.reset(m.q)
     q = np.empty((n + 1, 4))

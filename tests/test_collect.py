@@ -11,7 +11,7 @@ from nmpc import __version__
 from nmpc.cli.main import app
 from nmpc.data.collect import collect
 from nmpc.data.dataset import read_dataset
-from nmpc.workflows.schema import builtin_workflow, parse_workflow
+from nmpc.workflows.schema import WorkflowError, builtin_workflow, parse_workflow
 
 
 def _workflow(**collect_over):
@@ -197,3 +197,24 @@ def test_workers_give_the_same_rows(tmp_path, arm, small):
     dw = read_dataset(out)
     assert dw.data_sha256 == ds.data_sha256
     assert dw.metadata["collect"]["workers"] == 2
+
+
+def test_vary_scales_parameters_per_episode(tmp_path, arm):
+    """A degenerate range [3, 3] is the plant with the parameter tripled, exactly (the same
+    transitions as collecting from that plant); a real range gives one factor per episode
+    within it, shared by names joined with '+'."""
+    base = _workflow(episodes=2, steps_per_episode=6)
+    tripled = base.model_copy(
+        update={"plant": base.plant.model_copy(update={"Dv": 3 * base.plant.Dv})}
+    )
+    varied = _workflow(episodes=2, steps_per_episode=6, vary={"Dv": (3.0, 3.0)})
+    a = read_dataset(collect(tripled, tmp_path / "a.parquet", seed=5, quiet=True, plant=arm))
+    b = read_dataset(collect(varied, tmp_path / "b.parquet", seed=5, quiet=True, plant=arm))
+    n = read_dataset(collect(base, tmp_path / "n.parquet", seed=5, quiet=True, plant=arm))
+    cols = [c for c in a.frame.columns if c.startswith(("q", "dq"))]
+    np.testing.assert_array_equal(a.frame[cols].to_numpy(), b.frame[cols].to_numpy())
+    assert not np.array_equal(a.frame[cols].to_numpy(), n.frame[cols].to_numpy())
+    with pytest.raises(WorkflowError, match="not a plant parameter"):
+        _workflow(vary={"payload_mass": (1.0, 2.0)})
+    with pytest.raises(WorkflowError, match="appears twice"):
+        _workflow(vary={"KT+KE": (0.5, 1.0), "KE": (1.0, 2.0)})

@@ -102,6 +102,7 @@ def test_filter_one_step_is_the_linearised_kalman_update(rng: np.random.Generato
             measurement_noise=R,
             process_noise=0.0,
             change_factor=0.0,
+            context_iterations=1,
         ),
     )
     q, dq, V = (a[0] for a in _samples(rng, 1))
@@ -228,3 +229,59 @@ def test_schema_refuses_inconsistent_context_settings() -> None:
         type(builtin_workflow("fast")).model_validate(
             {**wf, "online": {**wf["online"], "method": "context"}}
         )
+
+
+def test_iterated_step_is_the_one_sample_map_estimate(rng: np.random.Generator) -> None:
+    """With enough relinearisations the context step solves
+    min |t - y(z)|^2 / R + |z - z0|^2 / P0 (its gradient vanishes at the result)."""
+    p, _ = _teacher(rng)
+    R, P0 = 1e-2, 2.0
+    cfg = OnlineConfig(
+        method="context",
+        covariance_init=P0,
+        measurement_noise=R,
+        process_noise=0.0,
+        change_factor=0.0,
+        context_iterations=30,
+    )
+    lr = OnlineLearner(p, cfg)
+    q, dq, V = (a[0] for a in _samples(rng, 1))
+    truth = p.with_context(np.full((4, 1), 1.5))
+    qn, dqn = truth.predict(q, dq, V)
+    lr.update(q, dq, V, qn[0], dqn[0])
+    z = lr.params.context
+    x = p.inputs(q, dq, V)
+    t = p.targets(q, dq, qn, dqn)[:, 0]
+    y, H = p.with_context(z).context_jacobian(x)
+    grad = np.einsum("iok,io->ik", H[:, 0], t - y[:, 0]) / R - z / P0
+    assert np.abs(grad).max() < 1e-6 * (1 + np.abs(z / P0).max())
+    # the plain EKF step (one linearisation) stops short of it on this nonlinear net
+    lr1 = OnlineLearner(p, cfg.model_copy(update={"context_iterations": 1}))
+    lr1.update(q, dq, V, qn[0], dqn[0])
+    assert np.abs(lr1.params.context - z).max() > 1e-3
+
+
+def test_residual_rule_follows_a_change_outside_the_family(rng: np.random.Generator) -> None:
+    """A change no context explains (an offset on the increments): the context filter alone
+    keeps an error, with the RLS residual stage the error falls well below it."""
+    p, _ = _teacher(rng)
+    base = {"method": "context", "process_noise": 1e-3, "measurement_noise": 1e-3}
+    errs = {}
+    for residual in (False, True):
+        lr = OnlineLearner(
+            p,
+            OnlineConfig(
+                **base, context_residual=residual, residual_covariance_init=1.0, forgetting=0.98
+            ),
+        )
+        r = np.random.default_rng(5)
+        q, dq, V = _samples(r, 200)
+        e = np.zeros(200)
+        for k in range(200):
+            qn, dqn = p.predict(q[k], dq[k], V[k])
+            qn = qn + (0.01 if k >= 50 else 0.0)
+            pred, _ = lr.predictor.step(q[k], dq[k], V[k])
+            e[k] = np.abs(pred - qn).max()
+            lr.update(q[k], dq[k], V[k], qn[0], dqn[0])
+        errs[residual] = float(np.sqrt((e[120:] ** 2).mean()))
+    assert errs[True] < 0.5 * errs[False], errs

@@ -185,6 +185,33 @@ class CollectConfig(_Section):
     )
     random_payload: bool = Field(False, description="draw a payload per episode")
     payload_max_kg: float = Field(20.0, ge=0.0, le=100.0, description="max random payload [kg]")
+    vary: dict[str, tuple[float, float]] = Field(
+        default_factory=dict,
+        description=(
+            "plant parameters scaled per episode by a factor drawn log-uniformly in "
+            "[low, high] (ours), e.g. { Dv = [1, 3], 'KT+KE' = [0.6, 1] }: names joined "
+            "by '+' share one factor"
+        ),
+    )
+
+    @field_validator("vary")
+    @classmethod
+    def _vary(cls, v: dict[str, tuple[float, float]]) -> dict[str, tuple[float, float]]:
+        fixed = {"solver_step", "payload_mass", "V_max"}
+        seen: set[str] = set()
+        for key, (lo, hi) in v.items():
+            for name in key.split("+"):
+                if name not in PlantConfig.model_fields or name in fixed:
+                    raise ValueError(
+                        f"vary: {name!r} is not a plant parameter that can vary "
+                        f"(payload: random_payload; fixed: {', '.join(sorted(fixed))})"
+                    )
+                if name in seen:
+                    raise ValueError(f"vary: {name!r} appears twice")
+                seen.add(name)
+            if not (0.0 < lo <= hi <= 100.0):
+                raise ValueError(f"vary.{key}: need 0 < low <= high <= 100, got [{lo}, {hi}]")
+        return v
 
     @model_validator(mode="after")
     def _box(self) -> CollectConfig:
@@ -282,6 +309,20 @@ class OnlineConfig(_Section):
     )
     measurement_noise: float = Field(
         1e-2, gt=0.0, description="measurement noise variance R of 'ekf'/'context' (normalised) [-]"
+    )
+    context_iterations: int = Field(
+        3,
+        ge=1,
+        le=50,
+        description="relinearisations of each 'context' step (iterated EKF; 1: plain EKF) [-]",
+    )
+    context_residual: bool = Field(
+        False,
+        description="with 'context', also an 'rls' step on the output layer after the context "
+        "step (for what the family of training plants does not describe) (ours)",
+    )
+    residual_covariance_init: float = Field(
+        0.05, gt=0.0, description="initial (and reset) covariance of that 'rls' step [-]"
     )
     damping: float = Field(
         1e-2, gt=0.0, le=1e10, description="Gauss-Newton damping per sample ('lm') [-]"
