@@ -103,6 +103,16 @@ def joint_box(path: str | Path) -> dict[str, list[float]] | None:
     return {"low": [float(v) for v in lo], "high": [float(v) for v in hi]}
 
 
+def nominal_episodes(path: str | Path) -> int:
+    """``[collect] nominal_episodes`` of the dataset's recorded workflow (0 if not recorded):
+    its first episodes were collected on the plant as configured."""
+    from nmpc.data.dataset import read_dataset_metadata
+
+    col = (read_dataset_metadata(path).get("workflow") or {}).get("collect") or {}
+    n = col.get("nominal_episodes", 0)
+    return int(n) if isinstance(n, int) and not isinstance(n, bool) and n > 0 else 0
+
+
 def dataset_Ts(path: str | Path, tr: Transitions) -> tuple[float | None, float | None]:
     """(Ts recorded in the dataset's workflow metadata, Ts implied by its ``t = k Ts`` column)."""
     from nmpc.data.dataset import read_dataset_metadata
@@ -218,8 +228,12 @@ def fit(
     cfg: TrainConfig,
     seed: int = 0,
     quiet: bool = True,
+    reference_episodes: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Train ``model`` in place (its normalisation must already be set); returns the history.
+
+    ``reference_episodes``: for a context model, the episodes of the reference plant whose
+    mean context becomes ``z = 0`` (None or none of them present: the mean of all).
 
     The weights of the epoch with the lowest validation loss are kept (per net
     for ``lm``, whose nets are trained independently). History keys:
@@ -233,7 +247,9 @@ def fit(
         if p.n_context:
             if cfg.optimizer != "lm":
                 raise TrainError("a context model ([model] context > 0) trains with 'lm' only")
-            hist = _fit_lm_context(model, p, dtr, dva, tr_train, tr_val, cfg, prog, seed)
+            hist = _fit_lm_context(
+                model, p, dtr, dva, tr_train, tr_val, cfg, prog, seed, reference_episodes
+            )
         elif cfg.optimizer == "lm":
             hist = _fit_lm(model, p, dtr, dva, cfg, prog)
         else:
@@ -379,6 +395,7 @@ def _fit_lm_context(
     cfg: TrainConfig,
     prog: _Progress,
     seed: int,
+    reference_episodes: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Levenberg-Marquardt over the weights and the training episodes' contexts (per net)."""
     k = p.n_context
@@ -462,8 +479,16 @@ def _fit_lm_context(
             break
     pa = pa.with_flat(best[0])
     z = best[1]
-    # whiten the episodes' contexts per net: z = m + L w with L L^T = cov(z)
-    m = z.mean(axis=1)  # (4, k)
+    # whiten the episodes' contexts per net: z = m + L w with L L^T = cov(z), m the mean
+    # context of the reference episodes (held-out ones at their fitted context)
+    z_va = fit_context(pa, dva.x, dva.t, inv_va, z_va, n_in, steps=8)
+    ref_tr = np.isin(eps_tr, reference_episodes) if reference_episodes is not None else None
+    ref_va = np.isin(eps_va, reference_episodes) if reference_episodes is not None else None
+    if ref_tr is not None and ref_va is not None and (ref_tr.any() or ref_va.any()):
+        m = np.concatenate([z[:, ref_tr], z_va[:, ref_va]], axis=1).mean(axis=1)
+        n_ref = int(ref_tr.sum() + ref_va.sum())
+    else:
+        m, n_ref = z.mean(axis=1), 0  # (4, k)
     L = np.stack(
         [
             np.linalg.cholesky(np.cov(z[i].T, ddof=0).reshape(k, k) + 1e-12 * np.eye(k))
@@ -490,6 +515,7 @@ def _fit_lm_context(
         context={
             "episodes": eps_tr.tolist(),
             "z": z_w.transpose(1, 0, 2).tolist(),  # (E, 4, k), whitened
+            "reference_episodes": n_ref,
         },
     )
     return hist
@@ -664,7 +690,16 @@ def train(
         raise TrainError(f"dataset {dataset_path}: only {len(tr_train)} training rows")
     torch.manual_seed(seed)
     model = NeuralModel(workflow.model, workflow.Ts, *fit_normalisation(tr_train, workflow.model))
-    hist = fit(model, tr_train, tr_val, workflow.train, seed=seed, quiet=quiet)
+    n_nom = nominal_episodes(dataset_path)
+    hist = fit(
+        model,
+        tr_train,
+        tr_val,
+        workflow.train,
+        seed=seed,
+        quiet=quiet,
+        reference_episodes=np.arange(n_nom) if n_nom else None,
+    )
     metrics = (
         evaluate_context(model.params(), tr_val)
         if workflow.model.context

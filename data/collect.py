@@ -54,7 +54,9 @@ Design (per episode, ``steps_per_episode`` steps of one held voltage each):
    episode (beyond the paper, which pretrains without payload variety); with
    ``vary``, other plant parameters scaled per episode by factors drawn
    log-uniformly in stated ranges, after the payload draw (data across plant
-   variations for context models).
+   variations for context models). The first ``nominal_episodes`` episodes take
+   the workflow's plant as configured (no draw): a context model places its
+   reference context (``z = 0``, where the controller starts) at those episodes.
 
 Every episode draws from its own generator, spawned from the seed by
 ``numpy.random.SeedSequence``, so the data depend on the workflow and the seed
@@ -234,9 +236,10 @@ def _episode(
     policy = ExcitationPolicy(cfg, workflow.plant.V_max, rng)
     sup = Supervisor(cfg, workflow.plant.V_max)
     q0 = policy.start_posture()
+    as_built = index < cfg.nominal_episodes  # the workflow's plant, nothing drawn
     payload = (
         float(rng.uniform(0.0, cfg.payload_max_kg))
-        if cfg.random_payload
+        if cfg.random_payload and not as_built
         else float(workflow.plant.payload_mass)
     )
     params = _plant_params(workflow)
@@ -244,7 +247,7 @@ def _episode(
     # the factors come from a child of the episode's seed, so the excitation stream (and
     # every dataset without `vary`) is the same as without them
     vrng = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0]) if cfg.vary else rng
-    for key, (lo, hi) in cfg.vary.items():
+    for key, (lo, hi) in () if as_built else cfg.vary.items():
         factor = float(np.exp(vrng.uniform(np.log(lo), np.log(hi))))
         for name in key.split("+"):
             params[name] *= factor

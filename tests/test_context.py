@@ -176,7 +176,7 @@ def _family_data(rng: np.random.Generator, p: NetParams, z_eps: np.ndarray, n: i
 
 def test_training_learns_the_family_of_plants(rng: np.random.Generator, tmp_path) -> None:
     """Episodes of a known one-parameter family: training recovers each episode's parameter
-    (up to an affine map) and, with a held-out episode's context fitted, predicts it far
+    (up to an affine map, the reference episode at 0) and, with a held-out episode's context fitted, predicts it far
     better than the average plant does; the artefact keeps the context weights."""
     p, _ = _teacher(rng, hidden=6)
     z_tr = np.linspace(-1.5, 1.5, 8)
@@ -185,11 +185,19 @@ def test_training_learns_the_family_of_plants(rng: np.random.Generator, tmp_path
     va = _family_data(rng, p, z_va, 150)
     cfg = ModelConfig(inputs="all_voltages", predict_velocity=True, hidden=(10,), context=1)
     model = NeuralModel(cfg, 0.1, *fit_normalisation(tr, cfg))
-    hist = fit(model, tr, va, TrainConfig(max_epochs=60, patience=60), seed=0)
+    hist = fit(
+        model,
+        tr,
+        va,
+        TrainConfig(max_epochs=60, patience=60),
+        seed=0,
+        reference_episodes=np.array([3]),
+    )
     z_learned = np.asarray(hist["context"]["z"])[:, :, 0]  # (E, 4)
     for i in range(4):
         assert abs(np.corrcoef(z_learned[:, i], z_tr)[0, 1]) > 0.97
-        assert abs(z_learned[:, i].mean()) < 1e-9 and abs(z_learned[:, i].std() - 1) < 1e-6
+        # whitened, with the reference episode at z = 0
+        assert abs(z_learned[3, i]) < 1e-9 and abs(z_learned[:, i].std() - 1) < 1e-6
     m = model.params()
     # a held-out episode: fit its context with the online filter, compare one-step errors
     for e, _ in enumerate(z_va):

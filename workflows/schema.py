@@ -185,6 +185,13 @@ class CollectConfig(_Section):
     )
     random_payload: bool = Field(False, description="draw a payload per episode")
     payload_max_kg: float = Field(20.0, ge=0.0, le=100.0, description="max random payload [kg]")
+    nominal_episodes: int = Field(
+        0,
+        ge=0,
+        le=100_000,
+        description="the first episodes use the plant as configured, without random payload or "
+        "vary (a context model's reference plant) [-]",
+    )
     vary: dict[str, tuple[float, float]] = Field(
         default_factory=dict,
         description=(
