@@ -118,6 +118,23 @@ def main() -> None:
                     f"online update {method} ({inputs}, predict_velocity {vel}, "
                     f"{Lr.params.n_params} weights per net): {t_rec:.1f} us (target <= 300 us)"
                 )
+    # the context filter (k = 1), alone and with the RLS residual stage
+    mctx = NeuralModel(ModelConfig(inputs="all_voltages", predict_velocity=True, context=1), 0.1)
+    for residual in (False, True):
+        Lc = OnlineLearner(
+            mctx, OnlineConfig(method="context", window=20, context_residual=residual)
+        )
+
+        def upd_ctx(Lc: OnlineLearner = Lc) -> None:
+            d = data[i[0] % 5000]
+            i[0] += 1
+            Lc.update(d[:, 0], d[:, 1], d[:, 2] * 20, d[:, 3], d[:, 4])
+
+        t_ctx = _median_us(upd_ctx, n=1000)
+        print(
+            f"online update context (all_voltages, predict_velocity, k = 1"
+            f"{', + rls residual' if residual else ''}): {t_ctx:.1f} us (target <= 300 us)"
+        )
     # the rollout with the linear term of the rls rule (kernel path when numba is there)
     L12 = OnlineLearner(
         NeuralModel(ModelConfig(inputs="all_voltages"), 0.1), OnlineConfig(method="rls")

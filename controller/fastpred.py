@@ -177,10 +177,13 @@ class NetParams:
         U = self.context_weights
         if U is None:
             raise NmpcError("these nets have no context inputs ([model] context = 0)")
-        y, J = self.jacobian(x)
-        h1, n_in = self.weights[0].shape[1], self.weights[0].shape[2]
-        Jb1 = J[..., h1 * n_in : h1 * n_in + h1]  # d y / d b1
-        return y, np.einsum("inoh,ihk->inok", Jb1, U)
+        y, acts = self._forward_acts(x)
+        no = y.shape[2]
+        # d y / d (first-layer pre-activation), back through the layers: (4, N, O, width_1)
+        delta = np.broadcast_to(np.eye(no), (N_JOINTS, y.shape[1], no, no))
+        for li in range(len(self.weights) - 1, 0, -1):
+            delta = (delta @ self.weights[li][:, None]) * (1.0 - acts[li] ** 2)[:, :, None, :]
+        return y, delta @ U[:, None]
 
     @property
     def n_out(self) -> int:

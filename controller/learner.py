@@ -55,7 +55,10 @@ Step rules (``[online] method``):
   fixed, ``H = dy/dz`` from the first-layer sensitivities (``dy/db1 U``). The step is
   the ``ekf`` step above on ``z`` instead of ``w`` (``Q = process_noise * I``,
   ``R = measurement_noise * I``, ``P`` starts at ``covariance_init * I``: 1 is the
-  spread of the training plants, whose contexts are whitened). A plant change then
+  spread of the training plants, whose contexts are whitened; ``z = 0`` is the
+  reference plant, where the controller starts). Each step keeps ``|z| <=
+  context_bound`` (the nets extrapolate beyond the family they were trained on);
+  ``context_iterations > 1`` relinearises the step (an iterated EKF). A plant change then
   costs one small filter step per sample: the nets already know the family of
   plants they were trained across and only have to find where in it they are.
 
@@ -443,7 +446,8 @@ class OnlineLearner:
             z_new, P = ekf_step(z0, P0, H, e, cfg.measurement_noise, cfg.process_noise)
             if not np.isfinite(z_new).all():
                 return z_new, P
-            z = z_new
+            # the nets know the family only where they were trained: keep z near it
+            z = np.clip(z_new, -cfg.context_bound, cfg.context_bound)
         return z, P
 
     def _stage(

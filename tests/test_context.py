@@ -103,6 +103,7 @@ def test_filter_one_step_is_the_linearised_kalman_update(rng: np.random.Generato
             process_noise=0.0,
             change_factor=0.0,
             context_iterations=1,
+            context_bound=1e3,
         ),
     )
     q, dq, V = (a[0] for a in _samples(rng, 1))
@@ -121,6 +122,10 @@ def test_filter_one_step_is_the_linearised_kalman_update(rng: np.random.Generato
     np.testing.assert_allclose(
         lr.params.forward(x), p.with_context(lr.params.context).forward(x), atol=1e-12
     )
+    # the default bound keeps the context near the training family
+    lb = OnlineLearner(p, lr.cfg.model_copy(update={"context_bound": 4.0}))
+    lb.update(q, dq, V, qn, dqn)
+    assert np.abs(lr.params.context).max() > 4.0 and np.abs(lb.params.context).max() == 4.0
 
 
 def test_filter_finds_the_new_plant_within_a_few_samples(rng: np.random.Generator) -> None:

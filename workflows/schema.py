@@ -318,10 +318,16 @@ class OnlineConfig(_Section):
         1e-2, gt=0.0, description="measurement noise variance R of 'ekf'/'context' (normalised) [-]"
     )
     context_iterations: int = Field(
-        3,
+        1,
         ge=1,
         le=50,
         description="relinearisations of each 'context' step (iterated EKF; 1: plain EKF) [-]",
+    )
+    context_bound: float = Field(
+        4.0,
+        gt=0.0,
+        le=1e3,
+        description="bound on |z| of 'context' (training spread 1; 20 kg from 0 kg ~ 3.5) [-]",
     )
     context_residual: bool = Field(
         False,
