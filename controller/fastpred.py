@@ -137,6 +137,10 @@ class NetParams:
     context_weights : (4, width_1, k) array or None
         Weights ``U`` of the ``k`` latent context inputs of a context model
         (``[model] context``) into the first layer; None: no context.
+    context_map : (4, k, k) array or None
+        The training plants' main directions in the contexts of the four nets:
+        ``z_i = context_map[i] s`` for a context ``s`` (k,) shared by the nets (the
+        principal axes of the training episodes' contexts, scaled to unit spread of ``s``).
     context : (4, k) array or None
         The current context ``z`` of each net. It is already folded into the first-layer
         biases (``biases[0] = b1 + U z``), so every consumer of the weights sees the net
@@ -155,6 +159,7 @@ class NetParams:
     layout: str = "paper"
     linear: np.ndarray | None = None
     context_weights: np.ndarray | None = None
+    context_map: np.ndarray | None = None
     context: np.ndarray | None = None
 
     @property

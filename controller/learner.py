@@ -58,7 +58,11 @@ Step rules (``[online] method``):
   spread of the training plants, whose contexts are whitened; ``z = 0`` is the
   reference plant, where the controller starts). Each step keeps ``|z| <=
   context_bound`` (the nets extrapolate beyond the family they were trained on);
-  ``context_iterations > 1`` relinearises the step (an iterated EKF). A plant change then
+  ``context_iterations > 1`` relinearises the step (an iterated EKF). With
+  ``context_shared`` the four nets share one context ``s`` (k,), ``z_i = M_i s``
+  with ``M = NetParams.context_map`` (the main axes of the training plants'
+  contexts): one filter observes all eight outputs, so a change that moves every
+  net (a payload) is found from the whole arm at once. A plant change then
   costs one small filter step per sample: the nets already know the family of
   plants they were trained across and only have to find where in it they are.
 
@@ -205,6 +209,7 @@ class OnlineLearner:
         self._cols_out = np.arange(P - n_last, P)
         self._cols_bias = np.arange(P - p.biases[-1].shape[1], P)
         self._Ps: dict[str, np.ndarray] = {}  # covariance of each recursive rule
+        self._s = np.zeros(p.n_context)  # the shared context ([online] context_shared)
         if cfg.method == "context" and not p.n_context:
             raise NmpcError(
                 "[online] method = 'context' needs a context model ([model] context > 0); "
@@ -224,6 +229,7 @@ class OnlineLearner:
 
     def reset(self) -> None:
         """Back to the offline weights with an empty window."""
+        self._s = np.zeros(self._p0.n_context)
         self._p = self._p0
         self.predictor.set_params(self._p0)
         self._n = self._pos = 0
@@ -243,6 +249,9 @@ class OnlineLearner:
         }
         for st in self._stages() if stage is None else (stage,):
             m = sizes[st]
+            if st == "context" and self.cfg.context_shared:
+                self._Ps[st] = self._stage_p0(st) * np.eye(m)[None]  # one filter for all nets
+                continue
             P0 = np.broadcast_to(self._stage_p0(st) * np.eye(m), (N_JOINTS, m, m))
             if st not in self._Ps or nets is None:
                 self._Ps[st] = P0.copy()
@@ -450,6 +459,32 @@ class OnlineLearner:
             z = np.clip(z_new, -cfg.context_bound, cfg.context_bound)
         return z, P
 
+    def _shared_context_stage(
+        self, p: NetParams, x: np.ndarray, t: np.ndarray
+    ) -> tuple[NetParams, np.ndarray]:
+        """The context step with one context ``s`` shared by the four nets
+        (``z_i = context_map[i] s``), observed through all their outputs at once."""
+        cfg = self.cfg
+        A = p.context_map
+        assert A is not None
+        P_old = self._Ps["context"]
+        y, H = p.context_jacobian(x[:, None])
+        Hs = np.einsum("iok,ikl->iol", H[:, 0], A).reshape(1, -1, A.shape[2])
+        e = (t - y[:, 0]).reshape(1, -1)
+        s_new, P = ekf_step(self._s[None], P_old, Hs, e, cfg.measurement_noise, cfg.process_noise)
+        tr_max = cfg.covariance_init * A.shape[2]
+        if not (
+            np.isfinite(s_new).all() and np.isfinite(P).all() and (np.diagonal(P[0]) > 0).all()
+        ):
+            self._reset_cov(stage="context")
+            return p, np.zeros(N_JOINTS, dtype=bool)
+        tr = float(np.trace(P[0]))
+        if tr > tr_max:
+            P *= tr_max / tr
+        self._Ps["context"] = 0.5 * (P + P.transpose(0, 2, 1))
+        self._s = np.clip(s_new[0], -cfg.context_bound, cfg.context_bound)
+        return p.with_context(np.einsum("ikl,l->ik", A, self._s)), np.ones(N_JOINTS, dtype=bool)
+
     def _stage(
         self, stage: str, p_old: NetParams, x: np.ndarray, t: np.ndarray
     ) -> tuple[NetParams, np.ndarray]:
@@ -457,6 +492,8 @@ class OnlineLearner:
         rule's covariance; returns the new weights and which nets took the step."""
         cfg = self.cfg
         P_old = self._Ps[stage]
+        if stage == "context" and cfg.context_shared:
+            return self._shared_context_stage(p_old, x, t)
         if stage == "rls":
             h = p_old.features(x[:, None])[:, 0]  # (4, H)
             phi = np.concatenate([h, np.ones((N_JOINTS, 1)), x], axis=1)

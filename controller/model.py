@@ -169,6 +169,11 @@ class NeuralModel(nn.Module):
                 "context_weights",
                 torch.zeros((N_JOINTS, cfg.hidden[0], cfg.context), dtype=torch.float64),
             )
+            k = cfg.context
+            self.register_buffer(
+                "context_map",
+                torch.as_tensor(np.broadcast_to(np.eye(k), (N_JOINTS, k, k)).copy()),
+            )
 
     # -- torch forward (physical units) ---------------------------------------
     def inputs(self, q: torch.Tensor, dq: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
@@ -264,6 +269,7 @@ class NeuralModel(nn.Module):
             context_weights=(
                 self.context_weights.numpy().copy() if self.cfg.context else None
             ),
+            context_map=self.context_map.numpy().copy() if self.cfg.context else None,
             context=np.zeros((N_JOINTS, self.cfg.context)) if self.cfg.context else None,
         )
 
@@ -290,6 +296,8 @@ class NeuralModel(nn.Module):
             p = p.with_context(np.zeros((N_JOINTS, p.n_context)))
             with torch.no_grad():
                 self.context_weights.copy_(torch.as_tensor(p.context_weights))
+                if p.context_map is not None:
+                    self.context_map.copy_(torch.as_tensor(p.context_map))
         if p.layout != self.cfg.inputs:
             raise ModelError(
                 f"parameter set has inputs {p.layout!r}, the model {self.cfg.inputs!r}"

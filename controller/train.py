@@ -499,11 +499,17 @@ def _fit_lm_context(
     b1 = pa.biases[0] + np.einsum("ihk,ik->ih", U, m)
     U_w = U @ L
     z_w = np.linalg.solve(L[:, None], (z - m[:, None, :])[..., None])[..., 0]
+    # the shared context: principal axes (through the reference, z = 0) of the episodes'
+    # contexts of all four nets, scaled so that the shared context has unit spread
+    Z = z_w.transpose(1, 0, 2).reshape(E, N_JOINTS * k)
+    _, sv, Vt = np.linalg.svd(Z, full_matrices=False)
+    A = (Vt[:k].T * (sv[:k] / np.sqrt(E))).reshape(N_JOINTS, k, k)
     out = replace(
         p,
         weights=(pa.weights[0][:, :, :n_in].copy(), *pa.weights[1:]),
         biases=(b1, *pa.biases[1:]),
         context_weights=U_w,
+        context_map=A,
         context=np.zeros((N_JOINTS, k)),
     )
     model.load_params(out)
@@ -516,6 +522,7 @@ def _fit_lm_context(
             "episodes": eps_tr.tolist(),
             "z": z_w.transpose(1, 0, 2).tolist(),  # (E, 4, k), whitened
             "reference_episodes": n_ref,
+            "shared_axes_explained": float((sv[:k] ** 2).sum() / (sv**2).sum()),
         },
     )
     return hist

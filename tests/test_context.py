@@ -225,6 +225,9 @@ def test_training_learns_the_family_of_plants(rng: np.random.Generator, tmp_path
     out = save_model(model, tmp_path / "m")
     back = load_model(out, wf).params()
     np.testing.assert_array_equal(back.context_weights, m.context_weights)
+    np.testing.assert_array_equal(back.context_map, m.context_map)
+    # one plant parameter: the four nets' contexts lie on one axis
+    assert hist["context"]["shared_axes_explained"] > 0.97
     np.testing.assert_array_equal(back.biases[0], m.biases[0])
 
 
@@ -298,3 +301,39 @@ def test_residual_rule_follows_a_change_outside_the_family(rng: np.random.Genera
             lr.update(q[k], dq[k], V[k], qn[0], dqn[0])
         errs[residual] = float(np.sqrt((e[120:] ** 2).mean()))
     assert errs[True] < 0.5 * errs[False], errs
+
+
+def test_shared_filter_finds_the_new_plant_from_all_nets(rng: np.random.Generator) -> None:
+    """Contexts z_i = M_i s with one s for the four nets: the shared filter follows a jump
+    of s within ten samples and recovers s itself."""
+    p, _ = _teacher(rng)
+    M = np.array([1.5, -0.7, 1.1, -1.3]).reshape(4, 1, 1)
+    p = replace(p, context_map=M)
+    lr = OnlineLearner(
+        p,
+        OnlineConfig(
+            method="context",
+            context_shared=True,
+            process_noise=1e-4,
+            measurement_noise=1e-3,
+            window=20,
+        ),
+    )
+    n, k0, s_b = 100, 50, 1.4
+    q, dq, V = _samples(rng, n)
+    err, stale = np.zeros(n), np.zeros(n)
+    for k in range(n):
+        s = 0.0 if k < k0 else s_b
+        truth = p.with_context(M[:, :, 0] * s)
+        qn, dqn = truth.predict(q[k], dq[k], V[k])
+        pred, _ = lr.predictor.step(q[k], dq[k], V[k])
+        err[k] = np.abs(pred - qn).max()
+        stale[k] = np.abs(p.predict(q[k], dq[k], V[k])[0] - qn).max()
+        lr.update(q[k], dq[k], V[k], qn[0], dqn[0])
+    rms_stale = float(np.sqrt((stale[k0:] ** 2).mean()))
+    assert err[k0] > 0.5 * stale[k0] > 0
+    assert err[k0 + 10 :].max() < 0.05 * rms_stale, (err[k0 + 10 :].max(), rms_stale)
+    assert abs(lr._s[0] - s_b) < 0.02
+    np.testing.assert_allclose(lr.params.context, M[:, :, 0] * lr._s[0], atol=1e-12)
+    lr.reset()
+    assert lr._s[0] == 0.0 and lr._P.shape == (1, 1, 1)

@@ -329,6 +329,11 @@ class OnlineConfig(_Section):
         le=1e3,
         description="bound on |z| of 'context' (training spread 1; 20 kg from 0 kg ~ 3.5) [-]",
     )
+    context_shared: bool = Field(
+        False,
+        description="one 'context' shared by the four nets along the training plants' main "
+        "axes (ours)",
+    )
     context_residual: bool = Field(
         False,
         description="with 'context', also an 'rls' step on the output layer after the context "
