@@ -66,8 +66,10 @@ def test_documented_defaults_match_collect_section():
         row = re.search(rf"^\|\s*`{name}`\s*\|\s*([^|]+)\|", body, flags=re.MULTILINE)
         assert row, name
         cell = row.group(1).strip().lower()
-        want = field.default
-        if isinstance(want, bool):
+        want = field.default_factory() if field.default_factory is not None else field.default
+        if isinstance(want, dict):
+            assert cell == "{}" and not want, name
+        elif isinstance(want, bool):
             assert cell == str(want).lower(), name
         elif isinstance(want, tuple):
             assert [float(x) for x in cell.strip("[]").split(",")] == list(want), name
