@@ -266,9 +266,7 @@ class NeuralModel(nn.Module):
             increment=self.cfg.increment_target,
             predict_velocity=self.cfg.predict_velocity,
             layout=self.cfg.inputs,
-            context_weights=(
-                self.context_weights.numpy().copy() if self.cfg.context else None
-            ),
+            context_weights=(self.context_weights.numpy().copy() if self.cfg.context else None),
             context_map=self.context_map.numpy().copy() if self.cfg.context else None,
             context=np.zeros((N_JOINTS, self.cfg.context)) if self.cfg.context else None,
         )

@@ -312,7 +312,9 @@ class OnlineConfig(_Section):
         1.0, gt=0.0, description="initial (and reset) covariance of 'rls'/'ekf'/'context' [-]"
     )
     process_noise: float = Field(
-        1e-4, ge=0.0, description="process noise Q per weight of 'ekf'/'context' (its forgetting) [-]"
+        1e-4,
+        ge=0.0,
+        description="process noise Q per weight of 'ekf'/'context' (its forgetting) [-]",
     )
     measurement_noise: float = Field(
         1e-2, gt=0.0, description="measurement noise variance R of 'ekf'/'context' (normalised) [-]"
