@@ -505,9 +505,10 @@ class OnlineLearner:
             ok = np.isfinite(theta).all(axis=(1, 2))
         else:
             if stage == "context":
-                theta0 = p_old.context
-                assert theta0 is not None
-                theta, P = self._context_step(p_old, theta0, P_old, x, t)
+                z_now = p_old.context
+                assert z_now is not None
+                theta0 = z_now
+                theta, P = self._context_step(p_old, z_now, P_old, x, t)
             else:
                 y, H = p_old.jacobian(x[:, None])
                 theta0 = p_old.flat()

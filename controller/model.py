@@ -121,6 +121,8 @@ class NeuralModel(nn.Module):
     x_std: torch.Tensor
     y_mean: torch.Tensor
     y_std: torch.Tensor
+    context_weights: torch.Tensor  # only with cfg.context
+    context_map: torch.Tensor
     nets: nn.ModuleList
 
     def __init__(

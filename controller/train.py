@@ -368,10 +368,10 @@ def fit_context(
     cur = sse(z)
     for _ in range(steps):
         y, _, Jz = _ctx_jac(pa, _with_z(x, z, inv), n_in)
-        A = np.zeros((N_JOINTS, E, k, k))
-        g = np.zeros((N_JOINTS, E, k))
-        np.add.at(A, (slice(None), inv), np.einsum("inok,inol->inkl", Jz, Jz))
-        np.add.at(g, (slice(None), inv), np.einsum("inok,ino->ink", Jz, y - t))
+        # per-episode sums: one indicator product (E, N) instead of a scatter
+        onehot = (inv[None, :] == np.arange(E)[:, None]).astype(np.float64)
+        A = np.einsum("en,inkl->iekl", onehot, np.einsum("inok,inol->inkl", Jz, Jz))
+        g = np.einsum("en,ink->iek", onehot, np.einsum("inok,ino->ink", Jz, y - t))
         step = -np.linalg.solve(A + prior * np.eye(k), g[..., None])[..., 0]
         for _ in range(5):
             zc = z + step

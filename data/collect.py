@@ -246,7 +246,12 @@ def _episode(
     params["payload_mass"] = payload
     # the factors come from a child of the episode's seed, so the excitation stream (and
     # every dataset without `vary`) is the same as without them
-    vrng = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0]) if cfg.vary else rng
+    seq = rng.bit_generator.seed_seq
+    vrng = (
+        np.random.default_rng(seq.spawn(1)[0])
+        if cfg.vary and isinstance(seq, np.random.SeedSequence)
+        else rng
+    )
     for key, (lo, hi) in () if as_built else cfg.vary.items():
         factor = float(np.exp(vrng.uniform(np.log(lo), np.log(hi))))
         for name in key.split("+"):
