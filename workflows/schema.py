@@ -73,6 +73,7 @@ MAX_STEPS = 100_000
 """Largest number of control steps of one scenario (duration_s / Ts)."""
 MAX_SUBSTEPS = 10_000
 """Largest number of logged plant samples per control step (Ts x log_rate_hz)."""
+MAX_CONTEXT = 8
 MAX_HIDDEN_WIDTH = 1024
 MAX_HIDDEN_LAYERS = 8
 _DEG = {"ge": -360.0, "le": 360.0}
@@ -185,6 +186,40 @@ class CollectConfig(_Section):
     )
     random_payload: bool = Field(False, description="draw a payload per episode")
     payload_max_kg: float = Field(20.0, ge=0.0, le=100.0, description="max random payload [kg]")
+    nominal_episodes: int = Field(
+        0,
+        ge=0,
+        le=100_000,
+        description="the first episodes use the plant as configured, without random payload or "
+        "vary (a context model's reference plant) [-]",
+    )
+    vary: dict[str, tuple[float, float]] = Field(
+        default_factory=dict,
+        description=(
+            "plant parameters scaled per episode by a factor drawn log-uniformly in "
+            "[low, high] (ours), e.g. { Dv = [1, 3], 'KT+KE' = [0.6, 1] }: names joined "
+            "by '+' share one factor"
+        ),
+    )
+
+    @field_validator("vary")
+    @classmethod
+    def _vary(cls, v: dict[str, tuple[float, float]]) -> dict[str, tuple[float, float]]:
+        fixed = {"solver_step", "payload_mass", "V_max"}
+        seen: set[str] = set()
+        for key, (lo, hi) in v.items():
+            for name in key.split("+"):
+                if name not in PlantConfig.model_fields or name in fixed:
+                    raise ValueError(
+                        f"vary: {name!r} is not a plant parameter that can vary "
+                        f"(payload: random_payload; fixed: {', '.join(sorted(fixed))})"
+                    )
+                if name in seen:
+                    raise ValueError(f"vary: {name!r} appears twice")
+                seen.add(name)
+            if not (0.0 < lo <= hi <= 100.0):
+                raise ValueError(f"vary.{key}: need 0 < low <= high <= 100, got [{lo}, {hi}]")
+        return v
 
     @model_validator(mode="after")
     def _box(self) -> CollectConfig:
@@ -214,6 +249,15 @@ class ModelConfig(_Section):
     )
     predict_velocity: bool = Field(False, description="nets also predict dq(k+1)")
     increment_target: bool = Field(True, description="train on q(k+1) - q(k)")
+    context: int = Field(
+        0,
+        ge=0,
+        le=MAX_CONTEXT,
+        description=(
+            "latent context inputs per net, learned per training episode (ours; needs data "
+            "across plant variations and optimizer 'lm'; 0: none)"
+        ),
+    )
 
     @field_validator("hidden")
     @classmethod
@@ -256,22 +300,50 @@ class OnlineConfig(_Section):
         0, ge=0, le=100_000, description="offline samples mixed into each update [-]"
     )
     guard: bool = Field(True, description="reject an update that worsens the window loss")
-    method: Literal["gd", "lm", "rls", "ekf"] = Field(
+    method: Literal["gd", "lm", "rls", "ekf", "context"] = Field(
         "gd",
         description="gradient descent, damped Gauss-Newton steps, recursive least squares on "
-        "the output layer, or a decoupled extended Kalman filter over all weights",
+        "the output layer, a decoupled extended Kalman filter over all weights, or a Kalman "
+        "filter over the latent context of a context model ([model] context)",
     )
     forgetting: float = Field(
         0.99, gt=0.0, le=1.0, description="forgetting factor lambda of 'rls' [-]"
     )
     covariance_init: float = Field(
-        1.0, gt=0.0, description="initial (and reset) parameter covariance of 'rls'/'ekf' [-]"
+        1.0, gt=0.0, description="initial (and reset) covariance of 'rls'/'ekf'/'context' [-]"
     )
     process_noise: float = Field(
-        1e-4, ge=0.0, description="process noise Q per weight of 'ekf' (its forgetting) [-]"
+        1e-4,
+        ge=0.0,
+        description="process noise Q per weight of 'ekf'/'context' (its forgetting) [-]",
     )
     measurement_noise: float = Field(
-        1e-2, gt=0.0, description="measurement noise variance R of 'ekf' (normalised) [-]"
+        1e-2, gt=0.0, description="measurement noise variance R of 'ekf'/'context' (normalised) [-]"
+    )
+    context_iterations: int = Field(
+        1,
+        ge=1,
+        le=50,
+        description="relinearisations of each 'context' step (iterated EKF; 1: plain EKF) [-]",
+    )
+    context_bound: float = Field(
+        4.0,
+        gt=0.0,
+        le=1e3,
+        description="bound on |z| of 'context' (training spread 1; 20 kg from 0 kg ~ 3.5) [-]",
+    )
+    context_shared: bool = Field(
+        False,
+        description="one 'context' shared by the four nets along the training plants' main "
+        "axes (ours)",
+    )
+    context_residual: bool = Field(
+        False,
+        description="with 'context', also an 'rls' step on the output layer after the context "
+        "step (for what the family of training plants does not describe) (ours)",
+    )
+    residual_covariance_init: float = Field(
+        0.05, gt=0.0, description="initial (and reset) covariance of that 'rls' step [-]"
     )
     damping: float = Field(
         1e-2, gt=0.0, le=1e10, description="Gauss-Newton damping per sample ('lm') [-]"
@@ -596,6 +668,13 @@ class Workflow(_Section):
             )
         if self.plant.solver_step > self.Ts:
             raise ValueError("plant.solver_step must not exceed Ts")
+        if self.model.context and self.train.optimizer != "lm":
+            raise ValueError(
+                f"model.context = {self.model.context} needs train.optimizer = 'lm' "
+                f"(got {self.train.optimizer!r})"
+            )
+        if self.online.method == "context" and not self.model.context:
+            raise ValueError("online.method = 'context' needs a context model (model.context > 0)")
         sub = self.Ts * self.simulate.log_rate_hz
         if sub > MAX_SUBSTEPS:
             raise ValueError(
