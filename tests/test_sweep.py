@@ -200,3 +200,23 @@ def test_report_on_a_sweep_directory(tmp_path) -> None:
     assert (tmp_path / "s" / "report" / "box_controller_min_clearance.png").is_file()
     r = CliRunner().invoke(app, ["report", str(tmp_path / "s")])
     assert r.exit_code == 2 and "--force" in r.stderr
+
+
+def test_layouts_made_once_by_the_driver_and_a_missing_one_is_a_row(tmp_path) -> None:
+    """Random layouts are made before the jobs, once per seed: two controllers on one
+    layout share it, and a seed with no feasible layout under the rules gives failed rows
+    with the reason (no job searches for it again)."""
+    fast = {"n_spheres": 0, "max_tries": 3}
+    sw = _sweep(axes={"controller": ["jacobian", "qpik"]}, layouts={"n": 1, "rules": fast})
+    res = run_sweep(sw, tmp_path / "ok", workers=1)
+    assert res.failed == 0 and sum(p.startswith("layout:") for p in res.prepared) == 1
+    df = read_results(tmp_path / "ok")
+    assert df["axis.layout"].nunique() == 1 and (df["status"] == "ok").all()
+    assert len(list((tmp_path / "ok" / "layouts").glob("*.json"))) == 1
+    # impossible rules: the path must stay farther out than the arm reaches
+    bad = fast | {"min_radius_from_base": 1.5, "max_tries": 1}
+    sw = _sweep(axes={"controller": ["jacobian", "qpik"]}, layouts={"n": 1, "rules": bad})
+    res = run_sweep(sw, tmp_path / "bad", workers=1)
+    df = read_results(tmp_path / "bad")
+    assert res.failed == 2 and (df["status"] == "failed").all()
+    assert df["error"].str.contains("layout").all(), df["error"].tolist()

@@ -415,12 +415,11 @@ def job_workflow(spec: dict[str, Any], out_dir: Path | None = None) -> Any:
     if spec.get("layout_seed") is None:
         return wf
     rules = LayoutRules(**spec["layout_rules"])
-    key = section_hash("layout", spec["layout_seed"], rules.model_dump(), wf.plant, wf.controller)[
-        :16
-    ]
-    cache = None if out_dir is None else Path(out_dir) / "layouts" / f"{key}.json"
+    cache = None if out_dir is None else _layout_cache(spec, Path(out_dir))
     if cache is not None and cache.is_file():
         lay = json.loads(cache.read_text())
+        if "error" in lay:  # made once by the driver: no feasible layout for this seed
+            raise NmpcError(lay["error"])
     else:
         got = random_layout(int(spec["layout_seed"]), rules, wf)
         lay = {
@@ -657,6 +656,64 @@ def _prepare_models(jobs: list[Job], out: Path, fmu_sha: str, log: Callable[[str
     return made
 
 
+def _make_layout(spec: dict[str, Any], out: str) -> str | None:
+    """Make (and cache) one job's layout; the error text when there is none (cached too)."""
+    try:
+        job_workflow(spec, Path(out))
+        return None
+    except NmpcError as err:
+        rules = spec["layout_rules"]
+        key_path = _layout_cache(spec, Path(out))  # job_workflow's key: the refusal is read there
+        ensure_dir(key_path.parent)
+        with atomic_path(key_path, force=True) as tmp:
+            tmp.write_text(
+                json.dumps({"seed": spec["layout_seed"], "rules": rules, "error": str(err)})
+            )
+        return str(err)
+
+
+def _layout_cache(spec: dict[str, Any], out_dir: Path) -> Path:
+    """Where :func:`job_workflow` caches the layout of ``spec``."""
+    from nmpc.controller.layout import LayoutRules
+    from nmpc.workflows.schema import parse_workflow
+
+    wf = parse_workflow(spec["workflow"], source=f"job {spec['job_id']}")
+    rules = LayoutRules(**spec["layout_rules"])
+    key = section_hash("layout", spec["layout_seed"], rules.model_dump(), wf.plant, wf.controller)
+    return out_dir / "layouts" / f"{key[:16]}.json"
+
+
+def _prepare_layouts(
+    jobs: list[Job], out: Path, workers: int, log: Callable[[str], None]
+) -> list[str]:
+    """Make every distinct random layout once, before the jobs, in parallel (a layout
+    search takes minutes; jobs that share a layout then only read it)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    todo: dict[Path, dict[str, Any]] = {}
+    for j in jobs:
+        spec = j.spec()
+        if spec.get("layout_seed") is None:
+            continue
+        path = _layout_cache(spec, out)
+        if not path.is_file():
+            todo.setdefault(path, spec)
+    if not todo:
+        return []
+    log(f"layouts: making {len(todo)}")
+    specs = list(todo.values())
+    if workers <= 1 or len(specs) == 1:
+        errs = [_make_layout(s, str(out)) for s in specs]
+    else:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            errs = list(pool.map(_make_layout, specs, [str(out)] * len(specs)))
+    for s, e in zip(specs, errs, strict=True):
+        if e is not None:
+            log(f"layout seed {s['layout_seed']}: {e}")
+    return [f"layout:{s['layout_seed']}" for s in specs]
+
+
 def _local_executor(
     specs: list[dict], out: str, workers: int
 ) -> Iterator[tuple[dict[str, Any], dict[str, Any]]]:
@@ -809,6 +866,7 @@ def run_sweep(
     res = SweepResult(out_dir, results, len(jobs), skipped=len(jobs) - len(todo), workers=workers)
     res.executor = f"ray:{ray_address or 'local'}" if use_ray else "local"
     res.prepared = _prepare_models(todo, out_dir, fmu_sha, say)
+    res.prepared += _prepare_layouts(todo, out_dir, 1 if use_ray else workers, say)
     table.write()
     specs = [j.spec() for j in todo]
     failed = sum(1 for r in rows.values() if r.get("status") != "ok")
