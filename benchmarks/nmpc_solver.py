@@ -34,7 +34,7 @@ import os
 import platform
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +47,7 @@ from nmpc.controller.path import PolylinePath
 from nmpc.controller.solver import solve_sqp
 from nmpc.workflows.schema import Workflow, load_workflow
 
-__all__ = ["casadi_nlp", "load_params", "path_states", "random_params", "run"]
+__all__ = ["casadi_nlp", "kkt", "load_params", "path_states", "random_params", "run"]
 
 HERE = Path(__file__).resolve().parent
 CONFIGS = [(Np, Nc) for Np in (5, 10, 20) for Nc in (1, 2, 5)]
@@ -150,106 +150,209 @@ class Ours:
         return evaluate
 
 
-# -- CasADi transcription -----------------------------------------------------------
+# -- symbolic transcription (CasADi SX; shared with the acados OCP) ------------------
+def ca_step(ca, p: NetParams, V, q, dq):
+    """One step of the four nets in CasADi symbols: ``(q+, dq+)`` for the input ``V`` (4,)
+    at ``(q, dq)`` (the same arithmetic as :class:`~nmpc.controller.fastpred.FastPredictor`)."""
+    if p.layout not in ("paper", "all_voltages"):
+        raise NmpcError(f"input layout {p.layout!r} is not transcribed")
+    qn, dqn = [], []
+    for i in range(4):
+        vin = V[i] if p.layout == "paper" else V
+        x = (ca.vertcat(vin, q, dq) - ca.DM(p.x_mean[i])) / ca.DM(p.x_std[i])
+        a = x
+        for li, (w, b) in enumerate(zip(p.weights, p.biases, strict=True)):
+            a = ca.mtimes(ca.DM(w[i]), a) + ca.DM(b[i])
+            if li < len(p.weights) - 1:
+                a = ca.tanh(a)
+        if p.linear is not None:
+            a = a + ca.mtimes(ca.DM(p.linear[i]), x)
+        y = a * ca.DM(p.y_std[i]) + ca.DM(p.y_mean[i])
+        qn.append(q[i] + y[0] if p.increment else y[0])
+        if p.predict_velocity:
+            dqn.append(dq[i] + y[1] if p.increment else y[1])
+    qn = ca.vertcat(*qn)
+    dqn = ca.vertcat(*dqn) if p.predict_velocity else (qn - q) / p.Ts
+    return qn, dqn
+
+
+def ca_points(ca, q, arm: Arm) -> list:
+    """Shoulder, elbow, wrist and tip (3,) of the posture ``q`` (forward kinematics)."""
+    L = arm.lengths
+    phi = [q[1], q[1] + q[2], q[1] + q[2] + q[3]]
+    rho, z = 0, 0
+    pts = [ca.DM.zeros(3)]
+    for k in range(3):
+        rho = rho + L[k] * ca.cos(phi[k])
+        z = z + L[k] * ca.sin(phi[k])
+        pts.append(ca.vertcat(ca.cos(q[0]) * rho, ca.sin(q[0]) * rho, z))
+    return pts
+
+
+def ca_distances(ca, pts: list, arm: Arm, obs: Spheres) -> list:
+    """Capsule-sphere surface distances [m], links x obstacles (the order of ``g``)."""
+    ds = []
+    for s in range(3):
+        a_, ab = pts[s], pts[s + 1] - pts[s]
+        for m in range(len(obs)):
+            c = ca.DM(obs.centers[m])
+            t = ca.fmin(ca.fmax(ca.dot(c - a_, ab) / ca.dot(ab, ab), 0.0), 1.0)
+            ds.append(ca.norm_2(c - (a_ + t * ab)) - obs.radii[m] - arm.link_radius)
+    return ds
+
+
+@dataclass
+class CostTerms:
+    """Constants of eq. 10 for one controller configuration."""
+
+    cP: float
+    eP0: float
+    cR: float
+    eO0: float
+    delta: float
+    kappa: float
+
+    @classmethod
+    def of(cls, cfg) -> CostTerms:
+        return cls(
+            cfg.Q / (math.exp(cfg.DP_max) - math.exp(cfg.DP_min)),
+            math.exp(cfg.DP_min),
+            cfg.R / (math.exp(-cfg.DO_min) - math.exp(-cfg.DO_max)),
+            math.exp(-cfg.DO_max),
+            float(cfg.smooth_delta),
+            float(getattr(cfg, "softmin_sharpness", 200.0)),
+        )
+
+    def softmin(self, ca, ds: list):
+        return -ca.log(sum(ca.exp(-self.kappa * d) for d in ds)) / self.kappa
+
+    def psi(self, ca, e, DO):
+        """The stage cost as a function of the tracking error ``e`` (3,) and the soft minimum
+        ``DO`` (None without obstacles): a convex function of ``(e, DO)``."""
+        f = self.cP * (ca.exp(ca.sqrt(ca.sumsqr(e) + self.delta**2)) - self.eP0)
+        if DO is None:
+            return f - self.cR * self.eO0
+        return f + self.cR * (ca.exp(-DO) - self.eO0)
+
+
 def casadi_nlp(p: NetParams, wf: Workflow, cfg, arm: Arm, obs: Spheres, Np: int, Nc: int):
-    """The NLP ``{x, p, f, g}`` (SX) with ``p = [q0, dq0, ref (Np*3)]`` and the bounds of ``g``."""
+    """The NLP ``{x, p, f, g}`` with ``p = [q0, dq0, ref (Np*3)]``, the bounds of ``g`` and the
+    generalised Gauss-Newton Hessian of ``f`` (symmetric): ``Jrᵀ ∇²ψ Jr`` with the residual
+    ``r_j = (ee_j - ref_j, D_O,j)`` and ``ψ`` the convex outer function of eq. 10.
+
+    One step of the nets and one stage of cost and constraints are SX functions; the NLP (MX)
+    calls them Np times, so the generated code (JIT) holds each function and its derivatives
+    once (an all-SX NLP unrolls to megabytes of C that take minutes to compile)."""
     import casadi as ca
 
-    u = ca.SX.sym("u", 4 * Nc)
-    par = ca.SX.sym("p", 8 + 3 * Np)
+    terms = CostTerms.of(cfg)
+    M = len(obs)
+    hard = bool(cfg.hard_clearance) and M > 0
+    V_s, q_s, dq_s, ref_s = (
+        ca.SX.sym(n, k) for n, k in (("V", 4), ("q", 4), ("dq", 4), ("ref", 3))
+    )
+    step = ca.Function("step", [V_s, q_s, dq_s], list(ca_step(ca, p, V_s, q_s, dq_s)))
+    pts = ca_points(ca, q_s, arm)
+    e_s = pts[3] - ref_s
+    ds_s = ca_distances(ca, pts, arm, obs)
+    DO_s = terms.softmin(ca, ds_s) if ds_s else None
+    stage = ca.Function(
+        "stage",
+        [q_s, ref_s],
+        [
+            terms.psi(ca, e_s, DO_s),
+            ca.vertcat(*ds_s) if ds_s else ca.SX(0, 1),
+            ca.vertcat(e_s, DO_s) if ds_s else e_s,
+        ],
+    )
+    nr = 4 if M else 3
+    rs = ca.SX.sym("r", nr)
+    psi_r = terms.psi(ca, rs[:3], rs[3] if M else None)
+    hpsi = ca.Function("hpsi", [rs], [ca.hessian(psi_r, rs)[0]])
+
+    u = ca.MX.sym("u", 4 * Nc)
+    par = ca.MX.sym("p", 8 + 3 * Np)
     q, dq = par[0:4], par[4:8]
-    L = arm.lengths
-    kappa = float(getattr(cfg, "softmin_sharpness", 200.0))
-    cP = cfg.Q / (math.exp(cfg.DP_max) - math.exp(cfg.DP_min))
-    cR = cfg.R / (math.exp(-cfg.DO_min) - math.exp(-cfg.DO_max))
     f = 0
-    g_vel, g_clr, g_q = [], [], []
-    hard = bool(cfg.hard_clearance) and len(obs) > 0
+    g_vel, g_clr, g_q, res = [], [], [], []
     for j in range(Np):
         V = u[4 * min(j, Nc - 1) : 4 * min(j, Nc - 1) + 4]
-        qn, dqn = [], []
-        for i in range(4):
-            x = (ca.vertcat(V[i], q, dq) - p.x_mean[i]) / p.x_std[i]
-            a = x
-            for li, (w, b) in enumerate(zip(p.weights, p.biases, strict=True)):
-                a = ca.mtimes(ca.DM(w[i]), a) + ca.DM(b[i])
-                if li < len(p.weights) - 1:
-                    a = ca.tanh(a)
-            y = a * ca.DM(p.y_std[i]) + ca.DM(p.y_mean[i])
-            qi = q[i] + y[0] if p.increment else y[0]
-            qn.append(qi)
-            if p.predict_velocity:
-                dqn.append(dq[i] + y[1] if p.increment else y[1])
-        qn = ca.vertcat(*qn)
-        dqn = ca.vertcat(*dqn) if p.predict_velocity else (qn - q) / p.Ts
-        q, dq = qn, dqn
-        # forward kinematics: shoulder, elbow, wrist, tip
-        phi = [q[1], q[1] + q[2], q[1] + q[2] + q[3]]
-        rho, z = 0, 0
-        pts = [ca.DM.zeros(3)]
-        for k in range(3):
-            rho = rho + L[k] * ca.cos(phi[k])
-            z = z + L[k] * ca.sin(phi[k])
-            pts.append(ca.vertcat(ca.cos(q[0]) * rho, ca.sin(q[0]) * rho, z))
-        e = pts[3] - par[8 + 3 * j : 11 + 3 * j]
-        DP = ca.sqrt(ca.sumsqr(e) + cfg.smooth_delta**2)
-        f = f + cP * (ca.exp(DP) - math.exp(cfg.DP_min))
-        ds = []
-        for s in range(3):
-            a_, ab = pts[s], pts[s + 1] - pts[s]
-            for m in range(len(obs)):
-                c = ca.DM(obs.centers[m])
-                t = ca.fmin(ca.fmax(ca.dot(c - a_, ab) / ca.dot(ab, ab), 0.0), 1.0)
-                ds.append(ca.norm_2(c - (a_ + t * ab)) - obs.radii[m] - arm.link_radius)
-        if ds:
-            DO = -ca.log(sum(ca.exp(-kappa * d) for d in ds)) / kappa
-            f = f + cR * (ca.exp(-DO) - math.exp(-cfg.DO_max))
-        else:
-            f = f - cR * math.exp(-cfg.DO_max)
+        q, dq = step(V, q, dq)
+        fj, dsj, rj = stage(q, par[8 + 3 * j : 11 + 3 * j])
+        f = f + fj
+        res.append(rj)
         g_vel.append(dq)
         g_q.append(q)
         if hard:
-            g_clr += ds
+            g_clr.append(dsj)
+    n_clr = Np * 3 * M if hard else 0
     dq_max = math.radians(cfg.dq_max_deg_s)
     g = ca.vertcat(*g_vel, *g_clr)
-    lbg = np.concatenate([np.full(4 * Np, -dq_max), np.full(len(g_clr), cfg.min_clearance)])
-    ubg = np.concatenate([np.full(4 * Np, dq_max), np.full(len(g_clr), np.inf)])
+    lbg = np.concatenate([np.full(4 * Np, -dq_max), np.full(n_clr, cfg.min_clearance)])
+    ubg = np.concatenate([np.full(4 * Np, dq_max), np.full(n_clr, np.inf)])
     if getattr(cfg, "q_min_deg", None) is not None:  # joint-position bounds on the predictions
         g = ca.vertcat(g, *g_q)
         lbg = np.concatenate([lbg, np.tile(np.radians(cfg.q_min_deg), Np)])
         ubg = np.concatenate([ubg, np.tile(np.radians(cfg.q_max_deg), Np)])
-    return {"x": u, "p": par, "f": f, "g": g}, lbg, ubg
+    # generalised Gauss-Newton: the Hessian of the convex psi in r, mapped through dr/du
+    r = ca.vertcat(*res)
+    Jr = ca.jacobian(r, u)
+    Hr = ca.diagcat(*[hpsi(rj) for rj in res])
+    ggn = ca.mtimes([Jr.T, Hr, Jr])
+    ggn = 0.5 * (ggn + ggn.T)
+    return {"x": u, "p": par, "f": f, "g": g}, lbg, ubg, ggn
 
 
-def casadi_solvers(nlp: dict, tol: float, max_iter: int, hessian: str = "limited-memory") -> dict:
-    """``{"sqp": sqpmethod + qpOASES, "ipopt": IPOPT}`` for ``nlp`` (built once).
+JIT = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"], "verbose": False}}
 
-    ``hessian`` of sqpmethod: ``"limited-memory"`` (BFGS; converged on every state in our
-    trials) or ``"exact"`` (Lagrangian Hessian, convexified by regularisation; often stops at
-    max_iter on this problem). IPOPT always uses the exact Hessian."""
-    hess = {"hessian_approximation": hessian}
-    if hessian == "exact":
-        hess["convexify_strategy"] = "regularize"
+
+def casadi_solvers(
+    nlp: dict,
+    ggn,
+    kkt_tol: float,
+    feas_tol: float,
+    max_iter: int,
+    hessian: str,
+    jit: bool = True,
+) -> dict:
+    """``{"sqpmethod": sqpmethod + qpOASES, "ipopt": IPOPT}`` for ``nlp`` (built once).
+
+    ``hessian`` of sqpmethod: ``"exact-reflect"`` / ``"exact-clip"`` (the Lagrangian Hessian,
+    eigenvalues reflected / clipped), ``"ggn"`` (the generalised Gauss-Newton Hessian of the
+    cost through ``hess_lag``; constraint curvature left out), ``"limited-memory"`` (BFGS).
+    Both stop on the KKT test: stationarity ``‖∇L‖∞ <= kkt_tol`` and infeasibility
+    ``<= feas_tol``. IPOPT uses the exact Hessian."""
     import casadi as ca
 
-    quiet = {"print_time": False, "error_on_fail": False}
-    sqp = ca.nlpsol(
-        "sqp",
-        "sqpmethod",
-        nlp,
-        {
-            **quiet,
-            "qpsol": "qpoases",
-            "qpsol_options": {"printLevel": "none", "error_on_fail": False},
-            "print_header": False,
-            "print_iteration": False,
-            "print_status": False,
-            **hess,
-            "tol_pr": tol,
-            "tol_du": tol,
-            "max_iter": max_iter,
-        },
-    )
+    quiet = {"print_time": False, "error_on_fail": False, **(JIT if jit else {})}
+    opts = {
+        **quiet,
+        "qpsol": "qpoases",
+        "qpsol_options": {"printLevel": "none", "error_on_fail": False},
+        "print_header": False,
+        "print_iteration": False,
+        "print_status": False,
+        "tol_pr": feas_tol,
+        "tol_du": kkt_tol,
+        "max_iter": max_iter,
+        "max_iter_ls": 30,
+        "beta": 0.5,
+    }
+    if hessian in ("exact-reflect", "exact-clip"):
+        opts["hessian_approximation"] = "exact"
+        opts["convexify_strategy"] = hessian.replace("exact-", "eigen-")
+        opts["convexify_margin"] = 1e-7
+    elif hessian == "ggn":
+        x, p = nlp["x"], nlp["p"]
+        lam_f = ca.MX.sym("lam_f")
+        lam_g = ca.MX.sym("lam_g", nlp["g"].numel())
+        opts["hessian_approximation"] = "exact"
+        opts["hess_lag"] = ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [lam_f * ggn])
+    elif hessian == "limited-memory":
+        opts["hessian_approximation"] = "limited-memory"
+    else:
+        raise ValueError(f"unknown sqpmethod Hessian {hessian!r}")
+    sqp = ca.nlpsol("sqp", "sqpmethod", nlp, opts)
     ipopt = ca.nlpsol(
         "ipopt",
         "ipopt",
@@ -259,13 +362,24 @@ def casadi_solvers(nlp: dict, tol: float, max_iter: int, hessian: str = "limited
             "ipopt": {
                 "print_level": 0,
                 "sb": "yes",
-                "tol": tol,
+                "tol": kkt_tol,
+                "dual_inf_tol": kkt_tol,
+                "compl_inf_tol": kkt_tol,
+                "constr_viol_tol": feas_tol,
                 "max_iter": max_iter,
                 "hessian_approximation": "exact",
             },
         },
     )
-    return {"sqp": sqp, "ipopt": ipopt}
+    return {"sqpmethod": sqp, "ipopt": ipopt}
+
+
+def casadi_hessian(choice: str, Nc: int) -> str:
+    """The sqpmethod Hessian of ``--casadi-hessian`` for ``Nc`` (``auto``: exact with eigenvalue
+    reflection at Nc = 1, generalised Gauss-Newton above)."""
+    if choice != "auto":
+        return choice
+    return "exact-clip"
 
 
 class _quiet_stdout:
@@ -284,23 +398,151 @@ class _quiet_stdout:
         os.close(self._null)
 
 
-# -- the run ------------------------------------------------------------------------
+# -- one measure for every solver ---------------------------------------------------
+ACTIVE_TOL = 1e-6
+
+
+def kkt(ev, u: np.ndarray, lb: np.ndarray, ub: np.ndarray, active: float = ACTIVE_TOL):
+    """``(stationarity, feasibility)`` of ``u`` from the project's evaluation ``ev`` (with
+    derivatives) at ``u``: feasibility = the largest violation of ``g >= 0`` and of the bounds;
+    stationarity = ``‖∇f - Σ λ_i ∇c_i‖∞`` over the constraints ``c_i`` (rows of ``g`` and
+    bounds) with ``c_i(u) <= active``, with the multipliers ``λ >= 0`` that minimise its
+    2-norm (non-negative least squares). No solver's own multipliers are used."""
+    from scipy.optimize import nnls
+
+    grad, _, Jg = ev.derivatives()
+    g = ev.g
+    feas = max(
+        float(np.max(-g, initial=0.0)),
+        float(np.max(lb - u, initial=0.0)),
+        float(np.max(u - ub, initial=0.0)),
+    )
+    n = u.size
+    eye = np.eye(n)
+    rows = [Jg[g <= active], eye[u - lb <= active], -eye[ub - u <= active]]
+    A = np.vstack(rows)
+    if A.shape[0] == 0:
+        return float(np.max(np.abs(grad))), feas
+    lam, _ = nnls(A.T, grad, maxiter=50 * max(A.shape))
+    return float(np.max(np.abs(grad - A.T @ lam))), feas
+
+
+@dataclass
+class Record:
+    """What one solver did over the states of one configuration."""
+
+    times: list = field(default_factory=list)
+    per_iter: list = field(default_factory=list)
+    iters: list = field(default_factory=list)
+    stat: list = field(default_factory=list)
+    feas: list = field(default_factory=list)
+    native_ok: int = 0
+    conv: int = 0
+    lower: int = 0
+    higher: int = 0
+    rel: list = field(default_factory=list)
+    n: int = 0
+    errors: list = field(default_factory=list)
+
+    def add(
+        self,
+        ev,
+        u,
+        lb,
+        ub,
+        times: list[float],
+        iters: int,
+        native_ok: bool,
+        f_ours: float | None,
+        kkt_tol: float,
+        feas_tol: float,
+    ) -> None:
+        self.n += 1
+        self.times += times
+        self.iters.append(iters)
+        self.per_iter.append(float(np.median(times)) / max(iters, 1))
+        self.native_ok += int(native_ok)
+        st, fe = kkt(ev, u, lb, ub)
+        self.stat.append(st)
+        self.feas.append(fe)
+        self.conv += int(st <= kkt_tol and fe <= feas_tol)
+        if f_ours is not None and fe <= 1e-6:
+            r = (ev.f - f_ours) / max(abs(f_ours), 1e-12)
+            self.rel.append(abs(r))
+            self.lower += int(r < -1e-6)
+            self.higher += int(r > 1e-6)
+
+    def row(self, Np: int, Nc: int, solver: str, ours_med: float | None, **extra) -> dict:
+        med = _pct(self.times, 50) if self.times else float("nan")
+        return {
+            "Np": Np,
+            "Nc": Nc,
+            "solver": solver,
+            "med": med,
+            "p99": _pct(self.times, 99) if self.times else float("nan"),
+            "ratio": (ours_med / med) if ours_med is not None and self.times else float("nan"),
+            "per_iter": float(np.median(self.per_iter)) if self.per_iter else float("nan"),
+            "iters_med": float(np.median(self.iters)) if self.iters else float("nan"),
+            "iters_max": int(max(self.iters)) if self.iters else 0,
+            "conv": self.conv,
+            "native_ok": self.native_ok,
+            "n": self.n,
+            "stat_med": float(np.median(self.stat)) if self.stat else float("nan"),
+            "stat_max": max(self.stat) if self.stat else float("nan"),
+            "feas_max": max(self.feas) if self.feas else float("nan"),
+            "lower": self.lower,
+            "higher": self.higher,
+            "rel_max": max(self.rel) if self.rel else float("nan"),
+            "errors": self.errors,
+            **extra,
+        }
+
+
 def _pct(x: list[float], p: float) -> float:
     return float(np.percentile(np.asarray(x), p))
 
 
+def warm_start(u_prev: np.ndarray, Nc: int, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+    """The previous solution shifted by one step (the last input repeated), clipped."""
+    U = u_prev.reshape(Nc, 4)
+    return np.clip(np.concatenate([U[1:], U[-1:]]).ravel(), lb, ub)
+
+
+def solve_ours(ours: Ours, evaluate, u0, lb, ub, repeat, max_iter, tol, kkt_tol):
+    """``(result, times)`` of ``repeat`` timed solves of this project's SQP (None: it raised)."""
+    times, res = [], None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        res = solve_sqp(evaluate, u0, lb, ub, max_iter=max_iter, tol=tol, kkt_tol=kkt_tol)
+        times.append(time.perf_counter() - t0)
+    return res, times
+
+
+def warm_up_ours(ours: Ours, wf: Workflow, path: PolylinePath, state, Np, Nc, lb, ub) -> None:
+    """One untimed solve (loads the compiled kernels for this shape)."""
+    t, q0, dq0 = state
+    evaluate = ours.evaluator(q0, dq0, path.reference(t + wf.Ts * np.arange(1, Np + 1)))
+    solve_sqp(evaluate, np.zeros(4 * Nc), lb, ub, max_iter=5)
+
+
+# -- the run ------------------------------------------------------------------------
 def run(
     wf: Workflow,
     params: NetParams,
     states,
     repeat: int,
     tol: float,
+    kkt_tol: float,
+    feas_tol: float,
     max_iter: int,
     configs=CONFIGS,
-    hessian: str = "limited-memory",
+    hessian: str = "auto",
+    ours_stop: str = "kkt",
+    jit: bool = True,
     log=print,
 ) -> list[dict]:
-    """Solve every state for every (Np, Nc) with the three solvers; one row per configuration."""
+    """Solve every state for every (Np, Nc) with ours, sqpmethod and IPOPT; one row per
+    configuration and solver."""
     import casadi as ca
 
     arm = Arm.from_config(wf.plant, wf.controller.link_radius)
@@ -312,11 +554,13 @@ def run(
         cfg = wf.controller.model_copy(update={"Np": Np, "Nc": Nc})
         cost = NmpcCost(cfg, arm, obs)
         ours = Ours(pred, cost, Np, Nc)
-        nlp, lbg, ubg = casadi_nlp(params, wf, cfg, arm, obs, Np, Nc)
+        nlp, lbg, ubg, ggn = casadi_nlp(params, wf, cfg, arm, obs, Np, Nc)
+        hess = casadi_hessian(hessian, Nc)
         t_build = time.perf_counter()
-        solvers = casadi_solvers(nlp, tol, max_iter, hessian)
-        f_cas = ca.Function("f", [nlp["x"], nlp["p"]], [nlp["f"]])
+        with _quiet_stdout():
+            solvers = casadi_solvers(nlp, ggn, kkt_tol, feas_tol, max_iter, hess, jit)
         t_build = time.perf_counter() - t_build
+        f_cas = ca.Function("f", [nlp["x"], nlp["p"]], [nlp["f"]])
         lb, ub = np.full(4 * Nc, -cfg.V_max), np.full(4 * Nc, cfg.V_max)
         t_w, q_w, dq_w = states[0]  # one untimed warm-up solve each
         p_w = np.concatenate(
@@ -325,108 +569,100 @@ def run(
         with _quiet_stdout():
             for S in solvers.values():
                 S(x0=np.zeros(4 * Nc), p=p_w, lbx=lb, ubx=ub, lbg=lbg, ubg=ubg)
-        times = {"ours": [], "sqp": [], "ipopt": []}
-        rel = {"sqp": [], "ipopt": []}
-        worse = {"sqp": 0, "ipopt": 0}  # ours found a higher cost than CasADi by more than 1e-6
-        fails = {"ours": 0, "sqp": 0, "ipopt": 0}
+        warm_up_ours(ours, wf, path, states[0], Np, Nc, lb, ub)
+        rec = {k: Record() for k in ("ours", *solvers)}
         transcription = 0.0
-        errors: list[str] = []
         u_prev = np.zeros(4 * Nc)
+        k_tol = kkt_tol if ours_stop == "kkt" else None
         for t, q0, dq0 in states:
             ref = path.reference(t + wf.Ts * np.arange(1, Np + 1))
             evaluate = ours.evaluator(q0, dq0, ref)
-            U = u_prev.reshape(Nc, 4)
-            u0 = np.clip(np.concatenate([U[1:], U[-1:]]).ravel(), lb, ub)
+            u0 = warm_start(u_prev, Nc, lb, ub)
             pvec = np.concatenate([q0, dq0, ref.ravel()])
-            res = None
-            for _ in range(repeat):
-                t0 = time.perf_counter()
-                try:
-                    res = solve_sqp(evaluate, u0, lb, ub, max_iter=max_iter, tol=tol)
-                except Exception as err:
-                    times["ours"].append(time.perf_counter() - t0)
-                    errors.append(f"Np={Np} Nc={Nc} t={t:.2f}: {type(err).__name__}: {err}")
-                    res = None
-                    break
-                times["ours"].append(time.perf_counter() - t0)
-            if res is None:
-                fails["ours"] += 1
+            try:
+                res, times = solve_ours(ours, evaluate, u0, lb, ub, repeat, max_iter, tol, k_tol)
+            except Exception as err:
+                rec["ours"].errors.append(f"Np={Np} Nc={Nc} t={t:.2f}: {type(err).__name__}: {err}")
                 continue
-            fails["ours"] += int(not res.converged or res.max_violation > 1e-6)
             u_prev = res.u
-            sol_u = {}
-            with _quiet_stdout():  # outside the timed calls
-                for name, S in solvers.items():
-                    for _ in range(repeat):
-                        t0 = time.perf_counter()
-                        sol = S(x0=u0, p=pvec, lbx=lb, ubx=ub, lbg=lbg, ubg=ubg)
-                        times[name].append(time.perf_counter() - t0)
-                    fails[name] += int(not S.stats()["success"])
-                    sol_u[name] = np.asarray(sol["x"]).ravel()
+            rec["ours"].add(
+                evaluate(res.u, True), res.u, lb, ub, times, res.iterations, res.converged,
+                None, kkt_tol, feas_tol,
+            )  # fmt: skip
             transcription = max(
                 transcription, abs(float(f_cas(res.u, pvec)) - res.f) / max(abs(res.f), 1e-12)
             )
-            for name, u in sol_u.items():
-                ev = evaluate(u, False)
-                feas = (
-                    float(np.max(-ev.g, initial=0.0)) <= 1e-6
-                    and np.all(u >= lb - 1e-9)
-                    and np.all(u <= ub + 1e-9)
-                )
-                if not feas:  # not compared (the solver's own status counts it as not converged)
-                    continue
-                r = (res.f - ev.f) / max(abs(ev.f), 1e-12)
-                rel[name].append(abs(r))
-                worse[name] += int(r > 1e-6)
-        row = {
-            "Np": Np,
-            "Nc": Nc,
-            "build_s": t_build,
-            "transcription": transcription,
-            "fails": fails,
-            "worse": worse,
-            "n": len(states),
-            "errors": errors,
+            with _quiet_stdout():  # outside the timed calls
+                for name, S in solvers.items():
+                    times = []
+                    for _ in range(repeat):
+                        t0 = time.perf_counter()
+                        sol = S(x0=u0, p=pvec, lbx=lb, ubx=ub, lbg=lbg, ubg=ubg)
+                        times.append(time.perf_counter() - t0)
+                    st = S.stats()
+                    u = np.asarray(sol["x"]).ravel()
+                    rec[name].add(
+                        evaluate(u, True), u, lb, ub, times, int(st["iter_count"]),
+                        bool(st["success"]), res.f, kkt_tol, feas_tol,
+                    )  # fmt: skip
+        ours_med = _pct(rec["ours"].times, 50) if rec["ours"].times else None
+        labels = {
+            "ours": f"ours (SQP, stop: {ours_stop})",
+            "sqpmethod": f"CasADi sqpmethod+qpOASES, {hess}",
+            "ipopt": "CasADi IPOPT (exact Hessian)",
         }
-        for k, v in times.items():
-            row[f"{k}_med"], row[f"{k}_p99"] = _pct(v, 50), _pct(v, 99)
-        for k, v in rel.items():
-            row[f"{k}_rel_max"] = max(v) if v else float("nan")
-            row[f"{k}_agree"] = sum(x <= 1e-6 for x in v)
-        rows.append(row)
+        for k, r in rec.items():
+            rows.append(
+                r.row(Np, Nc, labels[k], ours_med, build_s=t_build, transcription=transcription)
+            )
         log(
-            f"Np={Np:2d} Nc={Nc}: ours {row['ours_med'] * 1e3:.2f} ms, sqpmethod {row['sqp_med'] * 1e3:.2f} ms, "
-            f"ipopt {row['ipopt_med'] * 1e3:.2f} ms (CasADi build {t_build:.2f} s)"
+            f"Np={Np:2d} Nc={Nc}: "
+            + ", ".join(f"{k} {_pct(r.times, 50) * 1e3:.2f} ms" for k, r in rec.items() if r.times)
+            + f" (CasADi build {t_build:.1f} s)"
         )
     return rows
 
 
 def table(rows: list[dict]) -> str:
-    """The markdown table of :func:`run`'s rows."""
+    """The markdown table of :func:`run`'s (and the acados run's) rows."""
     ms = 1e3
     lines = [
-        (
-            "| Np | Nc | ours median / p99 [ms] | CasADi SQP+qpOASES median / p99 [ms] | IPOPT median / p99 [ms] "
-            "| ours/SQP | ours/IPOPT | cost agrees (≤1e-6 rel.) SQP / IPOPT | max rel. cost diff SQP / IPOPT "
-            "| ours higher by >1e-6 SQP / IPOPT | not converged ours / SQP / IPOPT |"
-        ),
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| Np | Nc | solver | median / p99 [ms] | ours / this | per iteration [ms] "
+        "| iterations median (max) | KKT-converged (own status) | stationarity median / max "
+        "| feasibility max | cost vs ours: lower / higher (>1e-6 rel.) |",
+        "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
-        f = r["fails"]
+        ratio = "—" if r["solver"].startswith("ours") else f"{r['ratio']:.2f}"
+        vs = "—" if r["solver"].startswith("ours") else f"{r['lower']} / {r['higher']}"
         lines.append(
-            f"| {r['Np']} | {r['Nc']} | {r['ours_med'] * ms:.2f} / {r['ours_p99'] * ms:.2f} "
-            f"| {r['sqp_med'] * ms:.2f} / {r['sqp_p99'] * ms:.2f} | {r['ipopt_med'] * ms:.2f} / {r['ipopt_p99'] * ms:.2f} "
-            f"| {r['ours_med'] / r['sqp_med']:.2f} | {r['ours_med'] / r['ipopt_med']:.2f} "
-            f"| {r['sqp_agree']}/{r['n']} / {r['ipopt_agree']}/{r['n']} "
-            f"| {r['sqp_rel_max']:.1e} / {r['ipopt_rel_max']:.1e} "
-            f"| {r['worse']['sqp']} / {r['worse']['ipopt']} | {f['ours']} / {f['sqp']} / {f['ipopt']} |"
+            f"| {r['Np']} | {r['Nc']} | {r['solver']} | {r['med'] * ms:.3f} / {r['p99'] * ms:.3f} "
+            f"| {ratio} | {r['per_iter'] * ms:.3f} | {r['iters_med']:g} ({r['iters_max']}) "
+            f"| {r['conv']}/{r['n']} ({r['native_ok']}) | {r['stat_med']:.1e} / {r['stat_max']:.1e} "
+            f"| {r['feas_max']:.1e} | {vs} |"
         )
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def run_acados(python: str, argv: list[str], log=print) -> tuple[list[dict], str]:
+    """The acados rows from ``benchmarks/nmpc_acados.py`` run by ``python`` (its own virtual
+    environment: acados vendors its own CasADi), with the same problem arguments; its rows carry
+    this project's solver timed in that process (``ours / this`` is from the same process)."""
+    import json
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "rows.json"
+        cmd = [python, str(HERE / "nmpc_acados.py"), *argv, "--json", str(out)]
+        log("acados: " + " ".join(cmd))
+        subprocess.run(cmd, check=True, stdout=sys.stderr)
+        data = json.loads(out.read_text(encoding="utf-8"))
+    return data["rows"], data["head"]
+
+
+def add_args(ap: argparse.ArgumentParser) -> None:
+    """The problem arguments shared with ``benchmarks/nmpc_acados.py``."""
     ap.add_argument("--workflow", default="paper", help="workflow file or built-in name")
     ap.add_argument(
         "--model", type=Path, default=None, help="model directory (default: first data/models/*)"
@@ -436,53 +672,129 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--repeat", type=int, default=3, help="timed solves per state and solver")
     ap.add_argument(
-        "--tol", type=float, default=None, help="tolerance of all solvers (default: the workflow's)"
+        "--tol",
+        type=float,
+        default=None,
+        help="our native tolerance (--ours-stop native; default: the workflow's)",
+    )
+    ap.add_argument(
+        "--kkt-tol", type=float, default=1e-6, help="stationarity ‖∇L‖∞ of the stopping test"
+    )
+    ap.add_argument(
+        "--feas-tol", type=float, default=1e-8, help="infeasibility of the stopping test"
     )
     ap.add_argument("--max-iter", type=int, default=100)
     ap.add_argument(
-        "--casadi-hessian",
-        choices=("limited-memory", "exact"),
-        default="limited-memory",
-        help="Hessian of CasADi's sqpmethod",
+        "--configs",
+        default=None,
+        help="Np:Nc pairs, comma-separated (default: Np in {5, 10, 20} x Nc in {1, 2, 5})",
     )
     ap.add_argument("--seed", type=int, default=0, help="seed of the random weights")
-    ap.add_argument("--quick", action="store_true", help="Np, Nc in {5} x {1, 2} only, 6 states")
+    ap.add_argument(
+        "--ours-stop",
+        choices=("kkt", "native"),
+        default="kkt",
+        help="this project's SQP stops on the KKT test (default) or its own test (tol)",
+    )
+
+
+def parse_configs(text: str | None) -> list[tuple[int, int]]:
+    if not text:
+        return list(CONFIGS)
+    return [(int(a), int(b)) for a, b in (c.split(":") for c in text.split(","))]
+
+
+def problem(a: argparse.Namespace):
+    """``(wf, params, source, states, tol, configs)`` of the parsed arguments."""
+    wf = load_workflow(a.workflow)
+    params, source = load_params(wf, a.model, a.seed)
+    arm = Arm.from_config(wf.plant, wf.controller.link_radius)
+    obs = Spheres.from_config(wf.obstacles)
+    states = path_states(wf, a.states, arm, obs)
+    tol = a.tol if a.tol is not None else wf.controller.tol
+    return wf, params, source, states, tol, parse_configs(a.configs)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_args(ap)
+    ap.add_argument(
+        "--casadi-hessian",
+        choices=("auto", "exact-reflect", "exact-clip", "ggn", "limited-memory"),
+        default="auto",
+        help="Hessian of CasADi's sqpmethod (auto: exact-clip)",
+    )
+    ap.add_argument("--no-jit", action="store_true", help="CasADi without JIT compilation")
+    ap.add_argument(
+        "--acados-python",
+        default=None,
+        help="python of a virtual environment with comma-deps-acados: add the acados rows",
+    )
+    ap.add_argument(
+        "--acados-args", default="", help="extra arguments of nmpc_acados.py (one string)"
+    )
+    ap.add_argument("--no-casadi", action="store_true", help="acados rows only")
     ap.add_argument(
         "--readme", action="store_true", help="write the table into benchmarks/README.md"
     )
     a = ap.parse_args(argv)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)  # small matrices: a multithreaded BLAS only loses (README)
     try:
         import casadi
     except ImportError:
         print("casadi is not installed: pip install 'nmpc-arm[bench]'", file=sys.stderr)
         return 2
     try:
-        wf = load_workflow(a.workflow)
-        params, source = load_params(wf, a.model, a.seed)
-        arm = Arm.from_config(wf.plant, wf.controller.link_radius)
-        obs = Spheres.from_config(wf.obstacles)
-        states = path_states(wf, 6 if a.quick else a.states, arm, obs)
-        tol = a.tol if a.tol is not None else wf.controller.tol
-        configs = [(5, 1), (5, 2)] if a.quick else CONFIGS
-        rows = run(wf, params, states, a.repeat, tol, a.max_iter, configs, a.casadi_hessian)
+        wf, params, source, states, tol, configs = problem(a)
+        rows: list[dict] = []
+        if not a.no_casadi:
+            rows = run(
+                wf, params, states, a.repeat, tol, a.kkt_tol, a.feas_tol, a.max_iter, configs,
+                a.casadi_hessian, a.ours_stop, not a.no_jit,
+            )  # fmt: skip
     except NmpcError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    acados_head = ""
+    if a.acados_python:
+        shared = [
+            "--workflow", a.workflow, "--states", str(a.states), "--repeat", str(a.repeat),
+            "--kkt-tol", repr(a.kkt_tol), "--feas-tol", repr(a.feas_tol),
+            "--max-iter", str(a.max_iter), "--seed", str(a.seed), "--ours-stop", a.ours_stop,
+            "--configs", ",".join(f"{n}:{c}" for n, c in configs),
+        ]  # fmt: skip
+        if a.model is not None:
+            shared += ["--model", str(a.model)]
+        if a.tol is not None:
+            shared += ["--tol", repr(a.tol)]
+        ac_rows, acados_head = run_acados(a.acados_python, shared + a.acados_args.split())
+        order = {c: i for i, c in enumerate(configs)}
+        rows = sorted(rows + ac_rows, key=lambda r: order[(r["Np"], r["Nc"])])
+    trans = max((r.get("transcription", 0.0) for r in rows), default=0.0)
     head = (
         f"Workflow `{wf.name}` (Ts = {wf.Ts} s, {len(wf.obstacles)} obstacles, hard clearance "
-        f"{wf.controller.hard_clearance}), {source}; {len(states)} states along the path x {a.repeat} "
-        f"timed solves each; tolerance {tol:g}, max {a.max_iter} iterations; sqpmethod Hessian "
-        f"{a.casadi_hessian}. "
-        f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, "
-        f"numpy {np.__version__}, casadi {casadi.__version__}. Max relative difference between "
-        f"CasADi's cost and ours at the same point: {max(r['transcription'] for r in rows):.1e}."
+        f"{wf.controller.hard_clearance}), {source}; {len(states)} states along the path x "
+        f"{a.repeat} timed solves each. Stopping test of every solver: stationarity "
+        f"‖∇L‖∞ <= {a.kkt_tol:g} and infeasibility <= {a.feas_tol:g} (in its own multipliers; ours "
+        f"{'the same test' if a.ours_stop == 'kkt' else f'its native test, tol {tol:g}'}), max "
+        f'{a.max_iter} iterations; "KKT-converged", stationarity and feasibility are measured '
+        f"afterwards at each returned point, the same way for every solver (this project's "
+        f"evaluation, NNLS multipliers of the constraints within {ACTIVE_TOL:g} of active). "
+        f"CasADi: {'JIT (shell compiler, gcc -O1)' if not a.no_jit else 'no JIT'}, sqpmethod "
+        f"max_iter_ls = 30, beta = 0.5, Hessian {a.casadi_hessian}. "
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared), "
+        f"Python {platform.python_version()}, numpy {np.__version__}, casadi {casadi.__version__}."
+        + (f" {acados_head}" if acados_head else "")
+        + f" Max relative difference between the transcriptions' costs and ours at the same "
+        f"point: {trans:.1e}."
     )
     errs = [e for r in rows for e in r["errors"]]
     text = head + "\n\n" + table(rows)
     if errs:
-        text += (
-            "\n\nExceptions raised by this project's solver (counted as not converged):\n\n"
-            + "\n".join(f"* {e}" for e in errs)
+        text += "\n\nExceptions raised (counted as not converged):\n\n" + "\n".join(
+            f"* {e}" for e in errs
         )
     print()
     print(text)

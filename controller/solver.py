@@ -22,7 +22,10 @@ where ``evaluate(u, jac)`` returns a :class:`~nmpc.controller.cost.CostEval`
 * :func:`solve_slsqp` — the reference: scipy's SLSQP on the same functions.
 
 Convergence of :func:`solve_sqp`: feasible (violation <= 1e-9) and the QP model's
-decrease ``-(grad·p + ½ pᵀBp)`` <= ``tol * (1 + |f|)`` or ``max|p| <= tol * (1 + max|u|)``.
+decrease ``-(grad·p + ½ pᵀBp)`` <= ``tol * (1 + |f|)`` or ``max|p| <= tol * (1 + max|u|)``;
+with ``kkt_tol`` instead a KKT test: feasible and the stationarity residual at ``u`` with
+the QP's multipliers, ``‖grad - Aᵀλ‖∞ = ‖B p‖∞`` <= ``kkt_tol`` (the test CasADi's
+sqpmethod and acados apply; used by ``benchmarks/nmpc_solver.py``).
 """
 
 from __future__ import annotations
@@ -242,8 +245,10 @@ def solve_sqp(
     max_iter: int = 50,
     tol: float = 1e-8,
     elastic_weight: float = 1e3,
+    kkt_tol: float | None = None,
 ) -> SolveResult:
-    """Dedicated SQP from ``u0`` (clipped to the bounds); ``tol``: see the module docstring.
+    """Dedicated SQP from ``u0`` (clipped to the bounds); ``tol``, ``kkt_tol``: see the module
+    docstring.
     The returned ``ev`` is the evaluation (with derivatives) at ``u``, the last point
     evaluated."""
     lb = np.asarray(lb, dtype=float)
@@ -291,9 +296,13 @@ def solve_sqp(
         pGp = float(p @ (G @ p))
         model = -(gp + 0.5 * pGp)
         pmax = float(np.max(np.abs(p), initial=0.0))
-        if v0 <= 1e-9 and (
-            pmax <= tol * (1.0 + float(np.max(np.abs(u)))) or model <= tol * (1.0 + abs(ev.f))
-        ):
+        if kkt_tol is not None:
+            done = v0 <= 1e-9 and float(np.max(np.abs(G @ p), initial=0.0)) <= kkt_tol
+        else:
+            done = v0 <= 1e-9 and (
+                pmax <= tol * (1.0 + float(np.max(np.abs(u)))) or model <= tol * (1.0 + abs(ev.f))
+            )
+        if done:
             status, converged = "converged", True
             break
         rho = max(rho, 1.1 * float(lam_g.max(initial=0.0)) + 1e-6)
@@ -331,7 +340,9 @@ def solve_sqp(
             accepted = phin <= phi0 + 1e-4 * alpha * D
         if not accepted:
             status = "line_search"
-            converged = bool(v0 <= 1e-9 and model <= 1e3 * tol * (1.0 + abs(ev.f)))
+            converged = kkt_tol is None and bool(
+                v0 <= 1e-9 and model <= 1e3 * tol * (1.0 + abs(ev.f))
+            )
             break
         if evn.grad is None:
             evn = evaluate(un, True)
