@@ -78,12 +78,16 @@ def acados_env() -> dict[str, str]:
 
 
 def ensure_env() -> None:
-    """Re-execute this process with :func:`acados_env` if ``LD_LIBRARY_PATH`` lacks acados."""
+    """Set :func:`acados_env` in this process and load acados' shared libraries globally, so
+    the generated solvers find them without ``LD_LIBRARY_PATH`` set before the start."""
+    import ctypes
+
     env = acados_env()
-    lib = env["LD_LIBRARY_PATH"].split(os.pathsep)[0]
-    if lib not in os.environ.get("LD_LIBRARY_PATH", "").split(os.pathsep):
-        os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, **env})
-    os.environ.update({k: v for k, v in env.items() if k != "LD_LIBRARY_PATH"})
+    os.environ.update(env)
+    lib = Path(env["LD_LIBRARY_PATH"].split(os.pathsep)[0])
+    for name in ("libblasfeo.so", "libhpipm.so", "libqpOASES_e.so", "libacados.so"):
+        if (lib / name).is_file():
+            ctypes.CDLL(str(lib / name), mode=ctypes.RTLD_GLOBAL)
 
 
 def acados_model(p: NetParams, cfg, arm: Arm, obs: Spheres, Np: int, Nc: int, variant: str):
@@ -185,7 +189,7 @@ def acados_ocp(
         con.D = np.eye(4)
         con.lg, con.ug = np.zeros(4), np.zeros(4)
     o = ocp.solver_options
-    o.tf = Np * p.Ts
+    o.tf = float(Np)  # acados weighs stage costs by the time step: 1 keeps eq. 10's sum
     o.integrator_type = "DISCRETE"
     o.nlp_solver_type = "SQP_RTI" if rti else "SQP"
     o.qp_solver = qp_solver
@@ -212,7 +216,7 @@ def build_key(p: NetParams, cfg, ocp) -> str:
     h.update(cfg.model_dump_json().encode())
     o = ocp.solver_options
     opts = (
-        ocp.model.name, o.nlp_solver_type, o.qp_solver, o.hessian_approx, o.regularize_method,
+        ocp.model.name, o.tf, o.nlp_solver_type, o.qp_solver, o.hessian_approx, o.regularize_method,
         o.levenberg_marquardt, o.globalization, o.nlp_solver_max_iter, o.nlp_solver_tol_stat,
         o.nlp_solver_tol_eq, o.nlp_solver_tol_ineq, o.nlp_solver_tol_comp,
     )  # fmt: skip
@@ -248,9 +252,20 @@ class AcadosRun:
         """``(u (4 Nc,), status, iterations, solve seconds, set-up seconds)`` from the warm start
         ``u0``: the set-up (stage data, the initial trajectory from this project's rollout,
         through the ctypes setters of the Python interface) is timed apart from ``solve()``."""
-        S, Np = self.solver, self.Np
-        S.reset()  # multipliers and QP memory: every solver starts without them
+        self.solver.reset()  # multipliers and QP memory: every solver starts without them
         t0 = time.perf_counter()
+        self.load(q0, dq0, ref, u0)
+        t1 = time.perf_counter()
+        status = self.solver.solve()
+        t2 = time.perf_counter()
+        u = np.concatenate([self.solver.get(j, "u") for j in range(self.Nc)])
+        it = int(np.asarray(self.solver.get_stats("sqp_iter")).ravel()[0])
+        return u, int(status), it, t2 - t1, t1 - t0
+
+    def load(self, q0, dq0, ref, u0) -> None:
+        """Set the measured state, the references and the initial trajectory: the inputs
+        ``u0`` (4 Nc,) held as the NMPC holds them, the states of this project's rollout."""
+        S, Np = self.solver, self.Np
         V = u0.reshape(self.Nc, 4)[self.hold]
         qp, dqp = self.pred.rollout(q0, dq0, V)
         x = np.empty((Np + 1, self.nx))
@@ -268,12 +283,6 @@ class AcadosRun:
             S.set(j, "u", V[j])
         S.set(Np, "p", ref[Np - 1])
         S.set(Np, "x", x[Np])
-        t1 = time.perf_counter()
-        status = S.solve()
-        t2 = time.perf_counter()
-        u = np.concatenate([S.get(j, "u") for j in range(self.Nc)])
-        it = int(np.asarray(S.get_stats("sqp_iter")).ravel()[0])
-        return u, int(status), it, t2 - t1, t1 - t0
 
 
 def run(

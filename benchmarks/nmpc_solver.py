@@ -1,28 +1,38 @@
-"""The NMPC's optimal control problem solved by this project's SQP and by CasADi.
+"""The NMPC's optimal control problem solved by this project's SQP, CasADi and acados.
 
-One problem, three solvers: the dedicated SQP of :mod:`nmpc.controller.solver`
-(on :class:`~nmpc.controller.cost.NmpcCost` and the float64
-:class:`~nmpc.controller.fastpred.FastPredictor`), and CasADi's ``nlpsol`` with
-``sqpmethod`` + qpOASES and with IPOPT on the same problem written symbolically
-(MLP rollout, forward kinematics, capsule-sphere distances, cost eq. 10 with the
-smooth norm and soft minimum, eq. 12-13 and the hard clearance).
+One problem, every solver: the dedicated SQP of :mod:`nmpc.controller.solver` (on
+:class:`~nmpc.controller.cost.NmpcCost` and the float64
+:class:`~nmpc.controller.fastpred.FastPredictor`), CasADi's ``nlpsol`` with ``sqpmethod`` +
+qpOASES and with IPOPT on the same problem written symbolically (MLP rollout, forward
+kinematics, capsule-sphere distances, cost eq. 10 with the smooth norm and soft minimum,
+eq. 12-13 and the hard clearance), and, with ``--acados-python``, acados' SQP and SQP-RTI
+(``benchmarks/nmpc_acados.py``, run in its own virtual environment).
 
 * Weights: the first model under ``data/models/`` (or ``--model DIR``); without one,
   seeded random weights with the workflow's architecture and a physically scaled
   normalisation.
-* States: ``--states`` postures on the paper path (inverse kinematics of the
-  reference at evenly spaced times of one lap, with the reference velocity mapped to
-  joint rates), visited in order; each solve is warm-started from this project's
-  solution at the previous state shifted by one step, and all three solvers get the
-  same start.
-* Timing: CasADi's functions are built once per configuration (excluded); every
-  solve is timed with ``time.perf_counter`` around the call, ``--repeat`` times.
-* Agreement: every solution is scored with the project's own cost (and its
-  constraints), so the costs compare like with like; the CasADi transcription is
-  checked against it at the same point.
+* States: ``--states`` postures on the paper path (inverse kinematics of the reference at
+  evenly spaced times of one lap, with the reference velocity mapped to joint rates),
+  visited in order; each solve is warm-started from this project's solution at the previous
+  state shifted by one step, and every solver gets the same start.
+* Stopping: one KKT test for every solver, in its own multipliers: stationarity
+  ``‖∇L‖∞ <= --kkt-tol`` and infeasibility ``<= --feas-tol`` (ours: ``solve_sqp(kkt_tol=)``;
+  sqpmethod: ``tol_du``/``tol_pr``; IPOPT: ``tol``, ``dual_inf_tol``, ``compl_inf_tol``,
+  ``constr_viol_tol``; acados: ``tol_stat``/``tol_comp``/``tol_eq``/``tol_ineq``).
+* Measured afterwards at every returned point, the same way for every solver
+  (:func:`kkt`): stationarity, complementarity and feasibility from this project's
+  evaluation; "KKT-converged" counts the points that meet the tolerances there.
+* CasADi settings: sqpmethod ``max_iter_ls = 30``, ``beta = 0.5``, the exact Hessian with
+  eigenvalue clipping (``--casadi-hessian``: also eigen-reflect, a generalised Gauss-Newton
+  Hessian through ``hess_lag``, limited-memory); JIT (``jit = True``, gcc ``-O1``) unless
+  ``--no-jit``.
+* Timing: solvers are built once per configuration (excluded), one untimed warm-up solve
+  each; every solve is timed with ``time.perf_counter`` around the call, ``--repeat`` times.
+* Agreement: every solution is scored with the project's own cost and constraints; the
+  transcription is checked against it at the same point.
 
 Run: ``python benchmarks/nmpc_solver.py`` (needs the ``bench`` extra: casadi);
-``--readme`` rewrites the table in ``benchmarks/README.md``.
+``--readme`` rewrites the table in ``benchmarks/README.md``; set-up of acados there.
 """
 
 from __future__ import annotations
@@ -399,16 +409,23 @@ class _quiet_stdout:
 
 
 # -- one measure for every solver ---------------------------------------------------
-ACTIVE_TOL = 1e-6
+NEAR = 1e-2  # constraints farther than this from active get no multiplier in the measure
 
 
-def kkt(ev, u: np.ndarray, lb: np.ndarray, ub: np.ndarray, active: float = ACTIVE_TOL):
-    """``(stationarity, feasibility)`` of ``u`` from the project's evaluation ``ev`` (with
-    derivatives) at ``u``: feasibility = the largest violation of ``g >= 0`` and of the bounds;
-    stationarity = ``‖∇f - Σ λ_i ∇c_i‖∞`` over the constraints ``c_i`` (rows of ``g`` and
-    bounds) with ``c_i(u) <= active``, with the multipliers ``λ >= 0`` that minimise its
-    2-norm (non-negative least squares). No solver's own multipliers are used."""
-    from scipy.optimize import nnls
+def kkt(ev, u: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> tuple[float, float, float]:
+    """``(stationarity, complementarity, feasibility)`` of ``u`` from the project's evaluation
+    ``ev`` (with derivatives) at ``u``, the same for every solver (no solver's multipliers):
+
+    * feasibility: the largest violation of ``g >= 0`` and of the bounds;
+    * multipliers ``λ >= 0`` of the constraints ``c_i(u) >= 0`` (rows of ``g`` and the bounds)
+      with ``c_i <= NEAR``: those that minimise ``max(‖∇f - Σ λ_i ∇c_i‖∞, max_i λ_i c_i⁺)``
+      (a linear program), so a solver whose own multipliers meet a KKT test of tolerance
+      ``tol`` in the ∞-norm meets it here too; an interior-point solution keeps its
+      constraints a little off their bounds, and its multipliers count through the
+      complementarity term;
+    * stationarity ``‖∇f - Σ λ_i ∇c_i‖∞`` and complementarity ``max λ_i c_i⁺`` at them.
+    """
+    from scipy.optimize import linprog
 
     grad, _, Jg = ev.derivatives()
     g = ev.g
@@ -419,12 +436,28 @@ def kkt(ev, u: np.ndarray, lb: np.ndarray, ub: np.ndarray, active: float = ACTIV
     )
     n = u.size
     eye = np.eye(n)
-    rows = [Jg[g <= active], eye[u - lb <= active], -eye[ub - u <= active]]
-    A = np.vstack(rows)
-    if A.shape[0] == 0:
-        return float(np.max(np.abs(grad))), feas
-    lam, _ = nnls(A.T, grad, maxiter=50 * max(A.shape))
-    return float(np.max(np.abs(grad - A.T @ lam))), feas
+    c = np.concatenate([g, u - lb, ub - u])
+    near = c <= NEAR
+    A = np.vstack([Jg, eye, -eye])[near]  # constraint gradients (k, n)
+    c = np.maximum(c[near], 0.0)
+    k = A.shape[0]
+    if k == 0:
+        return float(np.max(np.abs(grad))), 0.0, feas
+    # variables (λ, t): min t  s.t.  ±(grad - Aᵀλ) <= t,  c_i λ_i <= t,  λ >= 0
+    ones = np.ones((n, 1))
+    A_ub = np.vstack(
+        [
+            np.hstack([-A.T, -ones]),
+            np.hstack([A.T, -ones]),
+            np.hstack([np.diag(c), -np.ones((k, 1))]),
+        ]
+    )
+    b_ub = np.concatenate([-grad, grad, np.zeros(k)])
+    cost = np.zeros(k + 1)
+    cost[-1] = 1.0
+    lp = linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=(0, None), method="highs")
+    lam = lp.x[:k] if lp.status == 0 else np.zeros(k)
+    return float(np.max(np.abs(grad - A.T @ lam))), float(np.max(lam * c)), feas
 
 
 @dataclass
@@ -435,6 +468,7 @@ class Record:
     per_iter: list = field(default_factory=list)
     iters: list = field(default_factory=list)
     stat: list = field(default_factory=list)
+    comp: list = field(default_factory=list)
     feas: list = field(default_factory=list)
     native_ok: int = 0
     conv: int = 0
@@ -462,10 +496,11 @@ class Record:
         self.iters.append(iters)
         self.per_iter.append(float(np.median(times)) / max(iters, 1))
         self.native_ok += int(native_ok)
-        st, fe = kkt(ev, u, lb, ub)
+        st, co, fe = kkt(ev, u, lb, ub)
         self.stat.append(st)
+        self.comp.append(co)
         self.feas.append(fe)
-        self.conv += int(st <= kkt_tol and fe <= feas_tol)
+        self.conv += int(st <= kkt_tol and co <= kkt_tol and fe <= feas_tol)
         if f_ours is not None and fe <= 1e-6:
             r = (ev.f - f_ours) / max(abs(f_ours), 1e-12)
             self.rel.append(abs(r))
@@ -489,6 +524,7 @@ class Record:
             "n": self.n,
             "stat_med": float(np.median(self.stat)) if self.stat else float("nan"),
             "stat_max": max(self.stat) if self.stat else float("nan"),
+            "comp_max": max(self.comp) if self.comp else float("nan"),
             "feas_max": max(self.feas) if self.feas else float("nan"),
             "lower": self.lower,
             "higher": self.higher,
@@ -629,8 +665,8 @@ def table(rows: list[dict]) -> str:
     lines = [
         "| Np | Nc | solver | median / p99 [ms] | ours / this | per iteration [ms] "
         "| iterations median (max) | KKT-converged (own status) | stationarity median / max "
-        "| feasibility max | cost vs ours: lower / higher (>1e-6 rel.) |",
-        "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| complementarity max | feasibility max | cost vs ours: lower / higher (>1e-6 rel.) |",
+        "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         ratio = "—" if r["solver"].startswith("ours") else f"{r['ratio']:.2f}"
@@ -639,7 +675,7 @@ def table(rows: list[dict]) -> str:
             f"| {r['Np']} | {r['Nc']} | {r['solver']} | {r['med'] * ms:.3f} / {r['p99'] * ms:.3f} "
             f"| {ratio} | {r['per_iter'] * ms:.3f} | {r['iters_med']:g} ({r['iters_max']}) "
             f"| {r['conv']}/{r['n']} ({r['native_ok']}) | {r['stat_med']:.1e} / {r['stat_max']:.1e} "
-            f"| {r['feas_max']:.1e} | {vs} |"
+            f"| {r['comp_max']:.1e} | {r['feas_max']:.1e} | {vs} |"
         )
     return "\n".join(lines)
 
@@ -781,7 +817,9 @@ def main(argv: list[str] | None = None) -> int:
         f"{'the same test' if a.ours_stop == 'kkt' else f'its native test, tol {tol:g}'}), max "
         f'{a.max_iter} iterations; "KKT-converged", stationarity and feasibility are measured '
         f"afterwards at each returned point, the same way for every solver (this project's "
-        f"evaluation, NNLS multipliers of the constraints within {ACTIVE_TOL:g} of active). "
+        f"evaluation; the multipliers of the constraints within {NEAR:g} of active that minimise "
+        f"the larger of stationarity ‖∇L‖∞ and complementarity max λ·c, a linear program; converged: "
+        f"stationarity and complementarity <= {a.kkt_tol:g}, feasibility <= {a.feas_tol:g}). "
         f"CasADi: {'JIT (shell compiler, gcc -O1)' if not a.no_jit else 'no JIT'}, sqpmethod "
         f"max_iter_ls = 30, beta = 0.5, Hessian {a.casadi_hessian}. "
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared), "

@@ -57,11 +57,11 @@ def test_kkt_measure_on_a_bound_constrained_quadratic() -> None:
     c = np.array([2.0, 0.5])
     lb, ub = -np.ones(2), np.ones(2)
     u = np.clip(c, lb, ub)
-    st, fe = ns.kkt(Ev(u, c), u, lb, ub)
-    assert st < 1e-12 and fe == 0.0
+    st, co, fe = ns.kkt(Ev(u, c), u, lb, ub)
+    assert st < 1e-12 and co < 1e-12 and fe == 0.0
     u2 = np.array([1.0, 0.0])
-    st, _ = ns.kkt(Ev(u2, c), u2, lb, ub)
-    assert st == pytest.approx(0.5)
+    st, co, _ = ns.kkt(Ev(u2, c), u2, lb, ub)
+    assert st == pytest.approx(0.5) and co < 1e-12
 
 
 def test_sqp_kkt_stop_meets_the_common_measure(rng: np.random.Generator) -> None:
@@ -72,8 +72,8 @@ def test_sqp_kkt_stop_meets_the_common_measure(rng: np.random.Generator) -> None
         res = solve_sqp(evaluate, np.zeros(8), lb, ub, max_iter=200, kkt_tol=1e-7)
         if not res.converged:
             continue
-        st, fe = ns.kkt(evaluate(res.u, True), res.u, lb, ub)
-        assert fe <= 1e-9 and st <= 1e-6
+        st, co, fe = ns.kkt(evaluate(res.u, True), res.u, lb, ub)
+        assert fe <= 1e-9 and st <= 1e-6 and co <= 1e-6
 
 
 @pytest.mark.skipif(not HAVE_CASADI, reason="casadi (the bench extra) is not installed")
@@ -130,3 +130,30 @@ def test_acados_transcription_gives_our_cost(rng: np.random.Generator) -> None:
                 n_c = 3 * len(obs) * Np
                 assert np.allclose(np.concatenate(h) - cfg.min_clearance,
                                    ev.g[2 * nv : 2 * nv + n_c], atol=1e-10)  # fmt: skip
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not HAVE_ACADOS, reason="acados (comma-deps-acados) is not installed")
+def test_acados_solver_cost_is_ours(rng: np.random.Generator, tmp_path: Path) -> None:
+    """A generated acados solver (gcc: tens of seconds) loaded as the benchmark loads it has
+    our cost at that point, up to its constant stage-0 term."""
+    import nmpc_acados as na
+
+    na.ensure_env()
+    Np, Nc = 4, 2
+    wf, params, arm, obs, cfg, ours, pts = _problem(Np, Nc, 1, rng)
+    ocp = na.acados_ocp(
+        params, cfg, arm, obs, Np, Nc, "eq10-exact", False, 1e-6, 1e-8, 50,
+        "FULL_CONDENSING_QPOASES", "PROJECT", 1e-8,
+    )  # fmt: skip
+    ocp.code_export_directory = str(tmp_path / "code")
+    A = na.AcadosRun(ocp, tmp_path / "ocp.json", Np, Nc, FastPredictor(params), False)
+    q0, dq0, ref, u = pts[0]
+    A.load(q0, dq0, ref, u)
+    import casadi as ca
+
+    m = ocp.model
+    c0 = float(ca.Function("c", [m.x, m.u, m.p], [m.cost_expr_ext_cost])(
+        np.concatenate([q0, dq0, np.zeros(m.x.numel() - 8)]), u[:4], ref[0]))  # fmt: skip
+    f = ours.evaluator(q0, dq0, ref)(u, False).f
+    assert abs(A.solver.get_cost() - c0 - f) <= 1e-9 * abs(f)
