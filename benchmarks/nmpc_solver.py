@@ -635,7 +635,11 @@ def run(
                         t0 = time.perf_counter()
                         sol = S(x0=u0, p=pvec, lbx=lb, ubx=ub, lbg=lbg, ubg=ubg)
                         times.append(time.perf_counter() - t0)
-                    st = S.stats()
+                    try:
+                        st = S.stats()
+                    except RuntimeError as err:  # seen once from sqpmethod at (20, 5)
+                        st = {"iter_count": max_iter, "success": False}
+                        rec[name].errors.append(f"Np={Np} Nc={Nc} t={t:.2f}: stats(): {err}")
                     u = np.asarray(sol["x"]).ravel()
                     rec[name].add(
                         evaluate(u, True), u, lb, ub, times, int(st["iter_count"]),
@@ -805,7 +809,11 @@ def main(argv: list[str] | None = None) -> int:
             shared += ["--model", str(a.model)]
         if a.tol is not None:
             shared += ["--tol", repr(a.tol)]
-        ac_rows, acados_head = run_acados(a.acados_python, shared + a.acados_args.split())
+        try:
+            ac_rows, acados_head = run_acados(a.acados_python, shared + a.acados_args.split())
+        except Exception as err:  # the CasADi rows are still worth printing
+            print(f"acados run failed: {err}", file=sys.stderr)
+            ac_rows, acados_head = [], "acados run failed."
         order = {c: i for i, c in enumerate(configs)}
         rows = sorted(rows + ac_rows, key=lambda r: order[(r["Np"], r["Nc"])])
     trans = max((r.get("transcription", 0.0) for r in rows), default=0.0)
