@@ -62,6 +62,7 @@ __all__ = [
 ]
 
 _MU_MAX = 1e10
+_Z_INIT = 0.1  # spread of the initial episode contexts
 
 
 class TrainError(NmpcError):
@@ -247,7 +248,7 @@ def fit(
         if p.n_context:
             if cfg.optimizer != "lm":
                 raise TrainError("a context model ([model] context > 0) trains with 'lm' only")
-            hist = _fit_lm_context(
+            hist = _fit_context_restarts(
                 model, p, dtr, dva, tr_train, tr_val, cfg, prog, seed, reference_episodes
             )
         elif cfg.optimizer == "lm":
@@ -396,8 +397,10 @@ def _fit_lm_context(
     prog: _Progress,
     seed: int,
     reference_episodes: np.ndarray | None = None,
-) -> dict[str, Any]:
-    """Levenberg-Marquardt over the weights and the training episodes' contexts (per net)."""
+) -> tuple[NetParams, dict[str, Any], np.ndarray, np.ndarray, int]:
+    """Levenberg-Marquardt over the weights and the training episodes' contexts (per net):
+    (nets at the reference context, history, best validation loss per net, the episodes'
+    whitened contexts (4, E, k), number of reference episodes)."""
     k = p.n_context
     n_in = p.weights[0].shape[2]
     rng = np.random.default_rng(seed)
@@ -408,7 +411,7 @@ def _fit_lm_context(
         [p.weights[0], rng.normal(0.0, 0.3, (N_JOINTS, p.weights[0].shape[1], k))], axis=2
     )
     pa = replace(p, weights=(w0, *p.weights[1:]), context_weights=None, context=None)
-    z = rng.normal(0.0, 0.1, (N_JOINTS, E, k))
+    z = rng.normal(0.0, _Z_INIT, (N_JOINTS, E, k))
     z_va = np.zeros((N_JOINTS, eps_va.size, k))
     theta = pa.flat()
     P = theta.shape[1]
@@ -499,25 +502,80 @@ def _fit_lm_context(
     b1 = pa.biases[0] + np.einsum("ihk,ik->ih", U, m)
     U_w = U @ L
     z_w = np.linalg.solve(L[:, None], (z - m[:, None, :])[..., None])[..., 0]
-    # the shared context: principal axes (through the reference, z = 0) of the episodes'
-    # contexts of all four nets, scaled so that the shared context has unit spread
-    Z = z_w.transpose(1, 0, 2).reshape(E, N_JOINTS * k)
-    _, sv, Vt = np.linalg.svd(Z, full_matrices=False)
-    A = (Vt[:k].T * (sv[:k] / np.sqrt(E))).reshape(N_JOINTS, k, k)
     out = replace(
         p,
         weights=(pa.weights[0][:, :, :n_in].copy(), *pa.weights[1:]),
         biases=(b1, *pa.biases[1:]),
         context_weights=U_w,
-        context_map=A,
         context=np.zeros((N_JOINTS, k)),
     )
-    model.load_params(out)
     hist.update(
         epochs=epoch,
         best_epoch=best_epoch.tolist(),
         stopped_early=epoch < cfg.max_epochs,
         best_val_loss=best_val.tolist(),
+    )
+    return out, hist, best_val, z_w, n_ref
+
+
+def _fit_context_restarts(
+    model: NeuralModel,
+    p: NetParams,
+    dtr: _Data,
+    dva: _Data,
+    tr_train: Transitions,
+    tr_val: Transitions,
+    cfg: TrainConfig,
+    prog: _Progress,
+    seed: int,
+    reference_episodes: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """``cfg.restarts`` trainings of a context model from different initial weights and
+    contexts; per net (the nets train independently) the one with the lowest validation
+    loss is kept. Then the shared axes (``context_map``) of the kept nets' contexts."""
+    best: tuple[NetParams, dict[str, Any], np.ndarray, np.ndarray, int] | None = None
+    for r in range(cfg.restarts):
+        if r:
+            torch.manual_seed(seed + r)
+            p = NeuralModel(model.cfg, model.Ts, p.x_mean, p.x_std, p.y_mean, p.y_std).params()
+        got = _fit_lm_context(
+            model, p, dtr, dva, tr_train, tr_val, cfg, prog, seed + r, reference_episodes
+        )
+        if best is None:
+            best = got
+            continue
+        keep = got[2] < best[2]  # per net
+        o, n = best[0], got[0]
+
+        def pick(a: np.ndarray, b: np.ndarray, keep: np.ndarray = keep) -> np.ndarray:
+            return np.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)
+
+        assert o.context_weights is not None and n.context_weights is not None
+        merged = replace(
+            o,
+            weights=tuple(pick(x, y) for x, y in zip(o.weights, n.weights, strict=True)),
+            biases=tuple(pick(x, y) for x, y in zip(o.biases, n.biases, strict=True)),
+            context_weights=pick(o.context_weights, n.context_weights),
+        )
+        best = (merged, best[1], pick(best[2], got[2]), pick(best[3], got[3]), best[4])
+        best[1].setdefault("restart_per_net", [0] * N_JOINTS)
+        best[1]["restart_per_net"] = [
+            r if kk else prev for kk, prev in zip(keep, best[1]["restart_per_net"], strict=True)
+        ]
+    assert best is not None
+    out, hist, best_val, z_w, n_ref = best
+    k = p.n_context
+    E = z_w.shape[1]
+    # the shared context: principal axes (through the reference, z = 0) of the episodes'
+    # contexts of all four nets, scaled so that the shared context has unit spread
+    Z = z_w.transpose(1, 0, 2).reshape(E, N_JOINTS * k)
+    _, sv, Vt = np.linalg.svd(Z, full_matrices=False)
+    A = (Vt[:k].T * (sv[:k] / np.sqrt(E))).reshape(N_JOINTS, k, k)
+    model.load_params(replace(out, context_map=A))
+    eps_tr, _ = _episode_index(tr_train)
+    hist.update(
+        best_val_loss=best_val.tolist(),
+        restarts=cfg.restarts,
         context={
             "episodes": eps_tr.tolist(),
             "z": z_w.transpose(1, 0, 2).tolist(),  # (E, 4, k), whitened

@@ -280,6 +280,13 @@ class TrainConfig(_Section):
     val_fraction: float = Field(0.2, gt=0.0, lt=1.0, description="episodes held out [-]")
     learning_rate: float = Field(1e-2, gt=0.0, le=1e3, description="Adam/L-BFGS step size [-]")
     batch_size: int = Field(1024, ge=1, le=MAX_DATASET_ROWS, description="Adam mini-batch size [-]")
+    restarts: int = Field(
+        1,
+        ge=1,
+        le=100,
+        description="trainings of a context model from different initial weights; per net "
+        "the best on the validation episodes is kept (ours) [-]",
+    )
     lm_mu: float = Field(
         1e-3, gt=0.0, le=1e10, description="initial Levenberg-Marquardt damping [-]"
     )
