@@ -104,14 +104,15 @@ def joint_box(path: str | Path) -> dict[str, list[float]] | None:
     return {"low": [float(v) for v in lo], "high": [float(v) for v in hi]}
 
 
-def nominal_episodes(path: str | Path) -> int:
-    """``[collect] nominal_episodes`` of the dataset's recorded workflow (0 if not recorded):
-    its first episodes were collected on the plant as configured."""
+def nominal_episodes(path: str | Path) -> np.ndarray | None:
+    """The episodes collected on the plant as configured (``[collect] nominal_episodes`` of
+    the dataset's recorded workflow: its last episodes), or None if there are none."""
     from nmpc.data.dataset import read_dataset_metadata
 
     col = (read_dataset_metadata(path).get("workflow") or {}).get("collect") or {}
-    n = col.get("nominal_episodes", 0)
-    return int(n) if isinstance(n, int) and not isinstance(n, bool) and n > 0 else 0
+    n, total = col.get("nominal_episodes", 0), col.get("episodes", 0)
+    ok = all(isinstance(v, int) and not isinstance(v, bool) for v in (n, total))
+    return np.arange(total - n, total) if ok and 0 < n <= total else None
 
 
 def dataset_Ts(path: str | Path, tr: Transitions) -> tuple[float | None, float | None]:
@@ -755,7 +756,6 @@ def train(
         raise TrainError(f"dataset {dataset_path}: only {len(tr_train)} training rows")
     torch.manual_seed(seed)
     model = NeuralModel(workflow.model, workflow.Ts, *fit_normalisation(tr_train, workflow.model))
-    n_nom = nominal_episodes(dataset_path)
     hist = fit(
         model,
         tr_train,
@@ -763,7 +763,7 @@ def train(
         workflow.train,
         seed=seed,
         quiet=quiet,
-        reference_episodes=np.arange(n_nom) if n_nom else None,
+        reference_episodes=nominal_episodes(dataset_path),
     )
     metrics = (
         evaluate_context(model.params(), tr_val)

@@ -54,7 +54,7 @@ Design (per episode, ``steps_per_episode`` steps of one held voltage each):
    episode (beyond the paper, which pretrains without payload variety); with
    ``vary``, other plant parameters scaled per episode by factors drawn
    log-uniformly in stated ranges, after the payload draw (data across plant
-   variations for context models). The first ``nominal_episodes`` episodes take
+   variations for context models). The last ``nominal_episodes`` episodes take
    the workflow's plant as configured (no draw): a context model places its
    reference context (``z = 0``, where the controller starts) at those episodes.
 
@@ -236,7 +236,9 @@ def _episode(
     policy = ExcitationPolicy(cfg, workflow.plant.V_max, rng)
     sup = Supervisor(cfg, workflow.plant.V_max)
     q0 = policy.start_posture()
-    as_built = index < cfg.nominal_episodes  # the workflow's plant, nothing drawn
+    # the last `nominal_episodes` take the workflow's plant, nothing drawn (the others keep
+    # the draws they have without them)
+    as_built = index >= cfg.episodes - cfg.nominal_episodes
     payload = (
         float(rng.uniform(0.0, cfg.payload_max_kg))
         if cfg.random_payload and not as_built

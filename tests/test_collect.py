@@ -218,3 +218,18 @@ def test_vary_scales_parameters_per_episode(tmp_path, arm):
         _workflow(vary={"payload_mass": (1.0, 2.0)})
     with pytest.raises(WorkflowError, match="appears twice"):
         _workflow(vary={"KT+KE": (0.5, 1.0), "KE": (1.0, 2.0)})
+
+
+def test_nominal_episodes_are_the_last_and_keep_the_others_draws(tmp_path, arm):
+    """The last `nominal_episodes` run on the plant as configured; the other episodes are
+    exactly those of the same collection without them (their draws do not move)."""
+    kw = {"random_payload": True, "payload_max_kg": 5.0, "episodes": 3, "steps_per_episode": 4}
+    plain = _workflow(**kw)
+    with_nom = _workflow(**kw, nominal_episodes=1)
+    a = read_dataset(collect(plain, tmp_path / "a.parquet", seed=2, quiet=True, plant=arm)).frame
+    b = read_dataset(collect(with_nom, tmp_path / "b.parquet", seed=2, quiet=True, plant=arm))
+    b = b.frame
+    assert b[b["episode"] == 2]["payload_mass"].eq(plain.plant.payload_mass).all()
+    assert a[a["episode"] == 2]["payload_mass"].iloc[0] != plain.plant.payload_mass
+    early_a, early_b = a[a["episode"] < 2], b[b["episode"] < 2]
+    assert early_a.reset_index(drop=True).equals(early_b.reset_index(drop=True))

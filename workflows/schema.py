@@ -190,7 +190,7 @@ class CollectConfig(_Section):
         0,
         ge=0,
         le=100_000,
-        description="the first episodes use the plant as configured, without random payload or "
+        description="the last episodes use the plant as configured, without random payload or "
         "vary (a context model's reference plant) [-]",
     )
     vary: dict[str, tuple[float, float]] = Field(
