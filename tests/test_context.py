@@ -194,14 +194,14 @@ def test_training_learns_the_family_of_plants(rng: np.random.Generator, tmp_path
         model,
         tr,
         va,
-        TrainConfig(max_epochs=60, patience=60, restarts=3),
+        TrainConfig(max_epochs=60, patience=60, restarts=5),
         seed=0,
         reference_episodes=np.array([3]),
     )
     # one training can leave a net in a minimum that ignores its context (2 of 24 nets over
     # six initial seeds here); with three restarts, the best per net on the validation
-    # episodes, none of 24 did
-    assert hist["restarts"] == 3
+    # episodes, none of 24 did (five here: the suite must not depend on the thread count)
+    assert hist["restarts"] == 5
     z_learned = np.asarray(hist["context"]["z"])[:, :, 0]  # (E, 4)
     for i in range(4):
         assert abs(np.corrcoef(z_learned[:, i], z_tr)[0, 1]) > 0.97
