@@ -388,7 +388,6 @@ def fit_context(
 
 
 def _fit_lm_context(
-    model: NeuralModel,
     p: NetParams,
     dtr: _Data,
     dva: _Data,
@@ -540,7 +539,7 @@ def _fit_context_restarts(
             torch.manual_seed(seed + r)
             p = NeuralModel(model.cfg, model.Ts, p.x_mean, p.x_std, p.y_mean, p.y_std).params()
         got = _fit_lm_context(
-            model, p, dtr, dva, tr_train, tr_val, cfg, prog, seed + r, reference_episodes
+            p, dtr, dva, tr_train, tr_val, cfg, prog, seed + r, reference_episodes
         )
         if best is None:
             best = got
