@@ -227,13 +227,15 @@ def inverse_kinematics(
     q_init: Sequence[float] | np.ndarray | None = None,
     tol_m: float = 1e-7,
     q_limits: tuple[np.ndarray, np.ndarray] | None = None,
+    multi_start: bool = True,
 ) -> np.ndarray:
     """A posture (4,) [rad] with the end-effector on ``target`` [m], closest to ``q_pref``.
 
     Minimises |q - q_pref|² subject to ee(q) = target and, with ``obstacles``, to a
     clearance of at least ``min_clearance_m`` for every link/obstacle pair and, with
     ``q_limits`` (lower, upper) [rad], within those joint limits. Starts
-    from ``q_init`` (default ``q_pref``). Raises :class:`NmpcError` when the target is
+    from ``q_init`` (default ``q_pref``), then, with ``multi_start``, from six bends of
+    ``q_pref`` until one start converges. Raises :class:`NmpcError` when the target is
     out of reach or no such posture is found.
     """
     tgt = np.asarray(target, dtype=float)
@@ -278,6 +280,7 @@ def inverse_kinematics(
             (0, 45, -60, 15),
             (0, -45, 60, -15),
         )
+        if multi_start
     ]
     best: np.ndarray | None = None
     for start in starts:
@@ -352,10 +355,14 @@ def _natural_preference(target: np.ndarray) -> np.ndarray:
     return pref
 
 
-def start_posture(wf: Workflow) -> np.ndarray:
+def start_posture(
+    wf: Workflow, q_init: np.ndarray | None = None, multi_start: bool = True
+) -> np.ndarray:
     """The start posture (4,) [rad] of a workflow: end-effector on the first waypoint,
     within the joint limits, closest to :data:`NATURAL_POSTURE_DEG` with clearance
-    >= min_clearance + START_MARGIN_M.
+    >= min_clearance + START_MARGIN_M; the search starts from ``q_init`` [rad] when given
+    (a nearby solution, e.g. the start posture before one obstacle was added), and
+    ``multi_start=False`` tries that start only (fast, may miss a posture).
     Raises :class:`NmpcError` when there is none."""
     geom = ArmGeometry.from_config(wf.plant, wf.controller.link_radius, wf.obstacles)
     target = np.asarray(wf.path.waypoints[0], dtype=float)
@@ -367,7 +374,9 @@ def start_posture(wf: Workflow) -> np.ndarray:
             geom.arm,
             geom.obstacles,
             float(wf.controller.min_clearance) + START_MARGIN_M,
+            q_init=q_init,
             q_limits=(lo, hi),
+            multi_start=multi_start,
         )
     except NmpcError as err:
         raise NmpcError(f"no collision-free start posture on the first waypoint: {err}") from None

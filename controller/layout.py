@@ -16,7 +16,9 @@ arm's *natural posture* (the obstacle-blind inverse kinematics closest to
 :data:`~nmpc.controller.geometry.NATURAL_POSTURE_DEG`) at random points of the
 path, so that the natural posture collides and the arm has to use its
 redundant degree of freedom. A sphere is kept only when the layout stays
-feasible; a whole layout only when the fine check passes. Everything is drawn
+feasible (the start posture is kept while a new sphere clears it, and otherwise
+looked for from the current one, :data:`REUSE_START`); a whole layout only when
+the fine check passes. Everything is drawn
 from ``numpy.random.default_rng(seed)``: the same seed and rules give the same
 layout.
 """
@@ -270,6 +272,12 @@ def require_feasible_for_run(wf: Any, q0: np.ndarray) -> None:
 
 Range = tuple[float, float]
 
+REUSE_START = True
+"""Sphere placement in :func:`random_layout` keeps the start posture while a new sphere
+clears it, and otherwise looks for it from the current one with a single start (the fine
+check of the finished layout is unchanged). ``False`` runs the multi-start search for every
+candidate sphere, as before (``benchmarks/layout_draw.py`` compares the two)."""
+
 
 class LayoutRules(BaseModel):
     """What :func:`random_layout` may draw (lengths [m], angles [deg])."""
@@ -419,8 +427,13 @@ def _try_layout(rng: np.random.Generator, base: Any, rules: LayoutRules) -> tupl
     dense = path.point_at(np.linspace(0.0, path.length, max(50, int(path.length * 200))))
     need_path = base.controller.link_radius + base.controller.min_clearance + rules.margin_m
     need = base.controller.min_clearance + rules.margin_m
+    need_start = base.controller.min_clearance + G.START_MARGIN_M
     spheres: list = []
     branch: LayoutCheck | None = None
+    try:  # the start posture with the spheres kept so far (none yet)
+        q0_cur = G.start_posture(wf)
+    except NmpcError:
+        return None
     for _ in range(rules.sphere_tries):
         if len(spheres) >= rules.n_spheres:
             break
@@ -437,27 +450,35 @@ def _try_layout(rng: np.random.Generator, base: Any, rules: LayoutRules) -> tupl
             continue
         trial = [*spheres, (tuple(float(x) for x in center), float(radius))]
         cand = layout_workflow(base, wps, closed, trial, None)
-        try:
-            q0 = G.start_posture(cand)
-        except NmpcError:
-            continue
-        if branch is not None and np.allclose(branch.postures[0], q0, atol=1e-6):
-            one = G.Spheres(np.array([center]), np.array([radius]))
-            if float(G.min_clearance(branch.postures, one, arm).min()) >= need:
-                spheres = trial  # the current branch already clears it
+        one = G.Spheres(np.array([center]), np.array([radius]))
+        if REUSE_START and float(G.min_clearance(q0_cur, one, arm)) >= need_start:
+            # a constraint inactive at the current optimum leaves it optimal: the start
+            # posture is unchanged, no multi-start search needed
+            q0 = q0_cur
+        else:
+            try:
+                if REUSE_START:
+                    q0 = G.start_posture(cand, q_init=q0_cur, multi_start=False)
+                else:
+                    q0 = G.start_posture(cand)
+            except NmpcError:
                 continue
+        if (
+            branch is not None
+            and np.allclose(branch.postures[0], q0, atol=1e-6)
+            and float(G.min_clearance(branch.postures, one, arm).min()) >= need
+        ):
+            spheres, q0_cur = trial, q0  # the current branch already clears it
+            continue
         quick = check_layout(
             cand, q0, samples=PREFLIGHT_SAMPLES, margin_m=rules.margin_m, thorough=False
         )
         if quick.ok:
-            spheres, branch = trial, quick
+            spheres, branch, q0_cur = trial, quick, q0
     if len(spheres) < rules.n_spheres:
         return None
     final = layout_workflow(base, wps, closed, spheres, None)
-    try:
-        q0 = G.start_posture(final)
-    except NmpcError:
-        return None
+    q0 = q0_cur
     if not check_layout(final, q0, samples=rules.check_samples, margin_m=rules.margin_m).ok:
         return None
     return (wps, closed, q0), spheres

@@ -102,6 +102,10 @@ def test_random_layout_reproducible_feasible_and_forces_redundancy(paper) -> Non
     res = check_layout(wf, samples=41, margin_m=rules.margin_m)
     assert res.ok, res.reason
     G.check_task(wf, np.radians(a.q0_deg))
+    # the start posture kept while spheres were added is the workflow's own start posture
+    # (the multi-start search from the natural posture finds the same one)
+    dq = (np.degrees(G.start_posture(wf)) - np.asarray(a.q0_deg) + 180.0) % 360.0 - 180.0
+    assert np.abs(dq).max() < 1e-3
     # the obstacle-blind natural posture hits an obstacle somewhere along the path
     path = PolylinePath.from_config(wf.path)
     worst, qn = np.inf, None
