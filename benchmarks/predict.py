@@ -118,22 +118,45 @@ def main() -> None:
                     f"online update {method} ({inputs}, predict_velocity {vel}, "
                     f"{Lr.params.n_params} weights per net): {t_rec:.1f} us (target <= 300 us)"
                 )
-    # the context filter (k = 1), alone and with the RLS residual stage
+    # the context filter (k = 1), alone and with the RLS residual stage, and rls: the
+    # compiled step (numba) against the numpy rules, in the same run
+    from nmpc.controller import fastpred
+
     mctx = NeuralModel(ModelConfig(inputs="all_voltages", predict_velocity=True, context=1), 0.1)
-    for residual in (False, True):
-        Lc = OnlineLearner(
-            mctx, OnlineConfig(method="context", window=20, context_residual=residual)
+    mrls = NeuralModel(ModelConfig(inputs="all_voltages", predict_velocity=True), 0.1)
+    cases = [
+        ("context, k = 1", mctx, OnlineConfig(method="context", window=20)),
+        (
+            "context, k = 1, + rls residual",
+            mctx,
+            OnlineConfig(method="context", window=20, context_residual=True),
+        ),
+        ("rls", mrls, OnlineConfig(method="rls", window=20)),
+    ]
+    compiled = fastpred._kernels()
+    for label, mc, oc in cases:
+        times = {}
+        for path in ("compiled", "numpy"):
+            if path == "compiled" and compiled is None:
+                continue
+            fastpred._KERNELS = compiled if path == "compiled" else None
+            Lc = OnlineLearner(mc, oc)
+
+            def upd_ctx(Lc: OnlineLearner = Lc) -> None:
+                d = data[i[0] % 5000]
+                i[0] += 1
+                Lc.update(d[:, 0], d[:, 1], d[:, 2] * 20, d[:, 3], d[:, 4])
+
+            times[path] = _median_us(upd_ctx, n=1000)
+        fastpred._KERNELS = compiled if compiled is not None else False
+        ratio = (
+            f", numpy {times['numpy']:.1f} us ({times['numpy'] / times['compiled']:.1f}x)"
+            if "compiled" in times
+            else " (numba missing: numpy only)"
         )
-
-        def upd_ctx(Lc: OnlineLearner = Lc) -> None:
-            d = data[i[0] % 5000]
-            i[0] += 1
-            Lc.update(d[:, 0], d[:, 1], d[:, 2] * 20, d[:, 3], d[:, 4])
-
-        t_ctx = _median_us(upd_ctx, n=1000)
         print(
-            f"online update context (all_voltages, predict_velocity, k = 1"
-            f"{', + rls residual' if residual else ''}): {t_ctx:.1f} us (target <= 300 us)"
+            f"online update {label} (all_voltages, predict_velocity): "
+            f"{times.get('compiled', times['numpy']):.1f} us{ratio} (target <= 300 us)"
         )
     # the rollout with the linear term of the rls rule (kernel path when numba is there)
     L12 = OnlineLearner(

@@ -42,7 +42,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["evaluate", "rollout", "work_size"]
+__all__ = ["evaluate", "recursive_update", "rollout", "work_size"]
 
 
 def work_size(Np: int, Nc: int, M: int, nh: int, no: int) -> int:
@@ -431,3 +431,213 @@ def evaluate(
                     G[oq + 4 * j + k, col] = -dq_du[j, k, col]
                     G[oq + nv + 4 * j + k, col] = dq_du[j, k, col]
     return f
+
+
+@njit(cache=True)
+def _hidden(W1, b1, U, dz, x, i, h, c):
+    """h = tanh(W1[i] x + b1[i] + U[i] dz), c = 1 - h² (the net at the context z + dz)."""
+    nh, n_in = W1.shape[1], W1.shape[2]
+    k = U.shape[2]
+    for r in range(nh):
+        acc = 0.0
+        for m in range(n_in):
+            acc += W1[i, r, m] * x[i, m]
+        acc += b1[i, r]
+        for m in range(k):
+            acc += U[i, r, m] * dz[m]
+        h[r] = math.tanh(acc)
+        c[r] = 1.0 - h[r] * h[r]
+
+
+@njit(cache=True)
+def _store_cov(Pn, P, i, good, p0, sym):
+    """Store the new covariance ``Pn`` (n, n) as ``P[i]`` if ``good`` and it is finite with a
+    positive diagonal: trace capped at ``p0 * n``, symmetrised with ``sym``; else restart
+    ``P[i] = p0 * I``. Returns whether it was stored."""
+    n = Pn.shape[0]
+    tr = 0.0
+    for a in range(n):
+        if not (Pn[a, a] > 0.0):
+            good = False
+        tr += Pn[a, a]
+        for b in range(n):
+            if not math.isfinite(Pn[a, b]):
+                good = False
+    if not good:
+        for a in range(n):
+            for b in range(n):
+                P[i, a, b] = p0 if a == b else 0.0
+        return False
+    f = 1.0
+    if tr > p0 * n:
+        f = p0 * n / tr
+    for a in range(n):
+        for b in range(n):
+            v = 0.5 * (Pn[a, b] + Pn[b, a]) if sym else Pn[a, b]
+            P[i, a, b] = v * f
+    return True
+
+
+@njit(cache=True)
+def recursive_update(x, t, W1, b1, U, W2, b2, lin, z, Pz, Pr, cst, flags, ok):
+    """One ``context`` (+ ``rls`` residual) or ``rls`` step of the online learner
+    (:mod:`nmpc.controller.learner`) on the newest sample, for one-hidden-layer nets, all
+    arrays updated in place.
+
+    ``x`` (4, n_in), ``t`` (4, no) the normalised sample; ``W1`` (4, H, n_in), ``b1`` (4, H)
+    (the context folded in), ``U`` (4, H, k), ``W2`` (4, no, H), ``b2`` (4, no), ``lin``
+    (4, no, n_in); ``z`` (4, k) and ``Pz`` (4, k, k) the context filter; ``Pr`` (4, m, m)
+    with ``m = H + 1 + n_in`` the covariance of the rls step. ``cst``: ``[R, Q, bound,
+    iterations, lambda, p0_context, p0_rls]``; ``flags`` int64: ``[do_context, do_rls,
+    symmetrise]``. ``ok`` (2, 4) bool out: which nets took each step (the others keep their
+    weights, their covariance restarts at ``p0 * I``). no is 1 or 2. The arithmetic is that
+    of the numpy rules (``ekf_step``, ``rls_step`` and the learner's guards).
+    """
+    R, Q, bound = cst[0], cst[1], cst[2]
+    iters = int(cst[3])
+    lam, pz0, pr0 = cst[4], cst[5], cst[6]
+    do_ctx, do_rls, sym = flags[0] != 0, flags[1] != 0, flags[2] != 0
+    nh, n_in = W1.shape[1], W1.shape[2]
+    no = W2.shape[1]
+    k = U.shape[2]
+    m = nh + 1 + n_in
+    h = np.empty(nh)
+    c = np.empty(nh)
+    dz = np.zeros(k)
+    zero = np.zeros(k)
+    Hz = np.empty((no, k))
+    PHt = np.empty((k, no))
+    Kg = np.empty((k, no))
+    e = np.empty(no)
+    y = np.empty(no)
+    zn = np.empty(k)
+    Pn = np.empty((k, k))
+    phi = np.empty(m)
+    Pphi = np.empty(m)
+    kk = np.empty(m)
+    theta = np.empty((no, m))
+    Prn = np.empty((m, m))
+    for i in range(4):
+        ok[0, i] = True
+        ok[1, i] = True
+        if do_ctx:
+            # iterated EKF on z (context_iterations Gauss-Newton relinearisations)
+            for a in range(k):
+                dz[a] = 0.0
+            finite = True
+            for _ in range(iters):
+                _hidden(W1, b1, U, dz, x, i, h, c)
+                for o in range(no):
+                    acc = 0.0
+                    for r in range(nh):
+                        acc += W2[i, o, r] * h[r]
+                    acc += b2[i, o]
+                    for q in range(n_in):
+                        acc += lin[i, o, q] * x[i, q]
+                    y[o] = acc
+                    for a in range(k):
+                        s = 0.0
+                        for r in range(nh):
+                            s += W2[i, o, r] * c[r] * U[i, r, a]
+                        Hz[o, a] = s
+                    # innovation linearised at z + dz: t - y - H (z - (z + dz))
+                    lin_e = 0.0
+                    for a in range(k):
+                        lin_e += Hz[o, a] * dz[a]
+                    e[o] = t[i, o] - y[o] + lin_e
+                for a in range(k):
+                    for o in range(no):
+                        s = 0.0
+                        for b in range(k):
+                            s += Pz[i, a, b] * Hz[o, b]
+                        PHt[a, o] = s
+                if no == 1:
+                    S = R
+                    for a in range(k):
+                        S += Hz[0, a] * PHt[a, 0]
+                    for a in range(k):
+                        Kg[a, 0] = PHt[a, 0] / S
+                else:
+                    s00, s01, s10, s11 = R, 0.0, 0.0, R
+                    for a in range(k):
+                        s00 += Hz[0, a] * PHt[a, 0]
+                        s01 += Hz[0, a] * PHt[a, 1]
+                        s10 += Hz[1, a] * PHt[a, 0]
+                        s11 += Hz[1, a] * PHt[a, 1]
+                    det = s00 * s11 - s01 * s10
+                    for a in range(k):  # K = P H^T S^-1
+                        Kg[a, 0] = (PHt[a, 0] * s11 - PHt[a, 1] * s10) / det
+                        Kg[a, 1] = (PHt[a, 1] * s00 - PHt[a, 0] * s01) / det
+                for a in range(k):
+                    s = z[i, a]
+                    for o in range(no):
+                        s += Kg[a, o] * e[o]
+                    zn[a] = s
+                for a in range(k):
+                    for b in range(k):
+                        s = 0.0
+                        for o in range(no):
+                            s += Kg[a, o] * PHt[b, o]
+                        Pn[a, b] = Pz[i, a, b] - s
+                    Pn[a, a] += Q
+                for a in range(k):
+                    if not math.isfinite(zn[a]):
+                        finite = False
+                if not finite:
+                    break
+                for a in range(k):
+                    dz[a] = min(max(zn[a], -bound), bound) - z[i, a]
+            good = _store_cov(Pn, Pz, i, finite, pz0, sym)
+            ok[0, i] = good
+            if good:
+                for r in range(nh):  # fold the context step into the first-layer biases
+                    s = 0.0
+                    for a in range(k):
+                        s += U[i, r, a] * dz[a]
+                    b1[i, r] += s
+                for a in range(k):
+                    z[i, a] += dz[a]
+        if do_rls:
+            _hidden(W1, b1, U, zero, x, i, h, c)
+            for r in range(nh):
+                phi[r] = h[r]
+            phi[nh] = 1.0
+            for q in range(n_in):
+                phi[nh + 1 + q] = x[i, q]
+            for o in range(no):
+                for r in range(nh):
+                    theta[o, r] = W2[i, o, r]
+                theta[o, nh] = b2[i, o]
+                for q in range(n_in):
+                    theta[o, nh + 1 + q] = lin[i, o, q]
+            den = lam
+            for a in range(m):
+                s = 0.0
+                for b in range(m):
+                    s += Pr[i, a, b] * phi[b]
+                Pphi[a] = s
+                den += phi[a] * s
+            for a in range(m):
+                kk[a] = Pphi[a] / den
+            good = True
+            for o in range(no):
+                s = 0.0
+                for a in range(m):
+                    s += theta[o, a] * phi[a]
+                eo = t[i, o] - s
+                for a in range(m):
+                    theta[o, a] += eo * kk[a]
+                    if not math.isfinite(theta[o, a]):
+                        good = False
+            for a in range(m):
+                for b in range(m):
+                    Prn[a, b] = (Pr[i, a, b] - kk[a] * Pphi[b]) / lam
+            good = _store_cov(Prn, Pr, i, good, pr0, True)
+            ok[1, i] = good
+            if good:
+                for o in range(no):
+                    for r in range(nh):
+                        W2[i, o, r] = theta[o, r]
+                    b2[i, o] = theta[o, nh]
+                    for q in range(n_in):
+                        lin[i, o, q] = theta[o, nh + 1 + q]

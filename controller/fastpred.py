@@ -406,7 +406,10 @@ class FastPredictor:
     def set_params(self, p: NetParams) -> None:
         """Use new weights (folds the normalisation again; a few microseconds). The fold of
         the first layer is reused when its arrays and the normalisation are the same objects
-        as before (the output-layer rules of the online learner change only the last layer)."""
+        as before (the output-layer rules of the online learner change only the last layer),
+        only its bias column is refolded when just the first-layer biases are new (the
+        context filter's step), and the output layer's fold is reused when its arrays are the
+        same objects."""
         nj = N_JOINTS
         if p.x_mean.shape != (nj, p.n_in) or p.weights[0].shape[2] != p.n_in:
             raise NmpcError(
@@ -415,29 +418,70 @@ class FastPredictor:
         prev = getattr(self, "_p", None)
         vel = p.predict_velocity
         d_scale = 1.0 if vel else 1.0 / p.Ts  # d -> dq
-        if (
+        same_w1 = (
             prev is not None
             and p.weights[0] is prev.weights[0]
-            and p.biases[0] is prev.biases[0]
             and p.x_mean is prev.x_mean
             and p.x_std is prev.x_std
             and (p.Ts, vel, p.layout) == (prev.Ts, prev.predict_velocity, prev.layout)
-        ):
+        )
+        if same_w1 and prev is not None and p.biases[0] is prev.biases[0]:
             wa, waT = self._wa, self._waT
+        elif same_w1:  # only the first-layer biases moved (the context filter's step)
+            b1 = p.biases[0] - self._w1_mean
+            wa = self._wa.copy()
+            wa[:, 12] = b1.reshape(-1)
+            waT = self._waT.copy()
+            waT[12] = wa[:, 12]
         else:
             w1 = p.weights[0] / p.x_std[:, None, :]  # physical inputs
-            b1 = p.biases[0] - np.einsum("ihk,ik->ih", w1, p.x_mean)
+            self._w1_mean = np.einsum("ihk,ik->ih", w1, p.x_mean)
+            b1 = p.biases[0] - self._w1_mean
             h = w1.shape[1]
             wa = np.zeros((nj * h, 13))
             wa[:, :12] = _fold_u(w1, p.layout, d_scale).reshape(nj * h, 12)
             wa[:, 12] = b1.reshape(-1)
             waT = np.ascontiguousarray(wa.T)
+        same_out = (
+            same_w1
+            and prev is not None
+            and len(p.weights) == 2
+            and p.weights[-1] is prev.weights[-1]
+            and p.biases[-1] is prev.biases[-1]
+            and p.linear is prev.linear
+            and p.y_mean is prev.y_mean
+            and p.y_std is prev.y_std
+        )
         self._p = p
         self._wa, self._waT = wa, waT
         self._hidden = [
             (_block_diag(w), b.reshape(-1))
             for w, b in zip(p.weights[1:-1], p.biases[1:-1], strict=True)
         ]
+        no = p.n_out
+        if not same_out:  # else only the first layer moved (the context filter)
+            self._wo_c = None
+            self._wl = self._fold_out(p, d_scale)
+        wl = self._wl
+        # next internal state s' = A s + B y
+        A, B = _state_update(vel, p.increment)
+        self._A, self._B = A, B
+        self._simple = (not vel) and p.increment
+        # compact arguments of the compiled kernels (one hidden layer only): output row r
+        # reads the hidden block of joint r % 4
+        self._kernel_params = None
+        if len(p.weights) == 2:
+            if self._wo_c is None:
+                wo = self._wo_stacked
+                self._wo_c = np.ascontiguousarray(wo.transpose(1, 0, 2).reshape(no * nj, -1))
+            wo_c = self._wo_c
+            mode = np.array([int(self._simple), int(vel)], dtype=np.int64)
+            self._kernel_params = (waT, wa, wo_c, self._bo, A, B, mode, float(p.Ts), wl)
+
+    def _fold_out(self, p: NetParams, d_scale: float) -> np.ndarray:
+        """The output layer in physical units (sets ``_wo``, ``_bo``, ``_wo_stacked``
+        (4, O, H), ``_has_linear``); returns the linear term's weights (4 O, 13)."""
+        nj = N_JOINTS
         wo = p.weights[-1] * p.y_std[:, :, None]  # (4, O, H)
         bo = p.biases[-1] * p.y_std + p.y_mean  # (4, O)
         no = p.n_out
@@ -448,6 +492,7 @@ class FastPredictor:
         wo_bd[:, ar, ar, :] = wo.transpose(1, 0, 2)
         self._wo = wo_bd.reshape(no * nj, nj * hl)
         self._bo = np.ascontiguousarray(bo.T.reshape(-1))
+        self._wo_stacked = wo
         # the linear term: y += wl u, rows ordered as the outputs
         wl = np.zeros((no * nj, 13))
         self._has_linear = p.linear is not None
@@ -461,18 +506,7 @@ class FastPredictor:
             f = _fold_u(wl_p, p.layout, d_scale)  # (4, O, 12)
             wl[:, :12] = f.transpose(1, 0, 2).reshape(no * nj, 12)
             wl[:, 12] = bl.T.reshape(-1)
-        self._wl = wl
-        # next internal state s' = A s + B y
-        A, B = _state_update(vel, p.increment)
-        self._A, self._B = A, B
-        self._simple = (not vel) and p.increment
-        # compact arguments of the compiled kernels (one hidden layer only): output row r
-        # reads the hidden block of joint r % 4
-        self._kernel_params = None
-        if len(p.weights) == 2:
-            wo_c = np.ascontiguousarray(wo.transpose(1, 0, 2).reshape(no * nj, hl))
-            mode = np.array([int(self._simple), int(vel)], dtype=np.int64)
-            self._kernel_params = (waT, wa, wo_c, self._bo, A, B, mode, float(p.Ts), wl)
+        return wl
 
     def _check(
         self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray

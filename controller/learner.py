@@ -66,6 +66,11 @@ Step rules (``[online] method``):
   costs one small filter step per sample: the nets already know the family of
   plants they were trained across and only have to find where in it they are.
 
+With numba installed and one-hidden-layer nets, the ``rls`` step and the per-net
+``context`` step (with its residual) run as one compiled call
+(:func:`nmpc.controller._kernels.recursive_update`: the same arithmetic, results equal
+to rounding, ``tests/test_kernels.py``); ``NMPC_NO_NUMBA=1`` uses the numpy rules.
+
 The recursive rules take one step per ``update`` on the newest sample
 (``steps_per_update`` only switches them off at 0; ``learning_rate``,
 ``window`` and ``replay`` do not enter the step). A detected change (below)
@@ -99,6 +104,7 @@ the covariance instead (the step rule stays).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import replace
 from typing import Any
@@ -106,7 +112,7 @@ from typing import Any
 import numpy as np
 
 from nmpc import NmpcError
-from nmpc.controller.fastpred import N_JOINTS, FastPredictor, NetParams
+from nmpc.controller.fastpred import N_JOINTS, FastPredictor, NetParams, _kernels
 from nmpc.data.types import Transitions
 from nmpc.workflows.schema import OnlineConfig
 
@@ -221,6 +227,11 @@ class OnlineLearner:
                 self.predictor.set_params(p)
             self._n_rls = p.weights[-1].shape[2] + 1 + p.n_in
         self._reset_cov()
+        self._use_kernel = self._kernel_ok()
+        self._kernel_args: tuple | None = None
+        self._raw_x = np.zeros((N_JOINTS, p.n_in))  # scratch of _add
+        self._raw_t = np.zeros((N_JOINTS, p.n_out))
+        self._no_cov = np.zeros((N_JOINTS, 1, 1))
 
     @property
     def params(self) -> NetParams:
@@ -276,8 +287,23 @@ class OnlineLearner:
         self, q: np.ndarray, dq: np.ndarray, V: np.ndarray, q_next: np.ndarray, dq_next: np.ndarray
     ) -> None:
         p = self._p
-        x = p.inputs(q, dq, V)[:, 0]
-        t = p.targets(q, dq, q_next, dq_next)[:, 0]
+        q, dq, V = (np.asarray(a, dtype=np.float64).reshape(N_JOINTS) for a in (q, dq, V))
+        q_next = np.asarray(q_next, dtype=np.float64).reshape(N_JOINTS)
+        dq_next = np.asarray(dq_next, dtype=np.float64).reshape(N_JOINTS)
+        raw = self._raw_x  # [V or V_i, q, dq] per net, physical units
+        nv = raw.shape[1] - 8
+        raw[:, nv : nv + 4] = q
+        raw[:, nv + 4 :] = dq
+        if nv == 4:
+            raw[:, :4] = V
+        else:
+            raw[:, 0] = V
+        x = (raw - p.x_mean) / p.x_std
+        y = self._raw_t
+        y[:, 0] = q_next - q if p.increment else q_next
+        if p.n_out == 2:
+            y[:, 1] = dq_next - dq if p.increment else dq_next
+        t = (y - p.y_mean) / p.y_std
         if not (np.isfinite(x).all() and np.isfinite(t).all()):
             raise NmpcError("online learner: a measurement has non-finite values")
         self._x[:, self._pos] = x
@@ -298,14 +324,14 @@ class OnlineLearner:
         self._add(q, dq, V, q_next, dq_next)
         xw, tw = self._window()
         p_old = self._p
-        r = p_old.forward(xw) - tw
+        r, loss0 = self._residuals(p_old, xw, tw)
         cfg = self.cfg
         change = self._detect_change(r)
         if change:
             r = r[:, [self._pos_newest]]
             self._restart_window()
             xw, tw = self._window()
-        loss0 = (r**2).mean(axis=(1, 2))
+            loss0 = (r**2).mean(axis=(1, 2))
         if not cfg.enabled or cfg.steps_per_update == 0:
             lb = float(loss0.mean())
             return {
@@ -425,18 +451,79 @@ class OnlineLearner:
             return cfg.residual_covariance_init
         return cfg.covariance_init
 
+    @staticmethod
+    def _residuals(p: NetParams, x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised residuals ``y(x) - t`` (4, n, n_out) and their mean square per net (4,)."""
+        r = p.forward(x) - t
+        return r, np.einsum("inj,inj->i", r, r) / (r.shape[1] * r.shape[2])
+
+    def _kernel_ok(self) -> bool:
+        """Whether the compiled step (:func:`nmpc.controller._kernels.recursive_update`)
+        does this rule: ``rls`` or a per-net ``context`` filter (with or without the
+        residual) on one-hidden-layer nets, numba installed."""
+        p, cfg = self._p0, self.cfg
+        return (
+            _kernels() is not None
+            and len(p.weights) == 2
+            and p.n_out <= 2
+            and (cfg.method == "rls" or (cfg.method == "context" and not cfg.context_shared))
+        )
+
+    def _kernel_update(self, x: np.ndarray, t: np.ndarray) -> tuple[NetParams, np.ndarray]:
+        """The stages of :meth:`_stages` in one compiled call (same arithmetic, to rounding)."""
+        kern = _kernels()
+        assert kern is not None
+        cfg, p = self.cfg, self._p
+        stages = self._stages()
+        nj = N_JOINTS
+        if self._kernel_args is None:  # what stays the same from one update to the next
+            W1 = p.weights[0]
+            U = p.context_weights
+            if U is None:
+                U = np.zeros(W1.shape[:2] + (1,))
+            cst = [cfg.measurement_noise, cfg.process_noise, cfg.context_bound]
+            cst += [cfg.context_iterations, cfg.forgetting]
+            cst += [self._stage_p0("context"), self._stage_p0("rls")]
+            flags = [int("context" in stages), int("rls" in stages), 0]
+            self._kernel_args = (U, np.array(cst), np.array(flags, np.int64))
+        U, cst, flags = self._kernel_args
+        W1, W2 = p.weights
+        b1, b2 = p.biases[0].copy(), p.biases[1]
+        z = p.context.copy() if p.context is not None else np.zeros((nj, U.shape[2]))
+        lin = p.linear if p.linear is not None else np.zeros((nj, p.n_out, p.n_in))
+        if "rls" in stages:  # the output layer moves too (else the kernel only reads it)
+            W2, b2, lin = W2.copy(), b2.copy(), lin.copy()
+        flags[2] = int((self.n_updates + 1) % 16 == 0)  # symmetrise
+        ok = np.ones((2, nj), dtype=bool)
+        # the covariances are the learner's own arrays: updated in place
+        Pz = self._Ps.get("context", self._no_cov)
+        Pr = self._Ps.get("rls", self._no_cov)
+        kern.recursive_update(x, t, W1, b1, U, W2, b2, lin, z, Pz, Pr, cst, flags, ok)
+        p = replace(
+            p,
+            weights=(W1, W2),
+            biases=(b1, b2),
+            linear=lin if "rls" in stages else p.linear,
+            context=z if p.context is not None else None,
+        )
+        ok_any = (ok[0] & ("context" in stages)) | (ok[1] & ("rls" in stages))
+        return p, ok_any
+
     def _recursive_update(self, change: bool, loss0: np.ndarray, t0: float) -> dict[str, Any]:
         """One ``rls`` / ``ekf`` / ``context`` step on the newest sample (module docstring)."""
         i = self._pos_newest
         x, t = self._x[:, i], self._t[:, i]  # (4, n_in), (4, n_out)
         p = self._p
         ok_any = np.zeros(N_JOINTS, dtype=bool)
-        for stage in self._stages():
-            p, ok = self._stage(stage, p, x, t)
-            ok_any |= ok
+        if self._use_kernel:
+            p, ok_any = self._kernel_update(x, t)
+        else:
+            for stage in self._stages():
+                p, ok = self._stage(stage, p, x, t)
+                ok_any |= ok
         self.n_updates += 1
         xw, tw = self._window()
-        loss1 = ((p.forward(xw) - tw) ** 2).mean(axis=(1, 2))
+        loss1 = self._residuals(p, xw, tw)[1]
         accepted = bool(ok_any.any())
         return self._finish(accepted, p, loss0, loss1 if accepted else loss0, change, t0)
 
@@ -561,8 +648,8 @@ class OnlineLearner:
         err = np.abs(r[:, :, 0]) * self._p.y_std[:, :1]  # (4, n) |q(k+1) error| [rad]
         i = self._pos_newest
         e_new = float(err[:, i].max())
-        others = np.delete(err, i, axis=1)
-        level = float(np.sqrt((others**2).mean(axis=1)).max())
+        ss = np.einsum("in,in->i", err, err) - err[:, i] ** 2  # the other samples
+        level = math.sqrt(max(float(ss.max()), 0.0) / (err.shape[1] - 1))
         if e_new > max(cfg.change_factor * level, np.radians(cfg.change_min_deg)):
             self.n_changes += 1
             self._boost = cfg.change_boost_updates

@@ -225,3 +225,70 @@ def test_nmpc_steps_match_the_numpy_path(rng: np.random.Generator, solver: str) 
         assert a.iterations == b.iterations and a.solver_status == b.solver_status
         assert np.allclose(a.V, b.V, rtol=0, atol=1e-9)
         assert abs(a.cost - b.cost) <= 1e-9 * abs(b.cost)
+
+
+def _context_params(rng: np.random.Generator, k: int, **kw) -> NetParams:
+    from dataclasses import replace
+
+    p = _params(rng, Ts=0.1, **kw)
+    U = rng.normal(0, 0.5, (4, p.weights[0].shape[1], k))
+    return replace(p, context_weights=U, context=np.zeros((4, k)))
+
+
+RECURSIVE_CASES = [
+    ("context", {"k": 1, "velocity": True, "inputs": "all_voltages"}, {"context_residual": True}),
+    ("context", {"k": 2, "velocity": True, "inputs": "all_voltages"}, {"context_iterations": 3}),
+    ("context", {"k": 1, "velocity": False, "inputs": "paper"}, {"context_residual": True}),
+    ("rls", {"velocity": True, "inputs": "paper"}, {}),
+    ("rls", {"velocity": False, "inputs": "all_voltages"}, {"forgetting": 0.95}),
+]
+
+
+@pytest.mark.parametrize("method,net,online", RECURSIVE_CASES)
+def test_compiled_recursive_update_equals_numpy(
+    rng: np.random.Generator, method: str, net: dict, online: dict
+) -> None:
+    """The compiled learner step (context filter, its RLS residual, plain RLS) follows the
+    numpy rules to rounding over 300 samples with an abrupt change halfway."""
+    from nmpc.controller.learner import OnlineLearner
+    from nmpc.workflows.schema import OnlineConfig
+
+    net = dict(net)
+    k = net.pop("k", 0)
+    p = _context_params(rng, k, **net) if k else _params(rng, Ts=0.1, **net)
+    cfg = OnlineConfig(method=method, window=20, change_factor=4.0, **online)
+    fast, ref = OnlineLearner(p, cfg), OnlineLearner(p, cfg)
+    assert fast._use_kernel
+    ref._use_kernel = False
+    q = rng.normal(0, 0.3, (300, 4))
+    V = rng.normal(0, 3.0, (300, 4))
+    dq = rng.normal(0, 0.5, (300, 4))
+    if k:  # a plant of the family: the nets at a hidden context that jumps halfway
+        zs = [rng.normal(0, 0.7, (4, k)), rng.normal(0, 0.7, (4, k))]
+        plants = [FastPredictor(p.with_context(z)) for z in zs]
+        nxt = [plants[j >= 150].step(q[j], dq[j], V[j]) for j in range(300)]
+        q_next = np.array([a[0][0] for a in nxt]) + np.where(np.arange(300)[:, None] >= 150, 0.3, 0)
+        dq_next = np.array([a[1][0] for a in nxt])
+    else:
+        step = 0.02 * np.tanh(V + q) + np.where(np.arange(300)[:, None] >= 150, 0.5, 0.0)
+        q_next, dq_next = q + step, dq + step
+    for j in range(300):
+        a = fast.update(q[j], dq[j], V[j], q_next[j], dq_next[j])
+        b = ref.update(q[j], dq[j], V[j], q_next[j], dq_next[j])
+        assert a["change"] == b["change"] and a["accepted"] == b["accepted"], j
+        assert abs(a["loss_after"] - b["loss_after"]) <= 1e-7 * max(1.0, abs(b["loss_after"]))
+    assert fast.n_changes == ref.n_changes >= 1
+    pa, pb = fast.params, ref.params
+    assert _close(pa.flat(), pb.flat(), 1e-10)
+    assert (pa.linear is None) == (pb.linear is None)
+    if pb.linear is not None:
+        assert _close(pa.linear, pb.linear, 1e-10)
+    if k:
+        assert _close(pa.context, pb.context, 1e-10)
+        assert np.abs(pa.context).max() > 1e-3  # the filter moved
+    for stage in ref._Ps:
+        assert _close(fast._Ps[stage], ref._Ps[stage], 1e-10)
+    V5 = rng.normal(0, 3.0, (5, 4))
+    assert _close(
+        fast.predictor.rollout(q[0], dq[0], V5)[0], ref.predictor.rollout(q[0], dq[0], V5)[0]
+    )

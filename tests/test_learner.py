@@ -179,3 +179,32 @@ def test_bias_step_equals_the_general_gauss_newton_step(pretrained, stream20: Tr
         fast.update(*args)
         general.update(*args)
     np.testing.assert_allclose(fast.params.flat(), general.params.flat(), rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("layout", ["paper", "all_voltages"])
+@pytest.mark.parametrize("increment,velocity", [(True, False), (True, True), (False, True)])
+def test_window_samples_are_the_nets_normalised_inputs_and_targets(
+    layout: str, increment: bool, velocity: bool
+) -> None:
+    """The learner's sample bookkeeping gives what NetParams.inputs/targets give."""
+    from dataclasses import replace
+
+    from nmpc.controller.model import NeuralModel
+    from nmpc.workflows.schema import ModelConfig
+
+    rng = np.random.default_rng(3)
+    p = NeuralModel(ModelConfig(inputs=layout, predict_velocity=velocity), 0.1).params()
+    p = replace(
+        p,
+        increment=increment,
+        x_mean=rng.normal(size=p.x_mean.shape),
+        x_std=rng.uniform(0.5, 2.0, p.x_std.shape),
+        y_mean=rng.normal(size=p.y_mean.shape),
+        y_std=rng.uniform(0.5, 2.0, p.y_std.shape),
+    )
+    lr = OnlineLearner(p, OnlineConfig(window=5))
+    q, dq, V, qn, dqn = rng.normal(size=(5, 4))
+    lr.update(q, dq, V, qn, dqn)
+    x, t = lr._window()
+    np.testing.assert_allclose(x[:, 0], p.inputs(q, dq, V)[:, 0], rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(t[:, 0], p.targets(q, dq, qn, dqn)[:, 0], rtol=1e-14, atol=1e-14)
