@@ -46,6 +46,7 @@ __all__ = [
     "layout_toml",
     "rules_hash",
     "PREFLIGHT_SAMPLES",
+    "PREFLIGHT_TRIES",
     "FINE_SAMPLES",
 ]
 
@@ -54,6 +55,16 @@ PREFLIGHT_SAMPLES = 25
 
 FINE_SAMPLES = 121
 """Samples per lap of the fine check (generated layouts, tests)."""
+
+PREFLIGHT_TRIES = (
+    (PREFLIGHT_SAMPLES, 0.0),
+    (FINE_SAMPLES, 0.0),
+    (PREFLIGHT_SAMPLES, 0.03),
+    (FINE_SAMPLES, 0.03),
+)
+"""(samples, margin [m]) of the checks the pre-run check tries in turn until one finds a
+branch: the coarse one first (cheap, enough for most layouts), then finer and more
+cautious ones before a layout is refused (the first one's reason is given)."""
 
 
 @dataclass
@@ -250,9 +261,10 @@ _RUN_VERDICTS: dict[str, str] = {}  # geometry key -> "" (feasible) or the reaso
 
 
 def require_feasible_for_run(wf: Any, q0: np.ndarray) -> None:
-    """The coarse check every run makes before it starts (:data:`PREFLIGHT_SAMPLES`, at the
-    run's own ``min_clearance``), remembered per layout for this process: the runs of a
-    pipeline or of a sweep worker share a layout and pay for the check once."""
+    """The check every run makes before it starts (:data:`PREFLIGHT_TRIES`: coarse at the
+    run's own ``min_clearance`` first, finer and with a margin before refusing), remembered
+    per layout for this process: the runs of a pipeline or of a sweep worker share a layout
+    and pay for the check once."""
     from nmpc.workflows.schema import section_hash
 
     key = section_hash(
@@ -264,8 +276,17 @@ def require_feasible_for_run(wf: Any, q0: np.ndarray) -> None:
         [float(v) for v in q0],
     )
     if key not in _RUN_VERDICTS:
-        res = check_layout(wf, q0, samples=PREFLIGHT_SAMPLES, margin_m=0.0)
-        _RUN_VERDICTS[key] = "" if res.ok else res.reason
+        # the check follows one branch greedily (the posture closest to the previous one),
+        # so a coarse step or a tight clearance can lead it into a corner that a finer or
+        # more cautious branch avoids; any branch found proves the layout feasible
+        reason = ""
+        for samples, margin in PREFLIGHT_TRIES:
+            res = check_layout(wf, q0, samples=samples, margin_m=margin)
+            if res.ok:
+                reason = ""
+                break
+            reason = reason or res.reason  # the first (coarse, tightest) attempt's reason
+        _RUN_VERDICTS[key] = reason
     if _RUN_VERDICTS[key]:
         raise NmpcError(f"infeasible layout: {_RUN_VERDICTS[key]}")
 

@@ -139,3 +139,41 @@ def test_a_path_that_needs_postures_beyond_the_joint_limits_is_refused():
     res = check_layout(parse_workflow(d), np.radians(paper.simulate.q0_deg), samples=41)
     assert not res.ok and "outside the joint limits" in res.reason
     assert check_layout(paper, np.radians(paper.simulate.q0_deg), samples=41).ok
+
+
+# a layout of `nmpc layout random` (paper workflow, four spheres, 3 cm margin) on which the
+# greedy branch-following of the coarse check at the run's own clearance gets stuck
+_HARD = {
+    "waypoints": [
+        [0.468753, -0.344212, 0.49423],
+        [0.467665, 0.22662, 0.49423],
+        [0.467665, 0.22662, 0.102614],
+        [0.468753, -0.344212, 0.102614],
+    ],
+    "obstacles": [
+        ([0.191444, 0.088917, 0.642642], 0.048533),
+        ([0.251987, 0.122107, 0.57536], 0.044585),
+        ([0.46178, 0.065336, 0.323791], 0.056381),
+        ([0.265756, -0.195148, 0.471733], 0.059268),
+    ],
+    "q0_deg": [-36.29031809646574, 93.20742690917643, -68.56570626807073, -59.569640114242986],
+}
+
+
+def test_the_pre_run_check_does_not_refuse_a_layout_a_finer_check_finds_feasible(paper) -> None:
+    from nmpc.controller import layout as L
+
+    wf = layout_workflow(paper, _HARD["waypoints"], True, _HARD["obstacles"], _HARD["q0_deg"])
+    q0 = np.radians(_HARD["q0_deg"])
+    coarse = check_layout(wf, q0, samples=L.PREFLIGHT_SAMPLES, margin_m=0.0)
+    fine = check_layout(wf, q0, samples=L.FINE_SAMPLES, margin_m=0.0)
+    assert not coarse.ok and "no posture" in coarse.reason
+    assert fine.ok and fine.clearances.min() >= wf.controller.min_clearance - 1e-6
+    L._RUN_VERDICTS.clear()
+    L.require_feasible_for_run(wf, q0)  # does not raise
+    # a layout no branch clears is still refused, with the coarse check's reason
+    tight = layout_workflow(
+        paper, _HARD["waypoints"], True, [([0.35, 0.0, 0.45], 0.12)], _HARD["q0_deg"]
+    )
+    with pytest.raises(NmpcError, match="infeasible layout"):
+        L.require_feasible_for_run(tight, q0)
