@@ -321,7 +321,7 @@ class LayoutRules(BaseModel):
     n_spheres: int = Field(4, ge=0, le=16, description="spheres per layout")
     radius: Range = Field((0.04, 0.06), description="sphere radius [m]")
     margin_m: float = Field(0.03, ge=0.0, description="clearance above min_clearance [m]")
-    sphere_tries: int = Field(40, ge=1, description="placements tried per layout")
+    sphere_tries: int = Field(100, ge=1, description="placements tried per drawn path")
     check_samples: int = Field(FINE_SAMPLES, ge=2, description="samples of the final check")
     max_tries: int = Field(30, ge=1, description="layouts drawn before giving up")
 
