@@ -220,3 +220,55 @@ def test_layouts_made_once_by_the_driver_and_a_missing_one_is_a_row(tmp_path) ->
     df = read_results(tmp_path / "bad")
     assert res.failed == 2 and (df["status"] == "failed").all()
     assert df["error"].str.contains("layout").all(), df["error"].tolist()
+
+
+def _sleep_and_report(path: str) -> None:
+    import os
+    import time
+
+    with open(path, "w") as f:
+        f.write(str(os.getpid()))
+    time.sleep(60)
+
+
+def _driver(path: str) -> None:
+    import multiprocessing as mp
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    from nmpc.workflows.sweep import _pool_init
+
+    with ProcessPoolExecutor(
+        1, mp_context=mp.get_context("spawn"), initializer=_pool_init, initargs=(os.getpid(),)
+    ) as pool:
+        pool.submit(_sleep_and_report, path).result()
+
+
+def test_pool_workers_exit_when_the_driver_is_killed(tmp_path) -> None:
+    """A killed sweep leaves no worker running on (it would write the runs a resumed sweep
+    runs again)."""
+    import multiprocessing as mp
+    import os
+    import time
+
+    path = tmp_path / "worker.pid"
+    driver = mp.get_context("spawn").Process(target=_driver, args=(str(path),))
+    driver.start()
+    t0 = time.time()
+    while not (path.exists() and path.read_text()) and time.time() - t0 < 60:
+        time.sleep(0.1)
+    worker = int(path.read_text())
+    os.kill(worker, 0)  # running
+    driver.kill()
+    driver.join()
+    t0 = time.time()
+    alive = True
+    while alive and time.time() - t0 < 10:
+        time.sleep(0.2)
+        try:
+            os.kill(worker, 0)
+            with open(f"/proc/{worker}/stat") as f:  # a zombie is gone too
+                alive = f.read().split()[2] != "Z"
+        except (ProcessLookupError, FileNotFoundError):
+            alive = False
+    assert not alive, "the worker outlived its driver"

@@ -525,6 +525,20 @@ def _worker_init() -> None:
         pass
 
 
+def _pool_init(driver_pid: int) -> None:
+    """Initializer of the local pools' worker processes: exit when the driver is gone (a
+    killed ``nmpc sweep`` must not leave workers that go on writing the runs a resumed
+    sweep runs again)."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == driver_pid:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="nmpc-driver-watch", daemon=True).start()
+
+
 def _run_job_local(spec: dict[str, Any], out_dir: str) -> dict[str, Any]:
     _worker_init()
     return run_job(spec, out_dir)
@@ -706,7 +720,12 @@ def _prepare_layouts(
     if workers <= 1 or len(specs) == 1:
         errs = [_make_layout(s, str(out)) for s in specs]
     else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=mp.get_context("spawn"),
+            initializer=_pool_init,
+            initargs=(os.getpid(),),
+        ) as pool:
             errs = list(pool.map(_make_layout, specs, [str(out)] * len(specs)))
     for s, e in zip(specs, errs, strict=True):
         if e is not None:
@@ -726,7 +745,9 @@ def _local_executor(
     while pending:
         broken: list[dict] = []
         ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        with ProcessPoolExecutor(
+            max_workers=workers, mp_context=ctx, initializer=_pool_init, initargs=(os.getpid(),)
+        ) as pool:
             futs = {pool.submit(_run_job_local, s, out): s for s in pending}
             for fut in as_completed(futs):
                 spec = futs[fut]
