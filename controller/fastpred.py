@@ -384,6 +384,8 @@ class FastPredictor:
 
     _wa: np.ndarray  # first layer on u = [s, V, 1] and its transpose, set by set_params
     _waT: np.ndarray
+    _w1_mean: np.ndarray  # first-layer weights (physical) times the input means, (4, H)
+    _wo_c: np.ndarray | None  # output weights as the kernels take them (cached)
 
     def __init__(self, params: NetParams) -> None:
         self.set_params(params)
