@@ -79,6 +79,9 @@ def sweep(
         show_default=False,
     ),
     resume: bool = typer.Option(False, "--resume", help="Run only the jobs without a row."),
+    retry_failed: bool = typer.Option(
+        False, "--retry-failed", help="With --resume: run the failed jobs again too."
+    ),
     force: bool = typer.Option(False, "--force", help="Discard an existing results table."),
     json_out: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, no summary."),
@@ -98,6 +101,8 @@ def sweep(
     out_dir = out if out is not None else Path("data") / "sweeps" / sw.name
     if workers is not None and workers < 1:
         raise NmpcError("--workers must be >= 1")
+    if retry_failed and not resume:
+        raise NmpcError("--retry-failed goes with --resume")
     use_ray = ray is not None
     address = None if ray in (None, "local") else ray
     show_bar = err_console.is_terminal and not quiet and not json_out
@@ -124,6 +129,7 @@ def sweep(
                 use_ray=use_ray,
                 ray_address=address,
                 resume=resume,
+                retry_failed=retry_failed,
                 force=force,
                 log=log,
                 progress=prog,
@@ -136,6 +142,7 @@ def sweep(
             use_ray=use_ray,
             ray_address=address,
             resume=resume,
+            retry_failed=retry_failed,
             force=force,
             log=log,
         )

@@ -154,6 +154,10 @@ def test_resume_runs_only_missing_jobs_and_failed_job_is_a_row(tmp_path) -> None
     assert done_before < set(df2["job_id"])
     again = run_sweep(sw, out, workers=1, resume=True)
     assert again.ran == 0 and again.skipped == 4
+    # --retry-failed runs the two failed jobs again (they fail again: the same refusal)
+    retry = run_sweep(sw, out, workers=1, resume=True, retry_failed=True)
+    assert (retry.ran, retry.skipped, retry.failed) == (2, 2, 2)
+    assert len(read_results(out)) == 4
 
 
 def test_ray_gives_the_same_metrics_as_the_local_pool(tmp_path) -> None:

@@ -829,13 +829,15 @@ def run_sweep(
     use_ray: bool = False,
     resume: bool = False,
     force: bool = False,
+    retry_failed: bool = False,
     log: Callable[[str], None] | None = None,
     progress: Callable[[int, int, int], None] | None = None,
 ) -> SweepResult:
     """Run every job of ``sweep`` not yet in ``out/results.parquet``.
 
-    ``resume`` keeps the existing rows and runs only the jobs without one; without it an
-    existing table is refused unless ``force`` (which starts it anew). ``use_ray`` runs the
+    ``resume`` keeps the existing rows and runs only the jobs without one (with
+    ``retry_failed``, also the jobs whose row failed); without it an existing table is
+    refused unless ``force`` (which starts it anew). ``use_ray`` runs the
     jobs as Ray tasks (``ray_address``: None starts a local Ray, ``"auto"`` or an address joins a
     cluster), else a local process pool of ``workers`` (default: the CPU count).
     ``progress(done, failed, total)`` is called after every finished job.
@@ -879,7 +881,11 @@ def run_sweep(
         except (OSError, pa.ArrowInvalid) as err:
             raise NmpcError(f"cannot read {results} to resume: {err}") from None
         ids = {j.job_id for j in jobs}
-        rows = {r["job_id"]: r for r in old if r["job_id"] in ids}
+        rows = {
+            r["job_id"]: r
+            for r in old
+            if r["job_id"] in ids and not (retry_failed and r.get("status") != "ok")
+        }
     table = _Table(results, jobs, meta, rows)
     with atomic_path(out_dir / "sweep.json", force=True) as tmp:
         tmp.write_text(json.dumps(json.loads(meta["nmpc.sweep"]), indent=2, sort_keys=True))
