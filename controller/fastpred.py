@@ -263,6 +263,29 @@ class NetParams:
         t = self.raw_targets(q, dq, q_next, dq_next)
         return (t - self.y_mean[:, None, :]) / self.y_std[:, None, :]
 
+    def sample(
+        self, q: np.ndarray, dq: np.ndarray, V: np.ndarray, q_next: np.ndarray, dq_next: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`inputs` and :meth:`targets` of one transition ((4,) arrays, SI): the
+        normalised inputs (4, n_in) and targets (4, n_out), with a few array operations
+        (the online learner's per-step path)."""
+        q, dq, V, q_next, dq_next = (
+            np.asarray(a, dtype=np.float64).reshape(N_JOINTS) for a in (q, dq, V, q_next, dq_next)
+        )
+        nv = _n_volt(self.layout)
+        x = np.empty((N_JOINTS, nv + 8))
+        x[:, nv : nv + 4] = q
+        x[:, nv + 4 :] = dq
+        if nv == 4:
+            x[:, :4] = V
+        else:
+            x[:, 0] = V
+        y = np.empty((N_JOINTS, self.n_out))
+        y[:, 0] = q_next - q if self.increment else q_next
+        if self.predict_velocity:
+            y[:, 1] = dq_next - dq if self.increment else dq_next
+        return (x - self.x_mean) / self.x_std, (y - self.y_mean) / self.y_std
+
     def forward(self, x: np.ndarray) -> np.ndarray:
         """Normalised outputs (4, N, n_out) for normalised inputs ``x`` (4, N, n_in)."""
         return self._forward_acts(x)[0]

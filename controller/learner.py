@@ -229,8 +229,6 @@ class OnlineLearner:
         self._reset_cov()
         self._use_kernel = self._kernel_ok()
         self._kernel_args: tuple | None = None
-        self._raw_x = np.zeros((N_JOINTS, p.n_in))  # scratch of _add
-        self._raw_t = np.zeros((N_JOINTS, p.n_out))
         self._no_cov = np.zeros((N_JOINTS, 1, 1))
 
     @property
@@ -286,24 +284,7 @@ class OnlineLearner:
     def _add(
         self, q: np.ndarray, dq: np.ndarray, V: np.ndarray, q_next: np.ndarray, dq_next: np.ndarray
     ) -> None:
-        p = self._p
-        q, dq, V = (np.asarray(a, dtype=np.float64).reshape(N_JOINTS) for a in (q, dq, V))
-        q_next = np.asarray(q_next, dtype=np.float64).reshape(N_JOINTS)
-        dq_next = np.asarray(dq_next, dtype=np.float64).reshape(N_JOINTS)
-        raw = self._raw_x  # [V or V_i, q, dq] per net, physical units
-        nv = raw.shape[1] - 8
-        raw[:, nv : nv + 4] = q
-        raw[:, nv + 4 :] = dq
-        if nv == 4:
-            raw[:, :4] = V
-        else:
-            raw[:, 0] = V
-        x = (raw - p.x_mean) / p.x_std
-        y = self._raw_t
-        y[:, 0] = q_next - q if p.increment else q_next
-        if p.n_out == 2:
-            y[:, 1] = dq_next - dq if p.increment else dq_next
-        t = (y - p.y_mean) / p.y_std
+        x, t = self._p.sample(q, dq, V, q_next, dq_next)
         if not (np.isfinite(x).all() and np.isfinite(t).all()):
             raise NmpcError("online learner: a measurement has non-finite values")
         self._x[:, self._pos] = x
@@ -485,12 +466,13 @@ class OnlineLearner:
             cst += [cfg.context_iterations, cfg.forgetting]
             cst += [self._stage_p0("context"), self._stage_p0("rls")]
             flags = [int("context" in stages), int("rls" in stages), 0]
-            self._kernel_args = (U, np.array(cst), np.array(flags, np.int64))
-        U, cst, flags = self._kernel_args
+            no_lin = np.zeros((nj, p.n_out, p.n_in))  # read only: nets without a linear term
+            self._kernel_args = (U, np.array(cst), np.array(flags, np.int64), no_lin)
+        U, cst, flags, no_lin = self._kernel_args
         W1, W2 = p.weights
         b1, b2 = p.biases[0].copy(), p.biases[1]
         z = p.context.copy() if p.context is not None else np.zeros((nj, U.shape[2]))
-        lin = p.linear if p.linear is not None else np.zeros((nj, p.n_out, p.n_in))
+        lin = p.linear if p.linear is not None else no_lin
         if "rls" in stages:  # the output layer moves too (else the kernel only reads it)
             W2, b2, lin = W2.copy(), b2.copy(), lin.copy()
         flags[2] = int((self.n_updates + 1) % 16 == 0)  # symmetrise
