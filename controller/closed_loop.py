@@ -369,12 +369,17 @@ def simulate(
                 q, dq = meas.q.copy(), meas.dq.copy()
                 res = ctrl.step(t, q, dq)
                 V = np.asarray(res.V, dtype=float)
-                if (res.clearance_margin > 0.0) != tube_on:
-                    tube_on = res.clearance_margin > 0.0
+                engaged = res.clearance_margin > 0.0 or res.joint_margin_deg > 0.0
+                if engaged != tube_on:
+                    tube_on = engaged
                     log.event(
                         t,
                         EVENT_SAFETY_MARGIN,
-                        {"engaged": tube_on, "margin_m": float(res.clearance_margin)},
+                        {
+                            "engaged": tube_on,
+                            "margin_m": float(res.clearance_margin),
+                            "joint_margin_deg": float(res.joint_margin_deg),
+                        },
                     )
                 if res.fallback:
                     log.event(

@@ -109,6 +109,8 @@ class NmpcCost:
                 np.radians(np.asarray(qmax, dtype=float)),
             )
 
+        self._q_lim0 = self._q_lim
+        self._joint_margin = np.zeros(4)
         self._fused_ws: dict[tuple, tuple] = {}  # scratch of fused() per shape
 
     @property
@@ -125,6 +127,35 @@ class NmpcCost:
         for key, val in self._fused_ws.items():
             if key[0] == "consts":
                 val[0][8] = self._dmin  # the compiled evaluation reads the bound from cst[8]
+
+    @property
+    def joint_margin(self) -> np.ndarray:
+        """The tightening of each joint's position bounds in force (4,) [rad]."""
+        return self._joint_margin.copy()
+
+    @property
+    def joint_bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The joint-position bounds in force ``(q_lo, q_hi)`` (4,) [rad], or None (unbounded)."""
+        return None if self._q_lim is None else (self._q_lim[0].copy(), self._q_lim[1].copy())
+
+    def set_joint_margin(self, margin_rad: np.ndarray) -> None:
+        """Ask the predictions to stay ``margin_rad`` (4,) [rad] (>= 0) inside the joint-position
+        bounds from the next evaluation on (the NMPC's joint-limit tube). Each margin is capped
+        at 45 % of its joint's range so that the bounds keep a feasible interval; without
+        joint bounds this is a no-op."""
+        m = np.asarray(margin_rad, dtype=float).reshape(4)
+        if not (np.all(np.isfinite(m)) and np.all(m >= 0.0)):
+            raise NmpcError(f"joint margins must be finite and >= 0, got {m.tolist()}")
+        if self._q_lim0 is None:
+            return
+        lo0, hi0 = self._q_lim0
+        m = np.minimum(m, 0.45 * (hi0 - lo0))
+        self._joint_margin = m
+        self._q_lim = (lo0 + m, hi0 - m)
+        for key, val in self._fused_ws.items():
+            if key[0] == "consts":  # the compiled evaluation reads the bounds from geo[6:14]
+                val[1][6:10] = self._q_lim[0]
+                val[1][10:14] = self._q_lim[1]
 
     def fused(self, predictor: Predictor, Nc: int):
         """A compiled ``evaluate(q0, dq0, ref, u, jac) -> (CostEval, q, dq)`` for ``predictor``,

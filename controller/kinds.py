@@ -36,7 +36,9 @@ class ControlStep:
     (empty when nothing to say); ``fallback`` is set when a safe input replaced the
     controller's own; ``predicted_q`` (4,) [rad] is the one-step prediction of q(k+1),
     or None for a controller that predicts nothing; ``clearance_margin`` [m] is the extra
-    clearance the controller asked of its predictions at this step (the NMPC's safety tube).
+    clearance the controller asked of its predictions at this step (the NMPC's safety tube),
+    ``joint_margin_deg`` [deg] the largest tightening of its joint-position bounds (the
+    joint-limit tube).
     """
 
     V: np.ndarray
@@ -48,6 +50,7 @@ class ControlStep:
     fallback: bool = False
     predicted_q: np.ndarray | None = None
     clearance_margin: float = 0.0
+    joint_margin_deg: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -147,8 +147,11 @@ class NMPC:
         self.fallbacks = 0
         self._q_next_pred: np.ndarray | None = None
         self._tube_errors: list[float] = []
+        self._joint_errors: list[np.ndarray] = []
         self.clearance_margin = 0.0
+        self.joint_margin = np.zeros(4)
         self.cost.set_clearance_margin(0.0)
+        self.cost.set_joint_margin(self.joint_margin)
 
     def _update_tube(self, q: np.ndarray) -> None:
         """The safety tube: while the model is wrong, the clearance of its predictions does
@@ -156,7 +159,11 @@ class NMPC:
         prediction error ``e`` of the link points (the largest over the last ``tube_window``
         steps): margin = min(tube_gain * e, tube_max_m). ``tube_gain = 0`` turns it off."""
         c = self.cfg
-        if c.tube_gain <= 0.0 or self._q_next_pred is None:
+        if self._q_next_pred is None:
+            return
+        if c.joint_tube_gain > 0.0:
+            self._update_joint_tube(q)
+        if c.tube_gain <= 0.0:
             return
         e = float(
             np.max(
@@ -171,6 +178,23 @@ class NMPC:
         if margin != self.clearance_margin:
             self.clearance_margin = margin
             self.cost.set_clearance_margin(margin)
+
+    def _update_joint_tube(self, q: np.ndarray) -> None:
+        """The joint-limit tube (ours): the joint-position bounds on the predictions are
+        tightened per joint by ``joint_tube_gain`` times the joint's recent one-step
+        prediction error (the largest over the last ``tube_window`` steps), at most
+        ``joint_tube_max_deg``: the real joint, which the model mispredicts by about that
+        much, then stays inside the bounds the metrics count against."""
+        c = self.cfg
+        assert self._q_next_pred is not None
+        e = np.abs(self._q_next_pred - q)
+        cap = math.radians(c.joint_tube_max_deg)
+        self._joint_errors.append(np.where(np.isfinite(e), e, cap))
+        del self._joint_errors[: -c.tube_window]
+        margin = np.minimum(c.joint_tube_gain * np.max(self._joint_errors, axis=0), cap)
+        if not np.array_equal(margin, self.joint_margin):
+            self.cost.set_joint_margin(margin)
+            self.joint_margin = self.cost.joint_margin
 
     # -- helpers ---------------------------------------------------------------
     def expand(self, u: np.ndarray) -> np.ndarray:
@@ -205,6 +229,7 @@ class NMPC:
         pred = self._predictor
         last: dict[str, np.ndarray] = {}
         fused = self.cost.fused(pred, self.Nc) if self.use_kernels else None
+        held_jac = getattr(pred, "rollout_jac_held", None)
 
         def evaluate(u: np.ndarray, jac: bool):
             if fused is not None:  # compiled rollout + cost, same results
@@ -212,7 +237,10 @@ class NMPC:
                 last["u"], last["q"], last["dq"] = u, qp, dqp
                 return ev
             V = self.expand(u)
-            if jac:
+            if jac and held_jac is not None:  # derivatives w.r.t. u directly (the oracle)
+                qp, dqp, dQu, dDu = held_jac(q, dq, V, self.Nc)
+                ev = self.cost.evaluate(qp, dqp, ref, dQu, dDu)
+            elif jac:
                 qp, dqp, dQ, dD = pred.rollout_jac(q, dq, V)
                 ev = self.cost.evaluate(qp, dqp, ref, self._map_jac(dQ), self._map_jac(dD))
             else:
@@ -264,6 +292,7 @@ class NMPC:
                 converged=False,
                 fallback=True,
                 clearance_margin=self.clearance_margin,
+                joint_margin_deg=float(np.degrees(self.joint_margin.max())),
                 max_violation=float("nan"),
                 predicted_q=None,
                 q_pred=None,
@@ -293,6 +322,7 @@ class NMPC:
             converged=res.converged,
             fallback=False,
             clearance_margin=self.clearance_margin,
+            joint_margin_deg=float(np.degrees(self.joint_margin.max())),
             max_violation=res.max_violation,
             predicted_q=qp[0].copy(),
             q_pred=qp.copy(),

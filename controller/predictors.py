@@ -151,11 +151,12 @@ class OraclePredictor:
             return self.plant.get_state()
         return self._state
 
-    def _run(self, state: Any, V: np.ndarray, keep: bool) -> tuple[np.ndarray, np.ndarray, list]:
+    def _run(self, state: Any, V: np.ndarray, keep: int) -> tuple[np.ndarray, np.ndarray, list]:
+        """Step from ``state`` through ``V``; the states before the first ``keep`` steps too."""
         self.plant.set_state(state)
         Q, D, S = np.empty_like(V), np.empty_like(V), []
         for j in range(V.shape[0]):
-            if keep:
+            if j < keep:
                 S.append(self.plant.get_state())
             m = self.plant.step(V[j], self.Ts)
             Q[j], D[j] = m.q, m.dq
@@ -166,13 +167,13 @@ class OraclePredictor:
         self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         V = _check_V(V)
-        Q, D, _ = self._run(self._start(q0, dq0), V, keep=False)
+        Q, D, _ = self._run(self._start(q0, dq0), V, keep=0)
         return Q, D
 
     def rollout_jac(self, q0, dq0, V):
         V = _check_V(V)
         n = V.shape[0]
-        Q, D, states = self._run(self._start(q0, dq0), V, keep=True)
+        Q, D, states = self._run(self._start(q0, dq0), V, keep=n)
         dQ = np.zeros((n, 4, n, 4))
         dD = np.zeros((n, 4, n, 4))
         h = self.fd_step_V
@@ -181,9 +182,40 @@ class OraclePredictor:
                 Vp = V[l:].copy()
                 step = -h if V[l, m] + h > self.V_max else h
                 Vp[0, m] += step
-                Qp, Dp, _ = self._run(states[l], Vp, keep=False)
+                Qp, Dp, _ = self._run(states[l], Vp, keep=0)
                 dQ[l:, :, l, m] = (Qp - Q[l:]) / step
                 dD[l:, :, l, m] = (Dp - D[l:]) / step
+        return Q, D, dQ, dD
+
+    def rollout_jac_held(self, q0, dq0, V, Nc: int):
+        """q, dq (Np, 4) and their derivatives w.r.t. the NMPC's decision vector ``u``
+        (4 Nc,), with ``V(k+j) = u[min(j, Nc - 1)]`` (``V`` must hold its last ``Np - Nc + 1``
+        rows equal): ``dq_du``, ``ddq_du`` (Np, 4, 4 Nc).
+
+        The same one-sided differences as :meth:`rollout_jac` mapped to ``u``, but each
+        block of ``u`` is perturbed once: block ``b < Nc - 1`` perturbs ``V(k+b)``, the last
+        perturbs the held inputs ``V(k+Nc-1..k+Np-1)`` together. That is 4 Nc perturbed
+        rollouts instead of 4 Np (at Np = 10, Nc = 2: 86 plant steps instead of 230)."""
+        V = _check_V(V)
+        n = V.shape[0]
+        Nc = int(Nc)
+        if not 1 <= Nc <= n:
+            raise NmpcError(f"Nc must be in 1..{n}, got {Nc}")
+        if not np.array_equal(V[Nc - 1 :], np.broadcast_to(V[Nc - 1], (n - Nc + 1, 4))):
+            raise NmpcError("V must hold its inputs from step Nc - 1 on")
+        Q, D, states = self._run(self._start(q0, dq0), V, keep=Nc)
+        dQ = np.zeros((n, 4, 4 * Nc))
+        dD = np.zeros((n, 4, 4 * Nc))
+        h = self.fd_step_V
+        for b in range(Nc):
+            rows = slice(0, 1) if b < Nc - 1 else slice(None)
+            for m in range(4):
+                Vp = V[b:].copy()
+                step = -h if V[b, m] + h > self.V_max else h
+                Vp[rows, m] += step
+                Qp, Dp, _ = self._run(states[b], Vp, keep=0)
+                dQ[b:, :, 4 * b + m] = (Qp - Q[b:]) / step
+                dD[b:, :, 4 * b + m] = (Dp - D[b:]) / step
         return Q, D, dQ, dD
 
     def close(self) -> None:

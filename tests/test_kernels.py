@@ -292,3 +292,25 @@ def test_compiled_recursive_update_equals_numpy(
     assert _close(
         fast.predictor.rollout(q[0], dq[0], V5)[0], ref.predictor.rollout(q[0], dq[0], V5)[0]
     )
+
+
+def test_fused_follows_the_joint_tube(rng: np.random.Generator) -> None:
+    """A tightening set after the compiled evaluation was built reaches its bound rows."""
+    lo, hi = [-60.0, -20.0, -160.0, -140.0], [60.0, 130.0, 10.0, 70.0]
+    cfg = ControllerConfig(Np=5, Nc=2, q_min_deg=lo, q_max_deg=hi)
+    cost = NmpcCost(cfg, Arm(), OBS)
+    pred = FastPredictor(_params(rng))
+    fused = cost.fused(pred, 2)
+    q0, dq0 = _state(rng)
+    ref = np.tile([0.5, 0.0, 0.4], (5, 1))
+    u = rng.uniform(-6, 6, 8)
+    before, q, _ = fused(q0, dq0, ref, u, False)
+    m = np.radians([1.0, 2.0, 0.0, 3.0])
+    cost.set_joint_margin(m)
+    after, _, _ = fused(q0, dq0, ref, u, False)
+    ref_eval, _, _ = _numpy_eval(pred, cost, q0, dq0, ref, u, 2, False)
+    assert _close(after.g, ref_eval.g)
+    rows = after.g[-40:]
+    assert np.allclose(rows[:20], (np.radians(hi) - m - q).ravel())
+    assert np.allclose(rows[20:], (q - np.radians(lo) - m).ravel())
+    assert np.allclose(after.g[-40:] - before.g[-40:], -np.tile(m, 10))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from nmpc.controller.geometry import Spheres, end_effector, inverse_kinematics
 from nmpc.controller.nmpc import NMPC
@@ -109,3 +110,36 @@ def test_safety_tube_grows_the_clearance_bound_with_the_measured_model_error() -
     off = NMPC(cfg.model_copy(update={"tube_gain": 0.0}), path, obs, _Biased(Ts, bias), Ts)
     off.step(0.0, q, dq)
     assert off.step(Ts, q2, np.zeros(4)).clearance_margin == 0.0
+
+
+def test_joint_tube_tightens_the_joint_bounds_by_the_measured_joint_error() -> None:
+    """margin_i = min(joint_tube_gain * max recent |q_i pred - q_i|, joint_tube_max_deg), per
+    joint; the predictions then keep that far inside the bounds (hard rows)."""
+    Ts = 0.1
+    path = PolylinePath([(0.5, -0.3, 0.5), (0.5, 0.3, 0.5)], closed=False, lap_time_s=7.5)
+    bias = np.radians([0.0, 2.0, 0.0, -0.5])
+    lo, hi = (-60.0, -20.0, -160.0, -140.0), (60.0, 130.0, 10.0, 70.0)
+    cfg = ControllerConfig(
+        Np=5, Nc=1, q_min_deg=lo, q_max_deg=hi, joint_tube_gain=2.0, joint_tube_max_deg=3.0
+    )
+    toy = LinearToyPredictor(Ts)
+    ctrl = NMPC(cfg, path, [], _Biased(Ts, bias), Ts)
+    q, dq = inverse_kinematics([0.5, -0.3, 0.5], np.radians([-30, 60, -60, -60])), np.zeros(4)
+    res = ctrl.step(0.0, q, dq)
+    assert res.joint_margin_deg == 0.0  # nothing measured yet
+    pred = res.predicted_q
+    q, dq = toy.step(q, dq, res.V)
+    res = ctrl.step(Ts, q, dq)
+    expect = np.minimum(2.0 * np.abs(pred - q), np.radians(3.0))
+    assert expect[1] == np.radians(3.0) and 0.0 < expect[3] < np.radians(3.0)  # capped / not
+    np.testing.assert_allclose(ctrl.joint_margin, expect, rtol=0, atol=1e-15)
+    assert res.joint_margin_deg == pytest.approx(3.0)
+    b_lo, b_hi = ctrl.cost.joint_bounds
+    np.testing.assert_allclose(b_lo, np.radians(lo) + expect)
+    np.testing.assert_allclose(b_hi, np.radians(hi) - expect)
+    assert np.all(res.q_pred <= b_hi + 1e-6) and np.all(res.q_pred >= b_lo - 1e-6)
+    ctrl.reset()
+    assert ctrl.cost.joint_bounds[1].tolist() == np.radians(hi).tolist()
+    off = NMPC(cfg.model_copy(update={"joint_tube_gain": 0.0}), path, [], _Biased(Ts, bias), Ts)
+    off.step(0.0, q, dq)
+    assert off.step(Ts, q, dq).joint_margin_deg == 0.0

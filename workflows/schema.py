@@ -431,6 +431,17 @@ class ControllerConfig(_Section):
     tube_max_m: float = Field(
         0.1, ge=0.0, le=1.0, description="largest extra clearance of the tube [m]"
     )
+    joint_tube_gain: float = Field(
+        0.0,
+        ge=0.0,
+        le=1e3,
+        description="(ours) joint-limit tube: the joint-position bounds on the predictions are "
+        "tightened, per joint, by this multiple of the joint's recent one-step prediction error "
+        "(the max over tube_window steps); needs q_min_deg/q_max_deg or the collect box (0: off) [-]",
+    )
+    joint_tube_max_deg: float = Field(
+        5.0, ge=0.0, le=90.0, description="largest tightening of a joint bound by the tube [deg]"
+    )
     solver: Literal["sqp", "slsqp"] = Field("slsqp", description="scipy SLSQP or the dedicated SQP")
     max_iter: int = Field(50, ge=1, le=10_000)
     tol: float = Field(1e-8, gt=0.0, le=1.0)
