@@ -210,6 +210,8 @@ def evaluate(
     Ts, cP, eP0, cR, eO0 = cst[0], cst[1], cst[2], cst[3], cst[4]
     delta2, kappa, dq_max, d_min = cst[5], cst[6], cst[7], cst[8]
     hard, has_qlim = cst[9] != 0.0, cst[10] != 0.0
+    # the posture term W Σ_j |q_j - q_plan_j|², with q_plan in columns 3..6 of ref
+    Wq = cst[11] if ref.shape[1] >= 7 else 0.0
     M = (geo.shape[0] - 14) // 4
     nd3 = 3 * M
     n3 = max(nd3, 1)
@@ -269,6 +271,13 @@ def evaluate(
         expP[j] = math.exp(DP[j])
         sumP += expP[j] - eP0
     f = cP * sumP
+    if Wq > 0.0:
+        sumQ = 0.0
+        for j in range(Np):
+            for k in range(4):
+                dqr = q[j, k] - ref[j, 3 + k]
+                sumQ += dqr * dqr
+        f += Wq * sumQ
     oc = 14  # offset of the centres in geo
     orr = oc + 3 * M
     if M > 0:
@@ -422,6 +431,16 @@ def evaluate(
     if M > 0:
         for col in range(nu):
             grad[col] -= gO[col]
+    if Wq > 0.0:  # exact gradient and Gauss-Newton curvature of the posture term
+        for j in range(Np):
+            for k in range(4):
+                dqr = 2.0 * Wq * (q[j, k] - ref[j, 3 + k])
+                for i in range(nu):
+                    a = dq_du[j, k, i]
+                    grad[i] += dqr * a
+                    aw2 = 2.0 * Wq * a
+                    for col in range(nu):
+                        hess[i, col] += aw2 * dq_du[j, k, col]
     for j in range(Np):
         for k in range(4):
             for col in range(nu):

@@ -139,10 +139,26 @@ def controller_config(
     return cfg.model_copy(update={"q_min_deg": lo, "q_max_deg": hi})
 
 
+def _with_posture_plan(nmpc: Any, wf: Workflow, q0: np.ndarray, duration_s: float | None) -> Any:
+    """Give ``nmpc`` its planned postures when ``controller.posture_weight`` > 0."""
+    if wf.controller.posture_weight > 0.0:
+        from nmpc.controller.layout import plan_postures
+
+        plan = plan_postures(wf, q0, duration_s)
+        if plan is None:
+            raise NmpcError(
+                "posture_weight > 0 but no collision-free posture branch along the path was "
+                "found from the start posture (set controller.posture_weight = 0)"
+            )
+        nmpc.posture = plan.posture
+    return nmpc
+
+
 def make_controller(
-    setup: RunSetup, wf: Workflow, plant: Plant, seed: int
+    setup: RunSetup, wf: Workflow, plant: Plant, seed: int, duration_s: float | None = None
 ) -> tuple[ClosedLoopController, str | None]:
-    """Build the controller of ``setup`` for ``wf``; returns it and the model sha256 (or None)."""
+    """Build the controller of ``setup`` for ``wf``; returns it and the model sha256 (or None).
+    ``duration_s``: the run's length [s], over which an NMPC's posture plan is made."""
     from nmpc.controller.nmpc import NMPC
     from nmpc.data.artefact import sha256_dir
 
@@ -167,6 +183,7 @@ def make_controller(
             V_max=wf.controller.V_max,
         )
         nmpc = NMPC(cfg, setup.path, setup.obstacles, oracle, wf.Ts, arm=setup.arm)
+        _with_posture_plan(nmpc, wf, setup.q0, duration_s)
         return ClosedLoopController(nmpc, plant_sync=lambda: oracle.sync(plant)), None
     model, model_dir = setup.model, setup.model_dir
     if model is None or model_dir is None:
@@ -181,6 +198,7 @@ def make_controller(
     else:
         predictor = model.predictor()
     nmpc = NMPC(cfg, setup.path, setup.obstacles, predictor, wf.Ts, arm=setup.arm)
+    _with_posture_plan(nmpc, wf, setup.q0, duration_s)
     return ClosedLoopController(nmpc, learner), sha256_dir(model_dir)
 
 
@@ -320,8 +338,9 @@ def simulate(
         Plant(params=wf.plant.fmu_parameters(), solver_step=wf.plant.solver_step) as plant,
     ):
         meas = plant.reset(setup.q0, np.zeros(4))
-        ctrl, model_sha = make_controller(setup, wf, plant, seed)
+        ctrl, model_sha = make_controller(setup, wf, plant, seed, scen.duration_s)
         ctrl.reset(meas.q, meas.dq)
+        kind_nmpc = setup.kind.nmpc
         metadata = {
             "workflow": wf.to_json(),
             "workflow_name": wf.name,
@@ -341,6 +360,21 @@ def simulate(
         with RunWriter(
             out, metadata, force=force, scene=scene
         ) as log:  # an exception keeps NAME.partial.mcap
+            if kind_nmpc and wf.controller.posture_weight > 0.0:
+                from nmpc.controller.layout import plan_postures
+
+                plan = plan_postures(wf, setup.q0, scen.duration_s)
+                assert plan is not None  # make_controller refused the run otherwise
+                log.event(
+                    0.0,
+                    "posture_plan",
+                    {
+                        "weight": float(wf.controller.posture_weight),
+                        "margin_m": plan.margin_m,
+                        "postures": int(len(plan.t)),
+                        "planned_s": float(plan.t[-1]),
+                    },
+                )
 
             def _log_plant(m: Any) -> None:
                 links = np.vstack([base, geo.link_points(m.q, arm)])

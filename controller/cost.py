@@ -92,6 +92,7 @@ class NmpcCost:
         self._hard = bool(c.hard_clearance) and len(obstacles) > 0
         self._dmin = float(c.min_clearance)
         self._dmin0 = self._dmin
+        self._Wq = float(getattr(c, "posture_weight", 0.0))
         if not (self._kappa > 0):
             raise NmpcError("softmin_sharpness must be positive")
         self._L = arm.lengths
@@ -189,6 +190,7 @@ class NmpcCost:
                     self._dmin,
                     float(self._hard),
                     float(self._q_lim is not None),
+                    self._Wq,
                 ]
             )
             q_lo, q_hi = self._q_lim if self._q_lim is not None else (np.zeros(4), np.zeros(4))
@@ -206,7 +208,16 @@ class NmpcCost:
         empty = np.empty
         contig = np.ascontiguousarray
 
-        def evaluate(q0: np.ndarray, dq0: np.ndarray, ref: np.ndarray, u: np.ndarray, jac: bool):
+        def evaluate(
+            q0: np.ndarray,
+            dq0: np.ndarray,
+            ref: np.ndarray,
+            u: np.ndarray,
+            jac: bool,
+            q_ref: np.ndarray | None = None,
+        ):
+            if q_ref is not None and self._Wq > 0.0:  # the kernel reads the plan from ref[:, 3:7]
+                ref = np.concatenate([ref, q_ref], axis=1)
             kp = predictor.kernel_params
             assert kp is not None  # checked when fused() was built; set_params keeps the shape
             waT, wa, wo, bo, A, B, mode, _, wl = kp
@@ -274,9 +285,12 @@ class NmpcCost:
         ref: np.ndarray,
         dq_du: np.ndarray | None = None,
         ddq_du: np.ndarray | None = None,
+        q_ref: np.ndarray | None = None,
     ) -> CostEval:
         """Cost and constraints at predicted ``q``, ``dq`` (Np, 4), references ``ref`` (Np, 3) [m];
-        with ``dq_du``/``ddq_du`` (Np, 4, nu) also their derivatives w.r.t. ``u``."""
+        with ``dq_du``/``ddq_du`` (Np, 4, nu) also their derivatives w.r.t. ``u``. ``q_ref``
+        (Np, 4) [rad]: the planned postures at the same steps; with ``posture_weight`` W > 0
+        the cost gains ``W Σ_j |q_j - q_ref_j|²`` (planned redundancy)."""
         obs = self.obstacles
         M = len(obs)
         Np = q.shape[0]
@@ -318,6 +332,10 @@ class NmpcCost:
         else:
             dmin = np.full(Np, np.inf)
             f -= float(self._cR * self._eO0 * Np)
+        posture = q_ref is not None and self._Wq > 0.0
+        if posture:
+            dqr = q - q_ref
+            f += self._Wq * float((dqr * dqr).sum())
         ng = self.n_constraints(Np)
         g = np.empty(ng)
         nv = 4 * Np
@@ -374,6 +392,10 @@ class NmpcCost:
             grad -= w2 @ dDO
             Cw = dDO * np.sqrt(w2)[:, None]
             hess += Cw.T @ Cw
+        if posture:  # exact gradient; Gauss-Newton curvature (exact: the term is quadratic in q)
+            Qf = dq_du.reshape(-1, nu)
+            grad += 2.0 * self._Wq * (dqr.reshape(-1) @ Qf)
+            hess += 2.0 * self._Wq * (Qf.T @ Qf)
         G = np.empty((ng, nu))
         Dq = ddq_du.reshape(-1, nu)
         np.negative(Dq, out=G[:nv])

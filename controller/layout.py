@@ -36,6 +36,8 @@ from nmpc import NmpcError
 
 __all__ = [
     "LayoutCheck",
+    "PosturePlan",
+    "plan_postures",
     "LayoutRules",
     "Layout",
     "check_layout",
@@ -289,6 +291,80 @@ def require_feasible_for_run(wf: Any, q0: np.ndarray) -> None:
         _RUN_VERDICTS[key] = reason
     if _RUN_VERDICTS[key]:
         raise NmpcError(f"infeasible layout: {_RUN_VERDICTS[key]}")
+
+
+@dataclass(frozen=True)
+class PosturePlan:
+    """A collision-free posture along the path over time (planned redundancy): postures
+    ``q`` (n, 4) [rad] at times ``t`` (n,) [s] (increasing, from 0), linearly interpolated;
+    beyond ``t[-1]`` the last lap repeats (``period_s``, a closed path) or the last posture
+    holds. ``margin_m``: the clearance above ``min_clearance`` it keeps [m]."""
+
+    t: np.ndarray
+    q: np.ndarray
+    margin_m: float
+    period_s: float | None
+
+    def posture(self, t: np.ndarray | float) -> np.ndarray:
+        """Planned posture(s) at time(s) ``t`` [s], shape (..., 4) [rad]."""
+        t = np.asarray(t, dtype=float)
+        end = float(self.t[-1])
+        if self.period_s is not None:
+            p = self.period_s
+            t = np.where(t > end, end - p + np.mod(t - end, p), t)
+        return np.stack([np.interp(t, self.t, self.q[:, i]) for i in range(4)], axis=-1)
+
+
+_PLANS: dict[str, PosturePlan | None] = {}  # geometry + horizon key -> plan, for this process
+
+
+def plan_postures(wf: Any, q0: np.ndarray, duration_s: float | None = None) -> PosturePlan | None:
+    """The posture plan of ``wf`` from the start posture ``q0`` [rad]: the branch of
+    :func:`check_layout` (``controller.posture_samples`` per lap, ``posture_margin_m`` of
+    margin, or none when no branch keeps it), continued lap after lap of a closed path over
+    ``duration_s`` [s] (default: two laps) from where the previous lap ended. None when no
+    branch is found. Remembered per layout for this process."""
+    from nmpc.workflows.schema import section_hash
+
+    c = wf.controller
+    path = wf.path
+    lap = float(path.lap_time_s)
+    laps = 1
+    if path.closed:
+        laps = max(
+            1, math.ceil((2 * lap if duration_s is None else float(duration_s)) / lap - 1e-9)
+        )
+    key = section_hash(
+        "plan",
+        wf.plant,
+        c,
+        wf.joint_limits_deg(),
+        path,
+        list(wf.obstacles),
+        [float(v) for v in q0],
+        laps,
+    )
+    if key in _PLANS:
+        return _PLANS[key]
+    plan = None
+    for margin in dict.fromkeys((float(c.posture_margin_m), 0.0)):
+        ts, qs, q = [], [], np.asarray(q0, dtype=float)
+        for k in range(laps):
+            res = check_layout(wf, q, samples=int(c.posture_samples), margin_m=margin)
+            if not res.ok:
+                break
+            tk = k * lap + np.linspace(0.0, lap, len(res.postures))
+            start = 0 if k == 0 else 1  # a lap starts where the previous one ended
+            ts.append(tk[start:])
+            qs.append(res.postures[start:])
+            q = res.postures[-1]
+        if ts:
+            plan = PosturePlan(
+                np.concatenate(ts), np.concatenate(qs), margin, lap if path.closed else None
+            )
+            break
+    _PLANS[key] = plan
+    return plan
 
 
 Range = tuple[float, float]

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -117,6 +117,8 @@ class NMPC:
         self._hold = np.minimum(np.arange(self.Np), self.Nc - 1)
         self.predictor = predictor
         self.use_kernels = True
+        self.posture: Callable[[np.ndarray], np.ndarray] | None = None
+        """The planned posture ``q_plan(t)`` (..., 4) [rad] of the cost's posture term, or None."""
         self._warm_kernels()
         self.reset()
 
@@ -230,22 +232,29 @@ class NMPC:
         last: dict[str, np.ndarray] = {}
         fused = self.cost.fused(pred, self.Nc) if self.use_kernels else None
         held_jac = getattr(pred, "rollout_jac_held", None)
+        q_ref = None
+        if self.posture is not None and self.cfg.posture_weight > 0.0:
+            q_ref = np.ascontiguousarray(
+                self.posture(t + self.Ts * np.arange(1, self.Np + 1)), dtype=float
+            )
 
         def evaluate(u: np.ndarray, jac: bool):
             if fused is not None:  # compiled rollout + cost, same results
-                ev, qp, dqp = fused(q, dq, ref, u, jac)
+                ev, qp, dqp = fused(q, dq, ref, u, jac, q_ref)
                 last["u"], last["q"], last["dq"] = u, qp, dqp
                 return ev
             V = self.expand(u)
             if jac and held_jac is not None:  # derivatives w.r.t. u directly (the oracle)
                 qp, dqp, dQu, dDu = held_jac(q, dq, V, self.Nc)
-                ev = self.cost.evaluate(qp, dqp, ref, dQu, dDu)
+                ev = self.cost.evaluate(qp, dqp, ref, dQu, dDu, q_ref=q_ref)
             elif jac:
                 qp, dqp, dQ, dD = pred.rollout_jac(q, dq, V)
-                ev = self.cost.evaluate(qp, dqp, ref, self._map_jac(dQ), self._map_jac(dD))
+                ev = self.cost.evaluate(
+                    qp, dqp, ref, self._map_jac(dQ), self._map_jac(dD), q_ref=q_ref
+                )
             else:
                 qp, dqp = pred.rollout(q, dq, V)
-                ev = self.cost.evaluate(qp, dqp, ref)
+                ev = self.cost.evaluate(qp, dqp, ref, q_ref=q_ref)
             last["u"], last["q"], last["dq"] = u, qp, dqp
             return ev
 

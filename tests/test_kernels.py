@@ -109,21 +109,24 @@ def test_deeper_nets_keep_the_numpy_path(rng: np.random.Generator) -> None:
     assert NmpcCost(cfg, Arm(), OBS).fused(pred, 1) is None
 
 
-def _numpy_eval(pred: FastPredictor, cost: NmpcCost, q0, dq0, ref, u, Nc: int, jac: bool):
-    """The numpy path: rollout on the held inputs, Jacobians mapped to u, then the cost."""
+def _numpy_eval(
+    pred: FastPredictor, cost: NmpcCost, q0, dq0, ref, u, Nc: int, jac: bool, q_ref=None
+):
+    """The numpy path: rollout on the held inputs, Jacobians mapped to u, then the cost
+    (with the planned postures ``q_ref`` when given)."""
     Np = ref.shape[0]
     hold = np.minimum(np.arange(Np), Nc - 1)
     s, V = pred._check(q0, dq0, u.reshape(Nc, 4)[hold])
     if not jac:
         q, dq = pred._rollout_numpy(s, V)
-        return cost.evaluate(q, dq, ref), q, dq
+        return cost.evaluate(q, dq, ref, q_ref=q_ref), q, dq
     q, dq, dQ, dD = pred._rollout_jac_numpy(s, V)
     M = np.zeros((Np, 4, Nc * 4))
     for l in range(Np):
         M[l, :, hold[l] * 4 : hold[l] * 4 + 4] = np.eye(4)
     dq_du = np.einsum("jilm,lmu->jiu", dQ, M)
     ddq_du = np.einsum("jilm,lmu->jiu", dD, M)
-    return cost.evaluate(q, dq, ref, dq_du, ddq_du), q, dq
+    return cost.evaluate(q, dq, ref, dq_du, ddq_du, q_ref=q_ref), q, dq
 
 
 CASES = [

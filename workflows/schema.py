@@ -439,6 +439,24 @@ class ControllerConfig(_Section):
         "tightened, per joint, by this multiple of the joint's recent one-step prediction error "
         "(the max over tube_window steps); needs q_min_deg/q_max_deg or the collect box (0: off) [-]",
     )
+    posture_weight: float = Field(
+        0.0,
+        ge=0.0,
+        le=1e6,
+        description="(ours) planned redundancy: weight W of W Σ_j |q_j - q_plan(t_k+j)|² in the "
+        "cost, q_plan a collision-free inverse-kinematics branch along the path planned before "
+        "the run from the start posture (0: off) [1/rad²]",
+    )
+    posture_margin_m: float = Field(
+        0.03,
+        ge=0.0,
+        le=1.0,
+        description="clearance above min_clearance that the planned branch keeps [m] (a branch "
+        "without margin is planned when none with it exists)",
+    )
+    posture_samples: int = Field(
+        121, ge=5, le=100_000, description="postures planned per lap of the path [-]"
+    )
     joint_tube_max_deg: float = Field(
         5.0, ge=0.0, le=90.0, description="largest tightening of a joint bound by the tube [deg]"
     )
