@@ -370,7 +370,7 @@ def simulate(
                     "posture_plan",
                     {
                         "weight": float(wf.controller.posture_weight),
-                        "margin_m": plan.margin_m,
+                        "min_clearance_m": plan.min_clearance_m,
                         "postures": int(len(plan.t)),
                         "planned_s": float(plan.t[-1]),
                     },

@@ -52,6 +52,11 @@ __all__ = [
     "FINE_SAMPLES",
 ]
 
+SOFT_CLEARANCE_WEIGHT = 100.0
+"""Weight [1/m²] of the clearance shortfall below the wanted clearance against the squared
+joint distance [rad²] to the previous posture, in the posture plan's branch (a 1 cm
+shortfall weighs as much as a 0.1 rad step)."""
+
 PREFLIGHT_SAMPLES = 25
 """Samples per lap of the coarse check that ``preflight`` runs before every run."""
 
@@ -101,10 +106,14 @@ def _ik_step(
     need: float,
     thorough: bool = True,
     q_limits: tuple[np.ndarray, np.ndarray] | None = None,
+    want: float = 0.0,
 ) -> np.ndarray:
     """The posture closest to ``q_prev`` on ``target`` with clearance >= ``need`` (within
     ``q_limits`` [rad] when given): one short SLSQP from ``q_prev`` (the common case along
-    a path), else the multi-start :func:`~nmpc.controller.geometry.inverse_kinematics`."""
+    a path), else the multi-start :func:`~nmpc.controller.geometry.inverse_kinematics`.
+    ``want`` > ``need`` [m]: the distance is traded against clearance below ``want``, by
+    :data:`SOFT_CLEARANCE_WEIGHT` per m² of shortfall and link-obstacle pair (a branch that
+    keeps away from the obstacles where it can)."""
     from scipy.optimize import minimize
 
     from nmpc.controller import geometry as G
@@ -126,9 +135,17 @@ def _ik_step(
             }
         )
 
+    soft = want > need and len(obs) > 0
+
     def f(q: np.ndarray) -> tuple[float, np.ndarray]:
         e = q - q_prev
-        return float(e @ e), 2.0 * e
+        val, grad = float(e @ e), 2.0 * e
+        if soft:
+            d, J = G.clearances_jac(q, obs, arm)
+            short = np.maximum(want - d.ravel(), 0.0)
+            val += SOFT_CLEARANCE_WEIGHT * float(short @ short)
+            grad = grad - 2.0 * SOFT_CLEARANCE_WEIGHT * (short @ J.reshape(-1, 4))
+        return val, grad
 
     res = minimize(
         f,
@@ -161,6 +178,7 @@ def check_layout(
     samples: int = FINE_SAMPLES,
     margin_m: float = 0.01,
     thorough: bool = True,
+    want_margin_m: float = 0.0,
 ) -> LayoutCheck:
     """Is there a continuous collision-free inverse-kinematics branch along ``wf``'s path?
 
@@ -169,7 +187,8 @@ def check_layout(
     ``controller.min_clearance`` [m]; ``thorough=False`` skips the multi-start inverse
     kinematics where the one from the previous posture fails (faster, may refuse a
     feasible layout). Never raises for an infeasible layout: the
-    answer is ``LayoutCheck(ok=False, reason=...)``.
+    answer is ``LayoutCheck(ok=False, reason=...)``. ``want_margin_m`` > ``margin_m``: the
+    branch keeps that margin where it can (a soft clearance, see :func:`_ik_step`).
     """
     from nmpc.controller import geometry as G
 
@@ -219,7 +238,9 @@ def check_layout(
     top = 0.0
     for i in range(1, samples):
         try:
-            q_new = _ik_step(pts[i], q, geom, need, thorough, limits)
+            q_new = _ik_step(
+                pts[i], q, geom, need, thorough, limits, want=need - margin_m + want_margin_m
+            )
         except NmpcError:
             return LayoutCheck(
                 False,
@@ -298,11 +319,11 @@ class PosturePlan:
     """A collision-free posture along the path over time (planned redundancy): postures
     ``q`` (n, 4) [rad] at times ``t`` (n,) [s] (increasing, from 0), linearly interpolated;
     beyond ``t[-1]`` the last lap repeats (``period_s``, a closed path) or the last posture
-    holds. ``margin_m``: the clearance above ``min_clearance`` it keeps [m]."""
+    holds. ``min_clearance_m``: the smallest clearance of its postures [m]."""
 
     t: np.ndarray
     q: np.ndarray
-    margin_m: float
+    min_clearance_m: float
     period_s: float | None
 
     def posture(self, t: np.ndarray | float) -> np.ndarray:
@@ -320,10 +341,11 @@ _PLANS: dict[str, PosturePlan | None] = {}  # geometry + horizon key -> plan, fo
 
 def plan_postures(wf: Any, q0: np.ndarray, duration_s: float | None = None) -> PosturePlan | None:
     """The posture plan of ``wf`` from the start posture ``q0`` [rad]: the branch of
-    :func:`check_layout` (``controller.posture_samples`` per lap, ``posture_margin_m`` of
-    margin, or none when no branch keeps it), continued lap after lap of a closed path over
-    ``duration_s`` [s] (default: two laps) from where the previous lap ended. None when no
-    branch is found. Remembered per layout for this process."""
+    :func:`check_layout` (``controller.posture_samples`` per lap; clearance >=
+    ``min_clearance``, and ``posture_margin_m`` more where the branch can keep it),
+    continued lap after lap of a closed path over ``duration_s`` [s] (default: two laps)
+    from where the previous lap ended. None when no branch is found. Remembered per layout
+    for this process."""
     from nmpc.workflows.schema import section_hash
 
     c = wf.controller
@@ -347,22 +369,30 @@ def plan_postures(wf: Any, q0: np.ndarray, duration_s: float | None = None) -> P
     if key in _PLANS:
         return _PLANS[key]
     plan = None
-    for margin in dict.fromkeys((float(c.posture_margin_m), 0.0)):
-        ts, qs, q = [], [], np.asarray(q0, dtype=float)
-        for k in range(laps):
-            res = check_layout(wf, q, samples=int(c.posture_samples), margin_m=margin)
-            if not res.ok:
-                break
-            tk = k * lap + np.linspace(0.0, lap, len(res.postures))
-            start = 0 if k == 0 else 1  # a lap starts where the previous one ended
-            ts.append(tk[start:])
-            qs.append(res.postures[start:])
-            q = res.postures[-1]
-        if ts:
-            plan = PosturePlan(
-                np.concatenate(ts), np.concatenate(qs), margin, lap if path.closed else None
-            )
+    ts, qs, cs, q = [], [], [], np.asarray(q0, dtype=float)
+    for k in range(laps):
+        res = check_layout(
+            wf,
+            q,
+            samples=int(c.posture_samples),
+            margin_m=0.0,
+            want_margin_m=float(c.posture_margin_m),
+        )
+        if not res.ok:
             break
+        tk = k * lap + np.linspace(0.0, lap, len(res.postures))
+        start = 0 if k == 0 else 1  # a lap starts where the previous one ended
+        ts.append(tk[start:])
+        qs.append(res.postures[start:])
+        cs.append(res.clearances[start:])
+        q = res.postures[-1]
+    if ts:
+        plan = PosturePlan(
+            np.concatenate(ts),
+            np.concatenate(qs),
+            float(np.concatenate(cs).min()),
+            lap if path.closed else None,
+        )
     _PLANS[key] = plan
     return plan
 

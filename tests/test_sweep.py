@@ -226,6 +226,20 @@ def test_layouts_made_once_by_the_driver_and_a_missing_one_is_a_row(tmp_path) ->
     assert df["error"].str.contains("layout").all(), df["error"].tolist()
 
 
+def test_a_layout_is_shared_by_settings_the_generator_does_not_read(tmp_path) -> None:
+    """The layout cache is keyed by what the generator reads: a weight or horizon axis
+    shares one layout per seed, a clearance axis does not."""
+    from nmpc.workflows.sweep import _layout_cache
+
+    rules = {"layouts": {"n": 2, "rules": {"n_spheres": 0}}}
+
+    def caches(axes):
+        return {_layout_cache(j.spec(), tmp_path) for j in expand_jobs(_sweep(axes=axes, **rules))}
+
+    assert len(caches({"controller.posture_weight": [0.0, 0.1], "controller.Np": [3, 4]})) == 2
+    assert len(caches({"controller.min_clearance": [0.02, 0.03]})) == 4
+
+
 def _sleep_and_report(path: str) -> None:
     import os
     import time

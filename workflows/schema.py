@@ -451,8 +451,8 @@ class ControllerConfig(_Section):
         0.03,
         ge=0.0,
         le=1.0,
-        description="clearance above min_clearance that the planned branch keeps [m] (a branch "
-        "without margin is planned when none with it exists)",
+        description="clearance above min_clearance that the planned branch keeps where it can "
+        "(a soft bound; min_clearance is the hard one) [m]",
     )
     posture_samples: int = Field(
         121, ge=5, le=100_000, description="postures planned per lap of the path [-]"

@@ -693,7 +693,18 @@ def _layout_cache(spec: dict[str, Any], out_dir: Path) -> Path:
 
     wf = parse_workflow(spec["workflow"], source=f"job {spec['job_id']}")
     rules = LayoutRules(**spec["layout_rules"])
-    key = section_hash("layout", spec["layout_seed"], rules.model_dump(), wf.plant, wf.controller)
+    c = wf.controller
+    # what the generator reads (geometry, clearances, speed bound, joint limits, lap time):
+    # workflows or axes that differ only in other settings share their layouts
+    key = section_hash(
+        "layout",
+        spec["layout_seed"],
+        rules.model_dump(),
+        wf.plant,
+        [c.link_radius, c.min_clearance, c.dq_max_deg_s],
+        wf.joint_limits_deg(),
+        wf.path.lap_time_s,
+    )
     return out_dir / "layouts" / f"{key[:16]}.json"
 
 
