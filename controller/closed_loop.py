@@ -145,12 +145,8 @@ def _with_posture_plan(nmpc: Any, wf: Workflow, q0: np.ndarray, duration_s: floa
         from nmpc.controller.layout import plan_postures
 
         plan = plan_postures(wf, q0, duration_s)
-        if plan is None:
-            raise NmpcError(
-                "posture_weight > 0 but no collision-free posture branch along the path was "
-                "found from the start posture (set controller.posture_weight = 0)"
-            )
-        nmpc.posture = plan.posture
+        if plan is not None:  # else the run goes without the term (logged by simulate)
+            nmpc.posture = plan.posture
     return nmpc
 
 
@@ -363,13 +359,15 @@ def simulate(
             if kind_nmpc and wf.controller.posture_weight > 0.0:
                 from nmpc.controller.layout import plan_postures
 
-                plan = plan_postures(wf, setup.q0, scen.duration_s)
-                assert plan is not None  # make_controller refused the run otherwise
+                plan = plan_postures(wf, setup.q0, scen.duration_s)  # remembered: no new search
                 log.event(
                     0.0,
                     "posture_plan",
-                    {
+                    {"weight": float(wf.controller.posture_weight), "planned": False}
+                    if plan is None
+                    else {
                         "weight": float(wf.controller.posture_weight),
+                        "planned": True,
                         "min_clearance_m": plan.min_clearance_m,
                         "postures": int(len(plan.t)),
                         "planned_s": float(plan.t[-1]),

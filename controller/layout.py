@@ -369,30 +369,30 @@ def plan_postures(wf: Any, q0: np.ndarray, duration_s: float | None = None) -> P
     if key in _PLANS:
         return _PLANS[key]
     plan = None
-    ts, qs, cs, q = [], [], [], np.asarray(q0, dtype=float)
-    for k in range(laps):
-        res = check_layout(
-            wf,
-            q,
-            samples=int(c.posture_samples),
-            margin_m=0.0,
-            want_margin_m=float(c.posture_margin_m),
-        )
-        if not res.ok:
+    m, n = float(c.posture_margin_m), int(c.posture_samples)
+    # the greedy branch can run into a corner that another step or margin avoids (as in the
+    # pre-run check): the soft margin first, then a hard one, then the pre-run check's tries
+    tries = [(n, 0.0, m), (n, m, 0.0)] + [(k, h, w) for k, h in PREFLIGHT_TRIES for w in (m, 0.0)]
+    for samples, hard, want in dict.fromkeys(tries):
+        ts, qs, cs, q = [], [], [], np.asarray(q0, dtype=float)
+        for k in range(laps):
+            res = check_layout(wf, q, samples=samples, margin_m=hard, want_margin_m=want)
+            if not res.ok:
+                break
+            tk = k * lap + np.linspace(0.0, lap, len(res.postures))
+            start = 0 if k == 0 else 1  # a lap starts where the previous one ended
+            ts.append(tk[start:])
+            qs.append(res.postures[start:])
+            cs.append(res.clearances[start:])
+            q = res.postures[-1]
+        if ts:
+            plan = PosturePlan(
+                np.concatenate(ts),
+                np.concatenate(qs),
+                float(np.concatenate(cs).min()),
+                lap if path.closed else None,
+            )
             break
-        tk = k * lap + np.linspace(0.0, lap, len(res.postures))
-        start = 0 if k == 0 else 1  # a lap starts where the previous one ended
-        ts.append(tk[start:])
-        qs.append(res.postures[start:])
-        cs.append(res.clearances[start:])
-        q = res.postures[-1]
-    if ts:
-        plan = PosturePlan(
-            np.concatenate(ts),
-            np.concatenate(qs),
-            float(np.concatenate(cs).min()),
-            lap if path.closed else None,
-        )
     _PLANS[key] = plan
     return plan
 

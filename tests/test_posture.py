@@ -150,3 +150,37 @@ def test_posture_term_steers_the_redundant_degree_of_freedom() -> None:
     assert results[0.1][0] < 0.1 * gap0  # steered to the plan
     assert results[0.0][0] > 0.8 * gap0  # no term: no reason to move
     assert results[0.1][1] < 2e-3 and results[0.0][1] < 2e-3  # the target is kept either way
+
+
+# a random layout (sweep layouts_posture, layout seed 210352714) where the soft-margin
+# greedy branch runs into a corner and a hard 3 cm margin does not
+_CORNER = {
+    "waypoints": [
+        [0.550476, -0.312509, 0.490806],
+        [0.369005, 0.233117, 0.490806],
+        [0.369005, 0.233117, 0.107],
+        [0.550476, -0.312509, 0.107],
+    ],
+    "obstacles": [
+        ([0.245931, -0.005052, 0.662262], 0.040453),
+        ([0.13602, 0.08593, 0.493163], 0.051326),
+        ([0.261727, 0.165345, 0.569751], 0.043967),
+        ([0.446443, 0.005686, 0.33567], 0.057821),
+    ],
+    "q0_deg": [-29.58387328187007, 88.5983441930145, -65.92164634087878, -55.646038740858216],
+}
+
+
+def test_plan_tries_other_branches_before_giving_up(paper) -> None:
+    from nmpc.controller.layout import check_layout, layout_workflow
+
+    wf = layout_workflow(paper, _CORNER["waypoints"], True, _CORNER["obstacles"], _CORNER["q0_deg"])
+    q0 = np.radians(_CORNER["q0_deg"])
+    first = check_layout(wf, q0, samples=121, margin_m=0.0, want_margin_m=0.03)
+    assert not first.ok  # the plan's first try fails here
+    plan = plan_postures(wf, q0, duration_s=wf.path.lap_time_s)
+    assert plan is not None and plan.min_clearance_m >= wf.controller.min_clearance - 1e-6
+    arm = Arm.from_config(wf.plant, wf.controller.link_radius)
+    path = PolylinePath.from_config(wf.path)
+    ee = np.array([G.end_effector(q, arm) for q in plan.q])
+    np.testing.assert_allclose(ee, path.reference(plan.t), atol=1e-6)
