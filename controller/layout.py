@@ -373,26 +373,31 @@ def plan_postures(wf: Any, q0: np.ndarray, duration_s: float | None = None) -> P
     # the greedy branch can run into a corner that another step or margin avoids (as in the
     # pre-run check): the soft margin first, then a hard one, then the pre-run check's tries
     tries = [(n, 0.0, m), (n, m, 0.0)] + [(k, h, w) for k, h in PREFLIGHT_TRIES for w in (m, 0.0)]
-    for samples, hard, want in dict.fromkeys(tries):
-        ts, qs, cs, q = [], [], [], np.asarray(q0, dtype=float)
-        for k in range(laps):
+    ts, qs, cs, q = [], [], [], np.asarray(q0, dtype=float)
+    for k in range(laps):  # each lap from where the previous one ended, the first try that works
+        res = None
+        # a later lap only at full resolution: where only a coarse branch continues, the fine
+        # one needs more than dq_max between samples, and the plan repeats its last lap instead
+        # (measured: on 3 of 20 random layouts a coarse second lap led into collisions)
+        for samples, hard, want in dict.fromkeys(t for t in tries if k == 0 or t[0] >= n):
             res = check_layout(wf, q, samples=samples, margin_m=hard, want_margin_m=want)
-            if not res.ok:
+            if res.ok:
                 break
-            tk = k * lap + np.linspace(0.0, lap, len(res.postures))
-            start = 0 if k == 0 else 1  # a lap starts where the previous one ended
-            ts.append(tk[start:])
-            qs.append(res.postures[start:])
-            cs.append(res.clearances[start:])
-            q = res.postures[-1]
-        if ts:
-            plan = PosturePlan(
-                np.concatenate(ts),
-                np.concatenate(qs),
-                float(np.concatenate(cs).min()),
-                lap if path.closed else None,
-            )
-            break
+        if res is None or not res.ok:
+            break  # the plan repeats its last lap from here
+        tk = k * lap + np.linspace(0.0, lap, len(res.postures))
+        start = 0 if k == 0 else 1  # a lap starts where the previous one ended
+        ts.append(tk[start:])
+        qs.append(res.postures[start:])
+        cs.append(res.clearances[start:])
+        q = res.postures[-1]
+    if ts:
+        plan = PosturePlan(
+            np.concatenate(ts),
+            np.concatenate(qs),
+            float(np.concatenate(cs).min()),
+            lap if path.closed else None,
+        )
     _PLANS[key] = plan
     return plan
 
