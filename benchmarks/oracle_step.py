@@ -28,7 +28,6 @@ class _FullJacobian:
     """The oracle with its held-input Jacobian hidden: the NMPC maps the per-step one."""
 
     def __init__(self, oracle: OraclePredictor):
-        self._o = oracle
         self.Ts = oracle.Ts
         self.rollout = oracle.rollout
         self.rollout_jac = oracle.rollout_jac

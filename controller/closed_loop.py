@@ -58,6 +58,8 @@ class ClosedLoopController:
         self._sync = plant_sync
         self.learn_error: str | None = None
         """Why the last :meth:`observe` skipped its update (None: it did not)."""
+        self.posture_plan: Any = None
+        """The NMPC's :class:`~nmpc.controller.layout.PosturePlan`, or None (none planned)."""
 
     def reset(self, q: np.ndarray, dq: np.ndarray) -> None:
         self.nmpc.reset()
@@ -139,15 +141,18 @@ def controller_config(
     return cfg.model_copy(update={"q_min_deg": lo, "q_max_deg": hi})
 
 
-def _with_posture_plan(nmpc: Any, wf: Workflow, q0: np.ndarray, duration_s: float | None) -> Any:
-    """Give ``nmpc`` its planned postures when ``controller.posture_weight`` > 0."""
+def _with_posture_plan(
+    ctrl: ClosedLoopController, wf: Workflow, q0: np.ndarray, duration_s: float | None
+) -> ClosedLoopController:
+    """Give ``ctrl``'s NMPC its planned postures when ``controller.posture_weight`` > 0; the
+    plan (None: none found, the run goes without the term) is kept as ``ctrl.posture_plan``."""
     if wf.controller.posture_weight > 0.0:
         from nmpc.controller.layout import plan_postures
 
-        plan = plan_postures(wf, q0, duration_s)
-        if plan is not None:  # else the run goes without the term (logged by simulate)
-            nmpc.posture = plan.posture
-    return nmpc
+        ctrl.posture_plan = plan_postures(wf, q0, duration_s)
+        if ctrl.posture_plan is not None:
+            ctrl.nmpc.posture = ctrl.posture_plan.posture
+    return ctrl
 
 
 def make_controller(
@@ -179,8 +184,8 @@ def make_controller(
             V_max=wf.controller.V_max,
         )
         nmpc = NMPC(cfg, setup.path, setup.obstacles, oracle, wf.Ts, arm=setup.arm)
-        _with_posture_plan(nmpc, wf, setup.q0, duration_s)
-        return ClosedLoopController(nmpc, plant_sync=lambda: oracle.sync(plant)), None
+        ctrl = ClosedLoopController(nmpc, plant_sync=lambda: oracle.sync(plant))
+        return _with_posture_plan(ctrl, wf, setup.q0, duration_s), None
     model, model_dir = setup.model, setup.model_dir
     if model is None or model_dir is None:
         raise NmpcError(f"controller {kind.name!r} needs a trained model: pass --model DIR")
@@ -194,8 +199,8 @@ def make_controller(
     else:
         predictor = model.predictor()
     nmpc = NMPC(cfg, setup.path, setup.obstacles, predictor, wf.Ts, arm=setup.arm)
-    _with_posture_plan(nmpc, wf, setup.q0, duration_s)
-    return ClosedLoopController(nmpc, learner), sha256_dir(model_dir)
+    ctrl = ClosedLoopController(nmpc, learner)
+    return _with_posture_plan(ctrl, wf, setup.q0, duration_s), sha256_dir(model_dir)
 
 
 def _replay_data(wf: Workflow, model_dir: Path) -> Transitions | None:
@@ -336,7 +341,6 @@ def simulate(
         meas = plant.reset(setup.q0, np.zeros(4))
         ctrl, model_sha = make_controller(setup, wf, plant, seed, scen.duration_s)
         ctrl.reset(meas.q, meas.dq)
-        kind_nmpc = setup.kind.nmpc
         metadata = {
             "workflow": wf.to_json(),
             "workflow_name": wf.name,
@@ -356,10 +360,8 @@ def simulate(
         with RunWriter(
             out, metadata, force=force, scene=scene
         ) as log:  # an exception keeps NAME.partial.mcap
-            if kind_nmpc and wf.controller.posture_weight > 0.0:
-                from nmpc.controller.layout import plan_postures
-
-                plan = plan_postures(wf, setup.q0, scen.duration_s)  # remembered: no new search
+            if setup.kind.nmpc and wf.controller.posture_weight > 0.0:
+                plan = ctrl.posture_plan
                 log.event(
                     0.0,
                     "posture_plan",

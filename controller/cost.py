@@ -92,7 +92,7 @@ class NmpcCost:
         self._hard = bool(c.hard_clearance) and len(obstacles) > 0
         self._dmin = float(c.min_clearance)
         self._dmin0 = self._dmin
-        self._Wq = float(getattr(c, "posture_weight", 0.0))
+        self._Wq = float(c.posture_weight)
         if not (self._kappa > 0):
             raise NmpcError("softmin_sharpness must be positive")
         self._L = arm.lengths
