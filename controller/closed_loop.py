@@ -257,7 +257,7 @@ def preflight(
     if wf.obstacles:
         from nmpc.controller.layout import require_feasible_for_run
 
-        require_feasible_for_run(wf, q0)
+        require_feasible_for_run(wf, q0, wf.scenario(scenario).duration_s)
     return RunSetup(
         kind=kind,
         q0=q0,

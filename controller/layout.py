@@ -38,6 +38,8 @@ __all__ = [
     "LayoutCheck",
     "PosturePlan",
     "plan_postures",
+    "plan_branch",
+    "ik_family",
     "LayoutRules",
     "Layout",
     "check_layout",
@@ -283,13 +285,16 @@ def require_feasible(wf: Any, q0: np.ndarray | None = None, **kwargs: Any) -> La
 _RUN_VERDICTS: dict[str, str] = {}  # geometry key -> "" (feasible) or the reason
 
 
-def require_feasible_for_run(wf: Any, q0: np.ndarray) -> None:
+def require_feasible_for_run(wf: Any, q0: np.ndarray, duration_s: float | None = None) -> None:
     """The check every run makes before it starts (:data:`PREFLIGHT_TRIES`: coarse at the
-    run's own ``min_clearance`` first, finer and with a margin before refusing), remembered
-    per layout for this process: the runs of a pipeline or of a sweep worker share a layout
-    and pay for the check once."""
+    run's own ``min_clearance`` first, finer and with a margin before refusing), and, for a
+    run of more than one lap (``duration_s`` [s]), that a branch goes on over all of them
+    (:func:`plan_branch`, else the greedy branch lap after lap). Remembered per layout for
+    this process: the runs of a pipeline or of a sweep worker share a layout and pay for
+    the check once."""
     from nmpc.workflows.schema import section_hash
 
+    laps = _run_laps(wf, duration_s) if duration_s is not None else 1
     key = section_hash(
         wf.plant,
         wf.controller,
@@ -297,6 +302,7 @@ def require_feasible_for_run(wf: Any, q0: np.ndarray) -> None:
         wf.path,
         list(wf.obstacles),
         [float(v) for v in q0],
+        laps,
     )
     if key not in _RUN_VERDICTS:
         # the check follows one branch greedily (the posture closest to the previous one),
@@ -309,6 +315,13 @@ def require_feasible_for_run(wf: Any, q0: np.ndarray) -> None:
                 reason = ""
                 break
             reason = reason or res.reason  # the first (coarse, tightest) attempt's reason
+        if not reason and laps > 1:
+            whole = plan_branch(wf, q0, laps=laps)
+            if not whole.ok and _greedy_laps(wf, q0, laps)[1]:
+                reason = (
+                    f"a branch clears one lap but none goes on over the run's {laps} laps "
+                    f"({whole.reason}): shorten the run or move an obstacle"
+                )
         _RUN_VERDICTS[key] = reason
     if _RUN_VERDICTS[key]:
         raise NmpcError(f"infeasible layout: {_RUN_VERDICTS[key]}")
@@ -336,68 +349,277 @@ class PosturePlan:
         return np.stack([np.interp(t, self.t, self.q[:, i]) for i in range(4)], axis=-1)
 
 
+PLAN_GRID = 360
+"""Values per branch of the last link's absolute angle (the redundant degree of freedom,
+1 degree apart) at which :func:`periodic_branch` samples the inverse kinematics."""
+
+JOINT_SOFT_DEG = 5.0
+"""Distance to a joint limit [deg] below which the periodic branch pays
+:data:`JOINT_SOFT_WEIGHT` per rad² of shortfall (room for the joint-limit tube)."""
+
+JOINT_SOFT_WEIGHT = 10.0
+
+
+def ik_family(
+    target: np.ndarray, arm: Any, limits: tuple[np.ndarray, np.ndarray], grid: int = PLAN_GRID
+) -> np.ndarray:
+    """Every posture with the end-effector on ``target`` [m] within ``limits`` [rad], sampled
+    along the redundancy: the azimuth ``q1`` towards the target or away from it, the last
+    link's absolute angle ``q2 + q3 + q4`` on ``grid`` values, the elbow either way; shape
+    (k, 4) [rad] (closed form, the planar three-link chain). Each angle is taken in
+    ``[lo, lo + 2π)`` of its limits (one representation per posture)."""
+    x, y, z = (float(v) for v in target)
+    r, az = math.hypot(x, y), math.atan2(y, x)
+    psi = np.linspace(-np.pi, np.pi, grid, endpoint=False)
+    l2, l3, l4 = arm.l2, arm.l3, arm.l4
+    out = []
+    for q1, rho in ((az, r), (az + np.pi, -r)):
+        wr, wz = rho - l4 * np.cos(psi), z - l4 * np.sin(psi)
+        c3 = (wr**2 + wz**2 - l2**2 - l3**2) / (2 * l2 * l3)
+        ok = np.abs(c3) <= 1.0
+        for sign in (1.0, -1.0):
+            q3 = sign * np.arccos(np.clip(c3[ok], -1.0, 1.0))
+            q2 = np.arctan2(wz[ok], wr[ok]) - np.arctan2(l3 * np.sin(q3), l2 + l3 * np.cos(q3))
+            q4 = psi[ok] - q2 - q3
+            out.append(np.stack([np.full_like(q2, q1), q2, q3, q4], axis=-1))
+    q = np.concatenate(out)
+    lo, hi = limits
+    q = lo + np.mod(q - lo, 2 * np.pi)
+    return q[np.all(q <= hi + 1e-12, axis=1)]
+
+
+MID_TRIES = 20
+"""Rounds per sample in which :func:`plan_branch` replaces steps that pass an obstacle
+between two samples by the next best step."""
+
+
+def _step_clearance(qa: np.ndarray, qb: np.ndarray, obs: Any, arm: Any) -> np.ndarray:
+    """Smallest clearance [m] of 3 postures interpolated between each ``qa`` and ``qb``
+    (k, 4) [rad]: a step between two clear postures may still pass through an obstacle."""
+    from nmpc.controller import geometry as G
+
+    f = np.array([0.25, 0.5, 0.75])[:, None, None]
+    return G.min_clearance(qa[None] + f * (qb - qa)[None], obs, arm).min(0)
+
+
+def plan_branch(
+    wf: Any,
+    q0: np.ndarray,
+    *,
+    laps: int = 1,
+    close: bool = False,
+    samples: int = FINE_SAMPLES,
+    margin_m: float = 0.0,
+    want_margin_m: float = 0.0,
+    max_speed_deg_s: float | None = None,
+    grid: int = PLAN_GRID,
+) -> LayoutCheck:
+    """The best collision-free inverse-kinematics branch from ``q0`` [rad] along ``laps``
+    laps of ``wf``'s path (a closed path; an open one has one lap) and, with ``close``, back
+    to ``q0`` at the end: a branch that repeats lap after lap.
+
+    A shortest path (dynamic programming) through the postures of :func:`ik_family` at
+    ``samples`` points per lap: each posture clears every obstacle by ``min_clearance +
+    margin_m`` (hard) and stays within the joint limits; consecutive ones differ by at most
+    ``max_speed_deg_s`` (default ``dq_max``) at the path's speed, per joint. The cost is
+    the sum of the squared joint steps [rad²] (the smoothest branch), plus
+    :data:`SOFT_CLEARANCE_WEIGHT` per m² of clearance below ``min_clearance +
+    want_margin_m`` and link-obstacle pair, plus :data:`JOINT_SOFT_WEIGHT` per rad² closer
+    than :data:`JOINT_SOFT_DEG` to a joint limit. Unlike the greedy branch of
+    :func:`check_layout`, which takes the closest posture at each step and can end a lap
+    where the next lap cannot go on, it sees every lap at once. ``ok=False`` with a reason
+    when no such branch exists on the grid. A step between two samples must clear the
+    obstacles at 3 interpolated postures too. ``clearances``: each posture's, and the
+    smallest of the interpolated ones before it."""
+    from nmpc.controller import geometry as G
+
+    geom, path = _geometry(wf)
+    arm, obs = geom.arm, geom.obstacles
+    need = float(wf.controller.min_clearance) + float(margin_m)
+    want = float(wf.controller.min_clearance) + float(want_margin_m)
+    laps = max(1, int(laps)) if path.closed else 1
+    q0 = np.asarray(q0, dtype=float)
+    s = np.linspace(0.0, path.length, samples)
+    pts = path.point_at(s)
+    lo, hi = (np.radians(np.asarray(b, dtype=float)) for b in wf.joint_limits_deg())
+    soft = math.radians(JOINT_SOFT_DEG)
+    vmax = float(wf.controller.dq_max_deg_s if max_speed_deg_s is None else max_speed_deg_s)
+    dt = path.lap_time_s * s[1] / path.length
+    step = math.radians(vmax) * dt
+    n = laps * (samples - 1) + 1
+
+    def score(Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        cost = JOINT_SOFT_WEIGHT * (
+            np.maximum(lo + soft - Q, 0.0) ** 2 + np.maximum(Q - hi + soft, 0.0) ** 2
+        ).sum(1)
+        if not len(obs):
+            return Q, cost, np.full(len(Q), np.inf)
+        d = G.clearances(Q, obs, arm).reshape(len(Q), -1)
+        keep = d.min(1) >= need - 1e-9
+        short = np.maximum(want - d[keep], 0.0)
+        return Q[keep], cost[keep] + SOFT_CLEARANCE_WEIGHT * (short**2).sum(1), d[keep].min(1)
+
+    family: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def nodes(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if i == 0 or (close and i == n - 1):
+            return score(q0[None])
+        k = i % (samples - 1) if path.closed else i
+        if k not in family:
+            family[k] = score(ik_family(pts[k], arm, (lo, hi), grid))
+        return family[k]
+
+    Q, cost, cl = nodes(0)
+    if not len(Q):
+        return LayoutCheck(False, "the start posture does not clear the obstacles", pts)
+    layers, clears, back = [Q], [cl], []
+    for i in range(1, n):
+        Qb, cb, clb = nodes(i)
+        where = f"path point {np.round(pts[i % (samples - 1)], 3).tolist()} of lap {i // (samples - 1) + 1}"
+        if not len(Qb):
+            return LayoutCheck(
+                False, f"no collision-free posture within the joint limits reaches {where}", pts
+            )
+        tot = np.broadcast_to(cost, (len(Qb), len(Q))).copy()
+        far = np.zeros(tot.shape, dtype=bool)
+        for j in range(4):
+            dj = Qb[:, None, j] - Q[None, :, j]
+            tot += dj * dj
+            far |= np.abs(dj) > step
+        tot[far] = np.inf
+        rows = np.arange(len(Qb))
+        for _ in range(MID_TRIES):  # the chosen steps must also clear between the samples
+            arg = tot.argmin(1)
+            best = tot[rows, arg]
+            live = np.flatnonzero(np.isfinite(best))
+            if not len(obs) or not len(live):
+                break
+            bad = live[_step_clearance(Q[arg[live]], Qb[live], obs, arm) < need - 1e-9]
+            if not len(bad):
+                break
+            tot[bad, arg[bad]] = np.inf
+        else:
+            best = tot[rows, tot.argmin(1)]
+            arg = tot.argmin(1)
+            if len(obs):
+                live = np.flatnonzero(np.isfinite(best))
+                bad = live[_step_clearance(Q[arg[live]], Qb[live], obs, arm) < need - 1e-9]
+                best[bad] = np.inf
+        cost = best + cb
+        if not np.isfinite(cost).any():
+            return LayoutCheck(
+                False,
+                f"no collision-free branch within {vmax:g} deg/s continues to {where}"
+                + (" (and back to the start posture)" if close and i == n - 1 else ""),
+                pts,
+            )
+        layers.append(Qb)
+        clears.append(clb)
+        back.append(arg)
+        Q = Qb
+    idx = [int(np.argmin(cost))]
+    for arg in reversed(back):
+        idx.append(int(arg[idx[-1]]))
+    idx.reverse()
+    qs = np.array([layers[i][j] for i, j in enumerate(idx)])
+    cl = np.array([clears[i][j] for i, j in enumerate(idx)])
+    if len(obs) and n > 1:  # between the samples: the interpolated postures
+        cl[1:] = np.minimum(cl[1:], _step_clearance(qs[:-1], qs[1:], obs, arm))
+    top = float(np.abs(np.diff(qs, axis=0)).max() / dt) if n > 1 else 0.0
+    full = np.concatenate([pts] + [pts[1:]] * (laps - 1)) if laps > 1 else pts
+    return LayoutCheck(True, "", full, qs, cl, math.degrees(top))
+
+
 _PLANS: dict[str, PosturePlan | None] = {}  # geometry + horizon key -> plan, for this process
 
 
+def _run_laps(wf: Any, duration_s: float | None) -> int:
+    """Laps of ``wf``'s closed path in a run of ``duration_s`` [s] (default: two); 1 for an
+    open path."""
+    lap = float(wf.path.lap_time_s)
+    if not wf.path.closed:
+        return 1
+    return max(1, math.ceil((2 * lap if duration_s is None else float(duration_s)) / lap - 1e-9))
+
+
+def _greedy_laps(wf: Any, q0: np.ndarray, laps: int) -> tuple[list[LayoutCheck], str]:
+    """The greedy branch of :func:`check_layout` lap after lap, each lap from where the
+    previous one ended with the first of the plan's tries that finds one; the laps found
+    and, when a lap has none, the first try's reason."""
+    c = wf.controller
+    m, n = float(c.posture_margin_m), int(c.posture_samples)
+    # the greedy branch can run into a corner that another step or margin avoids (as in the
+    # pre-run check): the soft margin first, then a hard one, then the pre-run check's tries
+    tries = [(n, 0.0, m), (n, m, 0.0)] + [(k, h, w) for k, h in PREFLIGHT_TRIES for w in (m, 0.0)]
+    found: list[LayoutCheck] = []
+    q = np.asarray(q0, dtype=float)
+    for k in range(laps):
+        res, reason = None, ""
+        # a later lap only at full resolution: where only a coarse branch continues, the fine
+        # one needs more than dq_max between samples (measured: on 3 of 20 random layouts a
+        # coarse second lap led into collisions)
+        for samples, hard, want in dict.fromkeys(t for t in tries if k == 0 or t[0] >= n):
+            res = check_layout(wf, q, samples=samples, margin_m=hard, want_margin_m=want)
+            if res.ok:
+                break
+            reason = reason or res.reason
+        if res is None or not res.ok:
+            return found, f"lap {k + 1}: {reason}"
+        found.append(res)
+        q = res.postures[-1]
+    return found, ""
+
+
 def plan_postures(wf: Any, q0: np.ndarray, duration_s: float | None = None) -> PosturePlan | None:
-    """The posture plan of ``wf`` from the start posture ``q0`` [rad]: the branch of
-    :func:`check_layout` (``controller.posture_samples`` per lap; clearance >=
-    ``min_clearance``, and ``posture_margin_m`` more where the branch can keep it),
-    continued lap after lap of a closed path over ``duration_s`` [s] (default: two laps)
-    from where the previous lap ended. None when no branch is found. Remembered per layout
-    for this process."""
+    """The posture plan of ``wf`` from the start posture ``q0`` [rad] over a run of
+    ``duration_s`` [s] (default: two laps of a closed path): the branch of
+    :func:`plan_branch` over all the run's laps at once (``controller.posture_samples`` per
+    lap; clearance >= ``min_clearance``, and ``posture_margin_m`` more where the branch can
+    keep it). Where that finds none (its grid can miss a narrow passage), the greedy branch
+    of :func:`check_layout` lap after lap, as far as it goes. Beyond the plan the last lap
+    repeats. None when no branch is found. Remembered per layout for this process."""
     from nmpc.workflows.schema import section_hash
 
     c = wf.controller
-    path = wf.path
-    lap = float(path.lap_time_s)
-    laps = 1
-    if path.closed:
-        laps = max(
-            1, math.ceil((2 * lap if duration_s is None else float(duration_s)) / lap - 1e-9)
-        )
+    lap = float(wf.path.lap_time_s)
+    laps = _run_laps(wf, duration_s)
     key = section_hash(
         "plan",
         wf.plant,
         c,
         wf.joint_limits_deg(),
-        path,
+        wf.path,
         list(wf.obstacles),
         [float(v) for v in q0],
         laps,
     )
     if key in _PLANS:
         return _PLANS[key]
+    period = lap if wf.path.closed else None
+    whole = plan_branch(
+        wf,
+        q0,
+        laps=laps,
+        samples=int(c.posture_samples),
+        want_margin_m=float(c.posture_margin_m),
+    )
     plan = None
-    m, n = float(c.posture_margin_m), int(c.posture_samples)
-    # the greedy branch can run into a corner that another step or margin avoids (as in the
-    # pre-run check): the soft margin first, then a hard one, then the pre-run check's tries
-    tries = [(n, 0.0, m), (n, m, 0.0)] + [(k, h, w) for k, h in PREFLIGHT_TRIES for w in (m, 0.0)]
-    ts, qs, cs, q = [], [], [], np.asarray(q0, dtype=float)
-    for k in range(laps):  # each lap from where the previous one ended, the first try that works
-        res = None
-        # a later lap only at full resolution: where only a coarse branch continues, the fine
-        # one needs more than dq_max between samples, and the plan repeats its last lap instead
-        # (measured: on 3 of 20 random layouts a coarse second lap led into collisions)
-        for samples, hard, want in dict.fromkeys(t for t in tries if k == 0 or t[0] >= n):
-            res = check_layout(wf, q, samples=samples, margin_m=hard, want_margin_m=want)
-            if res.ok:
-                break
-        if res is None or not res.ok:
-            break  # the plan repeats its last lap from here
-        tk = k * lap + np.linspace(0.0, lap, len(res.postures))
-        start = 0 if k == 0 else 1  # a lap starts where the previous one ended
-        ts.append(tk[start:])
-        qs.append(res.postures[start:])
-        cs.append(res.clearances[start:])
-        q = res.postures[-1]
-    if ts:
-        plan = PosturePlan(
-            np.concatenate(ts),
-            np.concatenate(qs),
-            float(np.concatenate(cs).min()),
-            lap if path.closed else None,
-        )
+    if whole.ok:
+        t = np.linspace(0.0, laps * lap, len(whole.postures))
+        plan = PosturePlan(t, whole.postures, float(whole.clearances.min()), period)
+    else:
+        found, _ = _greedy_laps(wf, q0, laps)
+        ts, qs, cs = [], [], []
+        for k, res in enumerate(found):
+            tk = k * lap + np.linspace(0.0, lap, len(res.postures))
+            start = 0 if k == 0 else 1  # a lap starts where the previous one ended
+            ts.append(tk[start:])
+            qs.append(res.postures[start:])
+            cs.append(res.clearances[start:])
+        if ts:
+            plan = PosturePlan(
+                np.concatenate(ts), np.concatenate(qs), float(np.concatenate(cs).min()), period
+            )
     _PLANS[key] = plan
     return plan
 
@@ -434,6 +656,13 @@ class LayoutRules(BaseModel):
     margin_m: float = Field(0.03, ge=0.0, description="clearance above min_clearance [m]")
     sphere_tries: int = Field(100, ge=1, description="placements tried per drawn path")
     check_samples: int = Field(FINE_SAMPLES, ge=2, description="samples of the final check")
+    laps: int = Field(
+        2,
+        ge=1,
+        le=20,
+        description="laps of a closed path over which a collision-free branch must go on "
+        "(plan_branch): a branch can end a lap where the next one cannot continue",
+    )
     max_tries: int = Field(30, ge=1, description="layouts drawn before giving up")
 
     @model_validator(mode="after")
@@ -613,6 +842,12 @@ def _try_layout(rng: np.random.Generator, base: Any, rules: LayoutRules) -> tupl
     q0 = q0_cur
     if not check_layout(final, q0, samples=rules.check_samples, margin_m=rules.margin_m).ok:
         return None
+    if closed and rules.laps > 1:
+        laps = plan_branch(
+            final, q0, laps=rules.laps, samples=rules.check_samples, margin_m=rules.margin_m
+        )
+        if not laps.ok:
+            return None
     return (wps, closed, q0), spheres
 
 
