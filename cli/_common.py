@@ -46,6 +46,10 @@ F = TypeVar("F", bound=Callable[..., Any])
 _CLICK_EXC = sys.modules[typer.BadParameter.__module__]
 # click >= 8.2: a group called without arguments prints its help through this error
 _NO_ARGS_IS_HELP: Any = getattr(_CLICK_EXC, "NoArgsIsHelpError", ())
+# click's Abort lives in its exceptions module; typer's vendored click (0.29) has it elsewhere
+_ABORT: tuple[type[BaseException], ...] = tuple(
+    e for e in (getattr(_CLICK_EXC, "Abort", None), getattr(typer, "Abort", None)) if e is not None
+)
 
 
 def _builtin_names() -> str:
@@ -143,7 +147,7 @@ class OneLineErrorGroup(TyperGroup):
             hint = f" (see '{where.command_path} --help')" if where is not None else ""
             print(f"error: {msg}{hint}", file=sys.stderr)
             sys.exit(err.exit_code)
-        except (_CLICK_EXC.Abort, typer.Abort):
+        except _ABORT:
             print("error: aborted", file=sys.stderr)
             sys.exit(1)
         sys.exit(rv if isinstance(rv, int) else 0)

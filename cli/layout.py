@@ -80,17 +80,39 @@ def check_cmd(
     margin: float = typer.Option(
         0.01, "--margin", metavar="M", help="Clearance asked above min_clearance, in metres."
     ),
+    laps: int | None = typer.Option(
+        None,
+        "--laps",
+        metavar="N",
+        help="Laps of a closed path the branch must go on over [default: those of the "
+        "nominal run].",
+        show_default=False,
+    ),
 ) -> None:
-    """Is there a continuous collision-free IK branch along the path? Exit 1 if not."""
+    """Is there a continuous collision-free IK branch along the path, and does it go on over
+    the run's laps? Exit 1 if not."""
     from nmpc import NmpcError
-    from nmpc.controller.layout import check_layout
+    from nmpc.controller.layout import check_layout, plan_branch, run_laps
     from nmpc.workflows import load_workflow
 
-    if samples < 2 or margin < 0:
-        raise NmpcError("--samples must be >= 2 and --margin >= 0")
-    res = check_layout(load_workflow(workflow), samples=samples, margin_m=margin)
+    if samples < 2 or margin < 0 or (laps is not None and laps < 1):
+        raise NmpcError("--samples must be >= 2, --margin >= 0 and --laps >= 1")
+    wf = load_workflow(workflow)
+    n = run_laps(wf, wf.scenario("nominal").duration_s if "nominal" in wf.scenarios else None)
+    n = n if laps is None else (laps if wf.path.closed else 1)
+    res = check_layout(wf, samples=samples, margin_m=margin)
+    if res.ok and n > 1:
+        more = plan_branch(wf, res.postures[0], laps=n, samples=samples, margin_m=margin)
+        if not more.ok:
+            typer.echo(
+                f"infeasible: a branch clears one lap but none goes on over {n}: {more.reason}"
+            )
+            raise typer.Exit(1)
     if res.ok:
-        typer.echo(f"ok: feasible (peak joint speed {res.max_joint_speed_deg_s:.0f} deg/s)")
+        typer.echo(
+            f"ok: feasible over {n} lap{'s' if n > 1 else ''} "
+            f"(peak joint speed {res.max_joint_speed_deg_s:.0f} deg/s)"
+        )
         return
     typer.echo(f"infeasible: {res.reason}")
     raise typer.Exit(1)

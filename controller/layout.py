@@ -10,6 +10,14 @@ necessary condition for any controller (the end-effector on the path, the links
 off the obstacles), checked on samples: :func:`preflight
 <nmpc.controller.closed_loop.preflight>` runs it coarsely before every run.
 
+**Over several laps** (:func:`plan_branch`): one lap's branch can end in another part of
+the redundancy than it began, from where no branch goes on into the next lap (measured:
+3 of 20 random layouts, where every controller, the full-model oracle included, then
+tracked badly or collided in lap 2). ``plan_branch`` is a shortest path over all laps at
+once through the closed-form inverse kinematics (:func:`ik_family`); the pre-run check of a
+run of several laps and the generator (``LayoutRules.laps``) ask for it, and the posture
+plan is made with it.
+
 **Random layouts** (:func:`random_layout`): a reachable rectangle or polyline of
 sizes drawn from :class:`LayoutRules`, then spheres put on the links of the
 arm's *natural posture* (the obstacle-blind inverse kinematics closest to
@@ -18,7 +26,7 @@ path, so that the natural posture collides and the arm has to use its
 redundant degree of freedom. A sphere is kept only when the layout stays
 feasible (the start posture is kept while a new sphere clears it, and otherwise
 looked for from the current one, :data:`REUSE_START`); a whole layout only when
-the fine check passes. Everything is drawn
+the fine check passes and a branch goes on over ``rules.laps`` laps. Everything is drawn
 from ``numpy.random.default_rng(seed)``: the same seed and rules give the same
 layout.
 """
@@ -39,6 +47,7 @@ __all__ = [
     "PosturePlan",
     "plan_postures",
     "plan_branch",
+    "run_laps",
     "ik_family",
     "LayoutRules",
     "Layout",
@@ -294,7 +303,7 @@ def require_feasible_for_run(wf: Any, q0: np.ndarray, duration_s: float | None =
     the check once."""
     from nmpc.workflows.schema import section_hash
 
-    laps = _run_laps(wf, duration_s) if duration_s is not None else 1
+    laps = run_laps(wf, duration_s) if duration_s is not None else 1
     key = section_hash(
         wf.plant,
         wf.controller,
@@ -533,7 +542,7 @@ def plan_branch(
 _PLANS: dict[str, PosturePlan | None] = {}  # geometry + horizon key -> plan, for this process
 
 
-def _run_laps(wf: Any, duration_s: float | None) -> int:
+def run_laps(wf: Any, duration_s: float | None) -> int:
     """Laps of ``wf``'s closed path in a run of ``duration_s`` [s] (default: two); 1 for an
     open path."""
     lap = float(wf.path.lap_time_s)
@@ -582,7 +591,7 @@ def plan_postures(wf: Any, q0: np.ndarray, duration_s: float | None = None) -> P
 
     c = wf.controller
     lap = float(wf.path.lap_time_s)
-    laps = _run_laps(wf, duration_s)
+    laps = run_laps(wf, duration_s)
     key = section_hash(
         "plan",
         wf.plant,

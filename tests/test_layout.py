@@ -12,7 +12,9 @@ from nmpc.controller.closed_loop import preflight
 from nmpc.controller.layout import (
     LayoutRules,
     check_layout,
+    ik_family,
     layout_workflow,
+    plan_branch,
     random_layout,
 )
 from nmpc.controller.path import PolylinePath
@@ -101,6 +103,8 @@ def test_random_layout_reproducible_feasible_and_forces_redundancy(paper) -> Non
     assert np.linalg.norm(a.waypoints, axis=1).max() <= geom.arm.reach
     res = check_layout(wf, samples=41, margin_m=rules.margin_m)
     assert res.ok, res.reason
+    laps = plan_branch(wf, np.radians(a.q0_deg), laps=rules.laps, samples=41)
+    assert rules.laps == 2 and laps.ok, laps.reason  # a branch that goes on into lap 2
     G.check_task(wf, np.radians(a.q0_deg))
     # the start posture kept while spheres were added is the workflow's own start posture
     # (the multi-start search from the natural posture finds the same one)
@@ -177,3 +181,174 @@ def test_the_pre_run_check_does_not_refuse_a_layout_a_finer_check_finds_feasible
     )
     with pytest.raises(NmpcError, match="infeasible layout"):
         L.require_feasible_for_run(tight, q0)
+
+
+# A random layout (seed 299143929 of the fast study) on which the greedy one-lap branch
+# exists but ends 51 / 118 deg off the start posture in joints 3 / 4, where no branch
+# goes on into the second lap: feasible for one lap, not for two.
+_ONE_LAP = {
+    "waypoints": [
+        [0.528872, -0.267683, 0.441888],
+        [0.50213, 0.297016, 0.441888],
+        [0.50213, 0.297016, 0.098463],
+        [0.528872, -0.267683, 0.098463],
+    ],
+    "obstacles": [
+        ([0.373478, 0.220917, 0.556443], 0.041368),
+        ([0.499772, -0.078043, 0.294414], 0.05824),
+        ([0.364602, -0.109217, 0.42488], 0.044997),
+        ([0.275615, -0.043039, 0.447827], 0.049958),
+    ],
+    "q0_deg": [-26.84571970331686, 91.15137657511991, -71.00071452240678, -60.89547933034285],
+}
+
+
+def test_ik_family_holds_every_posture_on_the_target(paper, rng: np.random.Generator) -> None:
+    arm = G.Arm.from_config(paper.plant, paper.controller.link_radius)
+    lo, hi = (np.radians(np.asarray(b, dtype=float)) for b in paper.joint_limits_deg())
+    for _ in range(6):
+        q = rng.uniform(lo + 0.2, hi - 0.2)
+        q[2] = -abs(q[2]) if abs(q[2]) > 0.3 else -0.5  # off the straight elbow
+        p = G.end_effector(q, arm)
+        fam = ik_family(p, arm, (lo, hi))
+        assert np.abs(G.end_effector(fam, arm) - p).max() < 1e-9  # forward kinematics
+        assert np.all(fam >= lo - 1e-12) and np.all(fam <= hi + 1e-12)
+        # the posture the target came from, and the test's own closed form, are on the grid
+        # (1 deg of the last link's angle apart)
+        assert np.abs(fam - q).max(1).min() < np.radians(2.0)
+        ref = _family(p, arm, n=720)
+        ref = ref[np.all((ref >= lo) & (ref <= hi), axis=1)]
+        # near a straight or folded elbow the joints move fast with that angle: left out
+        ref = ref[np.abs(np.sin(ref[:, 2])) > 0.3]
+        gap = np.abs(ref[:, None, :] - fam[None]).max(-1).min(1)
+        assert gap.max() < np.radians(2.0)
+
+
+def _branch_cost(wf, qs: np.ndarray, want_margin_m: float) -> float:
+    """The cost plan_branch documents, recomputed: squared steps, the soft clearance and
+    the soft joint-limit distance."""
+    from nmpc.controller import layout as L
+
+    geom = G.ArmGeometry.from_config(wf.plant, wf.controller.link_radius, wf.obstacles)
+    lo, hi = (np.radians(np.asarray(b, dtype=float)) for b in wf.joint_limits_deg())
+    soft = np.radians(L.JOINT_SOFT_DEG)
+    want = wf.controller.min_clearance + want_margin_m
+    d = G.clearances(qs, geom.obstacles, geom.arm).reshape(len(qs), -1)
+    node = L.SOFT_CLEARANCE_WEIGHT * (np.maximum(want - d, 0.0) ** 2).sum(1)
+    node += L.JOINT_SOFT_WEIGHT * (
+        np.maximum(lo + soft - qs, 0.0) ** 2 + np.maximum(qs - hi + soft, 0.0) ** 2
+    ).sum(1)
+    return float((np.diff(qs, axis=0) ** 2).sum() + node.sum())
+
+
+def test_plan_branch_is_the_cheapest_branch_on_its_grid(paper) -> None:
+    """Brute force over every combination of the grid's postures on a small problem
+    (5 samples of the paper's first side, 36 values of the redundancy) finds the same
+    cost."""
+    import itertools
+
+    from nmpc.controller import layout as L
+
+    d = paper.to_dict()
+    d["path"]["closed"] = False
+    d["path"]["waypoints"] = d["path"]["waypoints"][:2]
+    wf = parse_workflow(d)
+    q0 = np.radians(wf.simulate.q0_deg)
+    res = plan_branch(wf, q0, samples=5, grid=36, want_margin_m=0.03)
+    assert res.ok, res.reason
+    geom = G.ArmGeometry.from_config(wf.plant, wf.controller.link_radius, wf.obstacles)
+    lo, hi = (np.radians(np.asarray(b, dtype=float)) for b in wf.joint_limits_deg())
+    need = wf.controller.min_clearance
+    layers = []
+    for p in res.points[1:]:
+        fam = L.ik_family(p, geom.arm, (lo, hi), 36)
+        layers.append(fam[geom.min_clearance(fam) >= need])
+    combos = np.array(list(itertools.product(*(range(len(f)) for f in layers))))
+    assert len(combos) > 1000  # a real search
+    qs = np.stack(
+        [np.broadcast_to(q0, (len(combos), 4))] + [f[combos[:, k]] for k, f in enumerate(layers)],
+        axis=1,
+    )
+    steps = np.diff(qs, axis=1)
+    mids = qs[None, :, :-1] + np.array([0.25, 0.5, 0.75])[:, None, None, None] * steps[None]
+    clear = geom.min_clearance(mids).min(axis=(0, 2)) >= need  # no step through an obstacle
+    costs = [_branch_cost(wf, q, 0.03) for q in qs[clear]]
+    best = min(costs)
+    assert np.isfinite(best) and len(res.postures) == 5
+    assert _branch_cost(wf, res.postures, 0.03) == pytest.approx(best, rel=1e-9)
+
+
+def test_plan_branch_on_the_paper_layout_is_a_real_branch_over_two_laps(paper) -> None:
+    q0 = np.radians(paper.simulate.q0_deg)
+    res = plan_branch(paper, q0, laps=2, want_margin_m=0.03)
+    assert res.ok, res.reason
+    geom = G.ArmGeometry.from_config(paper.plant, paper.controller.link_radius, paper.obstacles)
+    assert len(res.postures) == 2 * (121 - 1) + 1
+    np.testing.assert_allclose(res.postures[0], q0)
+    assert np.abs(geom.end_effector(res.postures) - res.points).max() < 1e-6
+    assert geom.min_clearance(res.postures).min() >= paper.controller.min_clearance - 1e-9
+    dt = paper.path.lap_time_s / 120
+    assert np.degrees(np.abs(np.diff(res.postures, axis=0)).max()) / dt <= (
+        paper.controller.dq_max_deg_s
+    )
+    # densely between the samples too (the planner checks 3 points per step)
+    f = np.linspace(0.0, 1.0, 21)[:, None, None]
+    dense = res.postures[:-1][None] + f * np.diff(res.postures, axis=0)[None]
+    assert geom.min_clearance(dense).min() >= paper.controller.min_clearance - 0.002
+    # closed: the lap ends where it began, so it repeats
+    per = plan_branch(paper, q0, close=True)
+    assert per.ok, per.reason
+    np.testing.assert_allclose(per.postures[-1], q0)
+
+
+def test_a_layout_one_lap_feasible_but_not_two_is_refused_for_a_two_lap_run(paper) -> None:
+    from nmpc.controller import layout as L
+
+    lay = _ONE_LAP
+    wf = layout_workflow(paper, lay["waypoints"], True, lay["obstacles"], lay["q0_deg"])
+    q0 = np.radians(lay["q0_deg"])
+    one = check_layout(wf, q0, samples=L.FINE_SAMPLES, margin_m=0.0)
+    assert one.ok, one.reason
+    assert np.degrees(np.abs(one.postures[-1] - q0)).max() > 30.0  # lap 1 ends elsewhere
+    # independent of the planner: the greedy branch from there finds no second lap
+    assert not check_layout(wf, one.postures[-1], samples=L.FINE_SAMPLES, margin_m=0.0).ok
+    two = plan_branch(wf, q0, laps=2)
+    assert not two.ok and "lap 2" in two.reason
+    assert not plan_branch(wf, q0, close=True).ok
+    L._RUN_VERDICTS.clear()
+    L.require_feasible_for_run(wf, q0, wf.path.lap_time_s)  # one lap: feasible
+    with pytest.raises(NmpcError, match="none goes on over the run's 2 laps"):
+        L.require_feasible_for_run(wf, q0, 2 * wf.path.lap_time_s)
+
+
+def test_layout_check_cli_says_when_a_branch_does_not_go_on_into_the_next_lap(
+    paper, tmp_path
+) -> None:
+    from typer.testing import CliRunner
+
+    from nmpc.cli.main import app
+
+    lay = _ONE_LAP
+    wf = layout_workflow(paper, lay["waypoints"], True, lay["obstacles"], lay["q0_deg"])
+    f = tmp_path / "one_lap.toml"
+    f.write_text(
+        'extends = "paper"\nname = "one_lap"\n[path]\nwaypoints = '
+        + str(lay["waypoints"])
+        + "\n[simulate]\nq0_deg = "
+        + str(lay["q0_deg"])
+        + "\n"
+        + "".join(f"[[obstacles]]\ncenter = {list(c)}\nradius = {r}\n" for c, r in wf_obs(wf)),
+        encoding="utf-8",
+    )
+    runner = CliRunner()
+    two = runner.invoke(app, ["layout", "check", str(f), "--margin", "0"])
+    assert two.exit_code == 1, two.output
+    assert "none goes on over 2" in two.output and "lap 2" in two.output
+    one = runner.invoke(app, ["layout", "check", str(f), "--margin", "0", "--laps", "1"])
+    assert one.exit_code == 0 and "ok: feasible over 1 lap " in one.output, one.output
+    paper_ok = runner.invoke(app, ["layout", "check", "paper"])
+    assert paper_ok.exit_code == 0 and "over 2 laps" in paper_ok.output, paper_ok.output
+
+
+def wf_obs(wf) -> list[tuple[list[float], float]]:
+    return [(list(o.center), float(o.radius)) for o in wf.obstacles]
