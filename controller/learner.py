@@ -255,6 +255,7 @@ class OnlineLearner:
             "rls": getattr(self, "_n_rls", 0),
             "ekf": self._cols_all.size,
             "context": self._p0.n_context,
+            "bias": 1,
         }
         for st in self._stages() if stage is None else (stage,):
             m = sizes[st]
@@ -327,7 +328,7 @@ class OnlineLearner:
                 self._boost -= 1
             if change:
                 self._reset_cov()
-                if "rls" in self._stages() and cfg.method == "context":
+                if {"rls", "bias"} & set(self._stages()) and cfg.method == "context":
                     # the residual described the plant before the change: back to the
                     # offline output layer, at the current context
                     p0, p = self._p0, self._p
@@ -424,11 +425,13 @@ class OnlineLearner:
     def _stages(self) -> tuple[str, ...]:
         """The recursive rules applied per update, in order."""
         m = self.cfg.method
-        return ("context", "rls") if m == "context" and self.cfg.context_residual else (m,)
+        if m == "context" and self.cfg.context_residual:
+            return ("context", "bias" if self.cfg.context_residual_terms == "bias" else "rls")
+        return (m,)
 
     def _stage_p0(self, stage: str) -> float:
         cfg = self.cfg
-        if stage == "rls" and cfg.method == "context":
+        if stage in ("rls", "bias") and cfg.method == "context":
             return cfg.residual_covariance_init
         return cfg.covariance_init
 
@@ -448,6 +451,7 @@ class OnlineLearner:
             and len(p.weights) == 2
             and p.n_out <= 2
             and (cfg.method == "rls" or (cfg.method == "context" and not cfg.context_shared))
+            and "bias" not in self._stages()
         )
 
     def _kernel_update(self, x: np.ndarray, t: np.ndarray) -> tuple[NetParams, np.ndarray]:
@@ -554,6 +558,23 @@ class OnlineLearner:
         self._s = np.clip(s_new[0], -cfg.context_bound, cfg.context_bound)
         return p.with_context(np.einsum("ikl,l->ik", A, self._s)), np.ones(N_JOINTS, dtype=bool)
 
+    def _bias_stage(
+        self, p: NetParams, x: np.ndarray, t: np.ndarray
+    ) -> tuple[NetParams, np.ndarray]:
+        """Recursive least squares on the output layer's constant alone (one regressor, 1):
+        ``k = P / (λ + P)``, ``b += k (t - y)``, ``P = (1 - k) P / λ``, per net, shared by
+        its outputs; ``P`` capped at its initial value (no wind-up)."""
+        P_old = self._Ps["bias"]  # (4, 1, 1)
+        lam = self.cfg.forgetting
+        e = t - p.forward(x[:, None])[:, 0]  # (4, n_out)
+        k = P_old[:, 0, 0] / (lam + P_old[:, 0, 0])
+        b = p.biases[-1] + k[:, None] * e
+        ok = np.isfinite(b).all(axis=1)
+        b = np.where(ok[:, None], b, p.biases[-1])
+        P = np.minimum((1.0 - k) * P_old[:, 0, 0] / lam, self._stage_p0("bias"))
+        self._Ps["bias"] = np.where(ok, P, P_old[:, 0, 0])[:, None, None]
+        return replace(p, biases=(*p.biases[:-1], b)), ok
+
     def _stage(
         self, stage: str, p_old: NetParams, x: np.ndarray, t: np.ndarray
     ) -> tuple[NetParams, np.ndarray]:
@@ -563,6 +584,8 @@ class OnlineLearner:
         P_old = self._Ps[stage]
         if stage == "context" and cfg.context_shared:
             return self._shared_context_stage(p_old, x, t)
+        if stage == "bias":
+            return self._bias_stage(p_old, x, t)
         if stage == "rls":
             h = p_old.features(x[:, None])[:, 0]  # (4, H)
             phi = np.concatenate([h, np.ones((N_JOINTS, 1)), x], axis=1)

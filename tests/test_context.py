@@ -341,3 +341,50 @@ def test_shared_filter_finds_the_new_plant_from_all_nets(rng: np.random.Generato
     np.testing.assert_allclose(lr.params.context, M[:, :, 0] * lr._s[0], atol=1e-12)
     lr.reset()
     assert lr._s[0] == 0.0 and lr._P.shape == (1, 1, 1)
+
+
+def test_bias_residual_removes_an_offset_and_leaves_the_voltage_response(
+    rng: np.random.Generator,
+) -> None:
+    """``context_residual_terms = "bias"``: after an offset on the increments that no
+    context explains, the residual on the output constant alone removes it (the error falls
+    far below the filter's alone) and the nets' response to the voltages, d q(k+1) / d V,
+    is the same as without the residual; with 'all' the residual changes that response."""
+    p, _ = _teacher(rng)
+    base = {"method": "context", "process_noise": 1e-3, "measurement_noise": 1e-3}
+    q, dq, V = _samples(np.random.default_rng(5), 200)
+    out = {}
+    for terms in ("none", "bias", "all"):
+        cfg = OnlineConfig(
+            **base,
+            context_residual=terms != "none",
+            context_residual_terms="bias" if terms == "bias" else "all",
+            residual_covariance_init=1.0,
+            forgetting=0.98,
+        )
+        lr = OnlineLearner(p, cfg)
+        assert not lr._use_kernel or terms != "bias"
+        e = np.zeros(200)
+        for k in range(200):
+            qn, dqn = p.predict(q[k], dq[k], V[k])
+            qn = qn + (0.01 if k >= 50 else 0.0)
+            pred, _ = lr.predictor.step(q[k], dq[k], V[k])
+            e[k] = np.abs(pred - qn).max()
+            lr.update(q[k], dq[k], V[k], qn[0], dqn[0])
+            assert np.isfinite(lr.params.flat()).all()
+        h = 1e-4
+        dV = np.zeros(4)
+        dV[1] = h
+        gain = (
+            lr.params.predict(q[0], dq[0], V[0] + dV)[0]
+            - lr.params.predict(q[0], dq[0], V[0] - dV)[0]
+        ) / (2 * h)
+        out[terms] = (float(np.sqrt((e[120:] ** 2).mean())), gain, lr.params.context.copy())
+    assert out["bias"][0] < 0.5 * out["none"][0], (out["bias"][0], out["none"][0])
+    # the bias moves only the constant: the voltage response is the context's alone
+    same_ctx = p.with_context(out["bias"][2])
+    gain_ctx = (
+        same_ctx.predict(q[0], dq[0], V[0] + dV)[0] - same_ctx.predict(q[0], dq[0], V[0] - dV)[0]
+    ) / (2 * h)
+    np.testing.assert_allclose(out["bias"][1], gain_ctx, rtol=1e-6, atol=1e-9)
+    assert np.abs(out["all"][1] - out["bias"][1]).max() > 1e-6

@@ -349,6 +349,12 @@ class OnlineConfig(_Section):
         description="with 'context', also an 'rls' step on the output layer after the context "
         "step (for what the family of training plants does not describe) (ours)",
     )
+    context_residual_terms: Literal["all", "bias"] = Field(
+        "all",
+        description="what that residual step moves: 'all' the output layer over the hidden "
+        "features, a constant and the raw inputs; 'bias' only the output layer's constant, an "
+        "offset that leaves the nets' response to the voltages as the context step made it (ours)",
+    )
     residual_covariance_init: float = Field(
         0.05, gt=0.0, description="initial (and reset) covariance of that 'rls' step [-]"
     )
