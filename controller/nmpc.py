@@ -145,6 +145,7 @@ class NMPC:
         """Forget the warm start and the counters (``q``, ``dq`` accepted for the common interface)."""
         self._u_prev = np.zeros(4 * self.Nc)
         self._u_good: np.ndarray | None = None
+        self._V_last: np.ndarray | None = None
         self.steps = 0
         self.fallbacks = 0
         self._q_next_pred: np.ndarray | None = None
@@ -197,6 +198,17 @@ class NMPC:
         if not np.array_equal(margin, self.joint_margin):
             self.cost.set_joint_margin(margin)
             self.joint_margin = self.cost.joint_margin
+
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The voltage bounds of this step's decision vector: ±V_max, and with ``dV_max`` > 0
+        (ours, a slew-rate bound) within ``k · dV_max`` of the last applied voltage for the
+        move ``k`` periods ahead (k = 1 … Nc)."""
+        d = float(self.cfg.dV_max)
+        if d <= 0.0 or self._V_last is None:
+            return self.lb, self.ub
+        k = np.repeat(np.arange(1, self.Nc + 1), 4) * d
+        V = np.tile(self._V_last, self.Nc)
+        return np.maximum(self.lb, V - k), np.minimum(self.ub, V + k)
 
     # -- helpers ---------------------------------------------------------------
     def expand(self, u: np.ndarray) -> np.ndarray:
@@ -258,7 +270,8 @@ class NMPC:
             last["u"], last["q"], last["dq"] = u, qp, dqp
             return ev
 
-        u0 = np.clip(self._shift(self._u_prev), self.lb, self.ub)
+        lb, ub = self._bounds()
+        u0 = np.clip(self._shift(self._u_prev), lb, ub)
         solver = solve_slsqp if self.cfg.solver == "slsqp" else solve_sqp
         t0 = time.perf_counter()
         res: SolveResult | None = None
@@ -267,8 +280,8 @@ class NMPC:
             res = solver(
                 evaluate,
                 u0,
-                self.lb,
-                self.ub,
+                lb,
+                ub,
                 max_iter=int(self.cfg.max_iter),
                 tol=float(self.cfg.tol),
             )
@@ -283,13 +296,14 @@ class NMPC:
         if reason:
             self.fallbacks += 1
             if self._u_good is not None:
-                u = np.clip(self._shift(self._u_good), self.lb, self.ub)
+                u = np.clip(self._shift(self._u_good), lb, ub)
                 V_seq = u.reshape(self.Nc, 4)
                 self._u_good = u
             else:
-                V_seq = np.tile(self._damping(dq), (self.Nc, 1))
+                V_seq = np.tile(np.clip(self._damping(dq), lb[:4], ub[:4]), (self.Nc, 1))
                 u = V_seq.ravel()
             self._u_prev = u
+            self._V_last = V_seq[0].copy()
             return StepResult(
                 V=V_seq[0].copy(),
                 V_seq=V_seq.copy(),
@@ -320,6 +334,7 @@ class NMPC:
         self._u_good = u.copy()
         self._q_next_pred = qp[0].copy()
         V_seq = u.reshape(self.Nc, 4)
+        self._V_last = V_seq[0].copy()
         return StepResult(
             V=V_seq[0].copy(),
             V_seq=V_seq.copy(),

@@ -437,6 +437,13 @@ class ControllerConfig(_Section):
     tube_max_m: float = Field(
         0.1, ge=0.0, le=1.0, description="largest extra clearance of the tube [m]"
     )
+    dV_max: float = Field(
+        0.0,
+        ge=0.0,
+        le=1e3,
+        description="(ours) slew-rate bound: each voltage may change by at most this per "
+        "control period from the last one applied (k times this k periods ahead); 0: off [V]",
+    )
     joint_tube_gain: float = Field(
         0.0,
         ge=0.0,
