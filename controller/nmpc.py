@@ -111,9 +111,11 @@ class NMPC:
         self._ref = path.reference
         self.path = path
         self.cost = NmpcCost(cfg, self.arm, self.obstacles)
-        vmax = float(cfg.V_max)
-        self.lb = np.full(4 * self.Nc, -vmax)
-        self.ub = np.full(4 * self.Nc, vmax)
+        vmax = np.full(4, float(cfg.V_max))
+        if cfg.V_box is not None:
+            vmax = np.minimum(vmax, np.asarray(cfg.V_box, dtype=float))
+        self.ub = np.tile(vmax, self.Nc)
+        self.lb = -self.ub
         self._hold = np.minimum(np.arange(self.Np), self.Nc - 1)
         self.predictor = predictor
         self.use_kernels = True

@@ -171,3 +171,27 @@ def test_slew_rate_bound_limits_each_voltage_step_and_the_moves_ahead() -> None:
     assert jumps > 2 * d  # the bound binds
     assert np.abs(np.diff(runs[d][0], axis=0)).max() <= d + 1e-9
     assert runs[d][1][-10:].max() < 5e-3  # and the path is reached all the same
+
+
+def test_voltage_box_bounds_each_joint_inside_V_max() -> None:
+    """``V_box``: a start 8 cm off the path asks for large voltages; each joint's voltage
+    stays within its own bound (and the run without the box goes beyond them)."""
+    Ts = 0.1
+    box = np.array([2.0, 3.0, 1.5, 2.5])
+    path = PolylinePath([(0.5, -0.3, 0.5), (0.5, 0.3, 0.5)], closed=False, lap_time_s=7.5)
+    q0 = inverse_kinematics([0.5, -0.2, 0.42], np.radians([-30, 60, -60, -60]))
+    peak = {}
+    for vb in (None, tuple(box)):
+        toy = LinearToyPredictor(Ts)
+        cfg = ControllerConfig(Np=10, Nc=3, Q=1.0, R=0.02, V_box=vb)
+        ctrl = NMPC(cfg, path, NO_OBS, toy, Ts)
+        np.testing.assert_allclose(ctrl.ub, np.tile(box if vb else np.full(4, 24.0), 3))
+        q, dq, Vs = q0.copy(), np.zeros(4), []
+        for k in range(20):
+            res = ctrl.step(k * Ts, q, dq)
+            assert not res.fallback
+            Vs.append(np.abs(res.V_seq).max(axis=0))
+            q, dq = toy.step(q, dq, res.V)
+        peak[vb is not None] = np.max(Vs, axis=0)
+    assert np.all(peak[True] <= box + 1e-9)
+    assert np.any(peak[False] > box * 1.5)

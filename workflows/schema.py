@@ -83,6 +83,13 @@ _Deg4 = tuple[
     Annotated[float, Field(**_DEG)],
     Annotated[float, Field(**_DEG)],
 ]
+_VOLT = {"gt": 0.0, "le": 1e3}
+_Volt4 = tuple[
+    Annotated[float, Field(**_VOLT)],
+    Annotated[float, Field(**_VOLT)],
+    Annotated[float, Field(**_VOLT)],
+    Annotated[float, Field(**_VOLT)],
+]
 _Coord = Annotated[float, Field(ge=-100.0, le=100.0)]
 _Point = tuple[_Coord, _Coord, _Coord]
 
@@ -436,6 +443,12 @@ class ControllerConfig(_Section):
     )
     tube_max_m: float = Field(
         0.1, ge=0.0, le=1.0, description="largest extra clearance of the tube [m]"
+    )
+    V_box: _Volt4 | None = Field(
+        None,
+        description="(ours) per-joint voltage bounds |V_i| <= V_box_i, inside ±V_max: e.g. the "
+        "range the prediction model was trained on, so the NMPC does not ask it for inputs it "
+        "never saw (None: V_max for every joint) [V]",
     )
     dV_max: float = Field(
         0.0,
