@@ -147,7 +147,6 @@ class NMPC:
         """Forget the warm start and the counters (``q``, ``dq`` accepted for the common interface)."""
         self._u_prev = np.zeros(4 * self.Nc)
         self._u_good: np.ndarray | None = None
-        self._V_last: np.ndarray | None = None
         self.steps = 0
         self.fallbacks = 0
         self._q_next_pred: np.ndarray | None = None
@@ -200,17 +199,6 @@ class NMPC:
         if not np.array_equal(margin, self.joint_margin):
             self.cost.set_joint_margin(margin)
             self.joint_margin = self.cost.joint_margin
-
-    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """The voltage bounds of this step's decision vector: ±V_max, and with ``dV_max`` > 0
-        (ours, a slew-rate bound) within ``k · dV_max`` of the last applied voltage for the
-        move ``k`` periods ahead (k = 1 … Nc)."""
-        d = float(self.cfg.dV_max)
-        if d <= 0.0 or self._V_last is None:
-            return self.lb, self.ub
-        k = np.repeat(np.arange(1, self.Nc + 1), 4) * d
-        V = np.tile(self._V_last, self.Nc)
-        return np.maximum(self.lb, V - k), np.minimum(self.ub, V + k)
 
     # -- helpers ---------------------------------------------------------------
     def expand(self, u: np.ndarray) -> np.ndarray:
@@ -272,7 +260,7 @@ class NMPC:
             last["u"], last["q"], last["dq"] = u, qp, dqp
             return ev
 
-        lb, ub = self._bounds()
+        lb, ub = self.lb, self.ub
         u0 = np.clip(self._shift(self._u_prev), lb, ub)
         solver = solve_slsqp if self.cfg.solver == "slsqp" else solve_sqp
         t0 = time.perf_counter()
@@ -305,7 +293,6 @@ class NMPC:
                 V_seq = np.tile(np.clip(self._damping(dq), lb[:4], ub[:4]), (self.Nc, 1))
                 u = V_seq.ravel()
             self._u_prev = u
-            self._V_last = V_seq[0].copy()
             return StepResult(
                 V=V_seq[0].copy(),
                 V_seq=V_seq.copy(),
@@ -336,7 +323,6 @@ class NMPC:
         self._u_good = u.copy()
         self._q_next_pred = qp[0].copy()
         V_seq = u.reshape(self.Nc, 4)
-        self._V_last = V_seq[0].copy()
         return StepResult(
             V=V_seq[0].copy(),
             V_seq=V_seq.copy(),

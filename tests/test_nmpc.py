@@ -145,34 +145,6 @@ def test_joint_tube_tightens_the_joint_bounds_by_the_measured_joint_error() -> N
     assert off.step(Ts, q, dq).joint_margin_deg == 0.0
 
 
-def test_slew_rate_bound_limits_each_voltage_step_and_the_moves_ahead() -> None:
-    """``dV_max``: a start far from the path asks for large voltages at once; with the bound
-    each applied voltage moves by at most dV_max per period (the plan's later moves by k
-    times that) and the arm still reaches the path; without it the first steps jump more."""
-    Ts, d = 0.1, 1.5
-    path = PolylinePath([(0.5, -0.3, 0.5), (0.5, 0.3, 0.5)], closed=False, lap_time_s=7.5)
-    q0 = inverse_kinematics([0.5, -0.2, 0.42], np.radians([-30, 60, -60, -60]))  # 8 cm off
-    runs = {}
-    for dv in (0.0, d):
-        toy = LinearToyPredictor(Ts)
-        ctrl = NMPC(ControllerConfig(Np=10, Nc=3, Q=1.0, R=0.02, dV_max=dv), path, NO_OBS, toy, Ts)
-        q, dq, Vs, errs = q0.copy(), np.zeros(4), [], []
-        for k in range(60):
-            res = ctrl.step(k * Ts, q, dq)
-            assert not res.fallback
-            if dv and Vs:
-                steps = np.abs(res.V_seq - Vs[-1][None]).max(axis=1)
-                assert np.all(steps <= dv * np.arange(1, 4) + 1e-9), steps
-            Vs.append(res.V.copy())
-            q, dq = toy.step(q, dq, res.V)
-            errs.append(np.linalg.norm(end_effector(q) - path.reference((k + 1) * Ts)))
-        runs[dv] = (np.array(Vs), np.array(errs))
-    jumps = np.abs(np.diff(runs[0.0][0], axis=0)).max()
-    assert jumps > 2 * d  # the bound binds
-    assert np.abs(np.diff(runs[d][0], axis=0)).max() <= d + 1e-9
-    assert runs[d][1][-10:].max() < 5e-3  # and the path is reached all the same
-
-
 def test_voltage_box_bounds_each_joint_inside_V_max() -> None:
     """``V_box``: a start 8 cm off the path asks for large voltages; each joint's voltage
     stays within its own bound (and the run without the box goes beyond them)."""

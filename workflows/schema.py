@@ -450,13 +450,6 @@ class ControllerConfig(_Section):
         "range the prediction model was trained on, so the NMPC does not ask it for inputs it "
         "never saw (None: V_max for every joint) [V]",
     )
-    dV_max: float = Field(
-        0.0,
-        ge=0.0,
-        le=1e3,
-        description="(ours) slew-rate bound: each voltage may change by at most this per "
-        "control period from the last one applied (k times this k periods ahead); 0: off [V]",
-    )
     joint_tube_gain: float = Field(
         0.0,
         ge=0.0,
