@@ -484,7 +484,9 @@ def plan_branch(
     layers, clears, back = [Q], [cl], []
     for i in range(1, n):
         Qb, cb, clb = nodes(i)
-        where = f"path point {np.round(pts[i % (samples - 1)], 3).tolist()} of lap {i // (samples - 1) + 1}"
+        lap = (i - 1) // (samples - 1) + 1
+        k = i % (samples - 1) if path.closed else i
+        where = f"path point {np.round(pts[k], 3).tolist()} of lap {lap}"
         if not len(Qb):
             return LayoutCheck(
                 False, f"no collision-free posture within the joint limits reaches {where}", pts
@@ -497,7 +499,7 @@ def plan_branch(
             far |= np.abs(dj) > step
         tot[far] = np.inf
         rows = np.arange(len(Qb))
-        for _ in range(MID_TRIES):  # the chosen steps must also clear between the samples
+        for attempt in range(MID_TRIES + 1):  # the chosen steps must clear between samples too
             arg = tot.argmin(1)
             best = tot[rows, arg]
             live = np.flatnonzero(np.isfinite(best))
@@ -506,14 +508,9 @@ def plan_branch(
             bad = live[_step_clearance(Q[arg[live]], Qb[live], obs, arm) < need - 1e-9]
             if not len(bad):
                 break
-            tot[bad, arg[bad]] = np.inf
-        else:
-            best = tot[rows, tot.argmin(1)]
-            arg = tot.argmin(1)
-            if len(obs):
-                live = np.flatnonzero(np.isfinite(best))
-                bad = live[_step_clearance(Q[arg[live]], Qb[live], obs, arm) < need - 1e-9]
+            if attempt == MID_TRIES:  # rounds used up: those postures have no clear step
                 best[bad] = np.inf
+            tot[bad, arg[bad]] = np.inf
         cost = best + cb
         if not np.isfinite(cost).any():
             return LayoutCheck(
