@@ -65,6 +65,16 @@ Step rules (``[online] method``):
   net (a payload) is found from the whole arm at once. A plant change then
   costs one small filter step per sample: the nets already know the family of
   plants they were trained across and only have to find where in it they are.
+  ``context_residual`` follows the context step with a residual step on the output
+  layer, reset to the offline one on a detected change: the ``rls`` step above
+  (``context_residual_terms = "all"``), or (``"bias"``) recursive least squares on
+  the output constant ``b`` alone, per net, shared by its outputs::
+
+      k = P / (lambda + P)
+      b = b + k (t - y)
+      P = min((1 - k) P / lambda, residual_covariance_init)
+
+  an offset that leaves the nets' response to the voltages as the context made it.
 
 With numba installed and one-hidden-layer nets, the ``rls`` step and the per-net
 ``context`` step (with its residual) run as one compiled call
