@@ -90,6 +90,17 @@ def test_builtin_sweeps_expand() -> None:
     assert len(expand_jobs(load_sweep("layouts"))) == 60  # 20 layouts x neuro/jacobian/qpik
 
 
+def test_a_folder_named_like_a_builtin_sweep_does_not_shadow_it(tmp_path, monkeypatch) -> None:
+    """A sweep's own output folders include ``layouts/``: in such a folder, ``nmpc sweep
+    layouts`` still means the built-in sweep (it said "sweep file not found")."""
+    (tmp_path / "layouts").mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert load_sweep("layouts").name == "layouts"
+    (tmp_path / "mine.toml").mkdir()
+    with pytest.raises(NmpcError, match="sweep file not found"):
+        load_sweep("mine.toml")
+
+
 FOUR = {"controller": ["jacobian"], "scenario": ["nominal", "payload"], "controller.Q": [1.0, 2.0]}
 
 

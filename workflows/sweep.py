@@ -188,7 +188,7 @@ def _err(source: str, msg: str) -> NmpcError:
 def load_sweep(path: str | Path) -> Sweep:
     """Read a sweep TOML file, or a built-in sweep by name (``workflows/sweeps/NAME.toml``)."""
     p = Path(path)
-    if not p.exists() and str(path) in builtin_sweep_names():
+    if not p.is_file() and str(path) in builtin_sweep_names():  # a folder does not shadow it
         f = resources.files("nmpc.workflows").joinpath("sweeps", f"{path}.toml")
         return parse_sweep(tomllib.loads(f.read_text(encoding="utf-8")), None, f"sweeps/{path}")
     if not p.is_file():
