@@ -325,7 +325,9 @@ def require_feasible_for_run(wf: Any, q0: np.ndarray, duration_s: float | None =
                 break
             reason = reason or res.reason  # the first (coarse, tightest) attempt's reason
         if not reason and laps > 1:
-            whole = plan_branch(wf, q0, laps=laps)
+            # the soft margin does not change whether a branch exists; with the plan's own
+            # margin the plan (plan_postures) reuses this branch
+            whole = _run_branch(wf, q0, laps, FINE_SAMPLES)
             if not whole.ok and _greedy_laps(wf, q0, laps)[1]:
                 reason = (
                     f"a branch clears one lap but none goes on over the run's {laps} laps "
@@ -360,10 +362,10 @@ class PosturePlan:
 
 PLAN_GRID = 360
 """Values per branch of the last link's absolute angle (the redundant degree of freedom,
-1 degree apart) at which :func:`periodic_branch` samples the inverse kinematics."""
+1 degree apart) at which :func:`plan_branch` samples the inverse kinematics."""
 
 JOINT_SOFT_DEG = 5.0
-"""Distance to a joint limit [deg] below which the periodic branch pays
+"""Distance to a joint limit [deg] below which :func:`plan_branch` pays
 :data:`JOINT_SOFT_WEIGHT` per rad² of shortfall (room for the joint-limit tube)."""
 
 JOINT_SOFT_WEIGHT = 10.0
@@ -470,22 +472,23 @@ def plan_branch(
 
     family: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
-    def nodes(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def nodes(i: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The scored postures of layer ``i``, at path point ``k`` (the start posture alone
+        at the start, and at the end with ``close``)."""
         if i == 0 or (close and i == n - 1):
             return score(q0[None])
-        k = i % (samples - 1) if path.closed else i
         if k not in family:
             family[k] = score(ik_family(pts[k], arm, (lo, hi), grid))
         return family[k]
 
-    Q, cost, cl = nodes(0)
+    Q, cost, cl = nodes(0, 0)
     if not len(Q):
         return LayoutCheck(False, "the start posture does not clear the obstacles", pts)
     layers, clears, back = [Q], [cl], []
     for i in range(1, n):
-        Qb, cb, clb = nodes(i)
+        k = i % (samples - 1) if path.closed else i  # the point on the path of layer i
+        Qb, cb, clb = nodes(i, k)
         lap = (i - 1) // (samples - 1) + 1
-        k = i % (samples - 1) if path.closed else i
         where = f"path point {np.round(pts[k], 3).tolist()} of lap {lap}"
         if not len(Qb):
             return LayoutCheck(
@@ -537,6 +540,37 @@ def plan_branch(
 
 
 _PLANS: dict[str, PosturePlan | None] = {}  # geometry + horizon key -> plan, for this process
+
+
+_BRANCHES: dict[str, LayoutCheck] = {}  # geometry + laps + samples key -> branch, this process
+
+
+def _run_branch(wf: Any, q0: np.ndarray, laps: int, samples: int) -> LayoutCheck:
+    """:func:`plan_branch` over ``laps`` laps with the plan's soft margin
+    (``controller.posture_margin_m``), remembered per layout for this process: the pre-run
+    check and the posture plan of a run ask for the same branch."""
+    from nmpc.workflows.schema import section_hash
+
+    key = section_hash(
+        "branch",
+        wf.plant,
+        wf.controller,
+        wf.joint_limits_deg(),
+        wf.path,
+        list(wf.obstacles),
+        [float(v) for v in q0],
+        laps,
+        samples,
+    )
+    if key not in _BRANCHES:
+        _BRANCHES[key] = plan_branch(
+            wf,
+            q0,
+            laps=laps,
+            samples=samples,
+            want_margin_m=float(wf.controller.posture_margin_m),
+        )
+    return _BRANCHES[key]
 
 
 def run_laps(wf: Any, duration_s: float | None) -> int:
@@ -602,13 +636,7 @@ def plan_postures(wf: Any, q0: np.ndarray, duration_s: float | None = None) -> P
     if key in _PLANS:
         return _PLANS[key]
     period = lap if wf.path.closed else None
-    whole = plan_branch(
-        wf,
-        q0,
-        laps=laps,
-        samples=int(c.posture_samples),
-        want_margin_m=float(c.posture_margin_m),
-    )
+    whole = _run_branch(wf, q0, laps, int(c.posture_samples))
     plan = None
     if whole.ok:
         t = np.linspace(0.0, laps * lap, len(whole.postures))

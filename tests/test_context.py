@@ -281,6 +281,28 @@ def test_iterated_step_is_the_one_sample_map_estimate(rng: np.random.Generator) 
     assert np.abs(lr1.params.context - z).max() > 1e-3
 
 
+def _offset_stream(
+    lr: OnlineLearner,
+    p: NetParams,
+    q: np.ndarray,
+    dq: np.ndarray,
+    V: np.ndarray,
+    check_finite: bool = False,
+) -> np.ndarray:
+    """Feed ``lr`` the teacher ``p``'s transitions with an offset of 0.01 on q(k+1) from
+    sample 50 on (a change no context explains); the one-step errors before each update."""
+    e = np.zeros(len(q))
+    for k in range(len(q)):
+        qn, dqn = p.predict(q[k], dq[k], V[k])
+        qn = qn + (0.01 if k >= 50 else 0.0)
+        pred, _ = lr.predictor.step(q[k], dq[k], V[k])
+        e[k] = np.abs(pred - qn).max()
+        lr.update(q[k], dq[k], V[k], qn[0], dqn[0])
+        if check_finite:
+            assert np.isfinite(lr.params.flat()).all()
+    return e
+
+
 def test_residual_rule_follows_a_change_outside_the_family(rng: np.random.Generator) -> None:
     """A change no context explains (an offset on the increments): the context filter alone
     keeps an error, with the RLS residual stage the error falls well below it."""
@@ -294,15 +316,7 @@ def test_residual_rule_follows_a_change_outside_the_family(rng: np.random.Genera
                 **base, context_residual=residual, residual_covariance_init=1.0, forgetting=0.98
             ),
         )
-        r = np.random.default_rng(5)
-        q, dq, V = _samples(r, 200)
-        e = np.zeros(200)
-        for k in range(200):
-            qn, dqn = p.predict(q[k], dq[k], V[k])
-            qn = qn + (0.01 if k >= 50 else 0.0)
-            pred, _ = lr.predictor.step(q[k], dq[k], V[k])
-            e[k] = np.abs(pred - qn).max()
-            lr.update(q[k], dq[k], V[k], qn[0], dqn[0])
+        e = _offset_stream(lr, p, *_samples(np.random.default_rng(5), 200))
         errs[residual] = float(np.sqrt((e[120:] ** 2).mean()))
     assert errs[True] < 0.5 * errs[False], errs
 
@@ -364,14 +378,7 @@ def test_bias_residual_removes_an_offset_and_leaves_the_voltage_response(
         )
         lr = OnlineLearner(p, cfg)
         assert not lr._use_kernel or terms != "bias"
-        e = np.zeros(200)
-        for k in range(200):
-            qn, dqn = p.predict(q[k], dq[k], V[k])
-            qn = qn + (0.01 if k >= 50 else 0.0)
-            pred, _ = lr.predictor.step(q[k], dq[k], V[k])
-            e[k] = np.abs(pred - qn).max()
-            lr.update(q[k], dq[k], V[k], qn[0], dqn[0])
-            assert np.isfinite(lr.params.flat()).all()
+        e = _offset_stream(lr, p, q, dq, V, check_finite=True)
         h = 1e-4
         dV = np.zeros(4)
         dV[1] = h

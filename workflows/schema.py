@@ -76,20 +76,10 @@ MAX_SUBSTEPS = 10_000
 MAX_CONTEXT = 8
 MAX_HIDDEN_WIDTH = 1024
 MAX_HIDDEN_LAYERS = 8
-_DEG = {"ge": -360.0, "le": 360.0}
-_Deg4 = tuple[
-    Annotated[float, Field(**_DEG)],
-    Annotated[float, Field(**_DEG)],
-    Annotated[float, Field(**_DEG)],
-    Annotated[float, Field(**_DEG)],
-]
-_VOLT = {"gt": 0.0, "le": 1e3}
-_Volt4 = tuple[
-    Annotated[float, Field(**_VOLT)],
-    Annotated[float, Field(**_VOLT)],
-    Annotated[float, Field(**_VOLT)],
-    Annotated[float, Field(**_VOLT)],
-]
+_Deg = Annotated[float, Field(ge=-360.0, le=360.0)]
+_Deg4 = tuple[_Deg, _Deg, _Deg, _Deg]
+_Volt = Annotated[float, Field(gt=0.0, le=1e3)]
+_Volt4 = tuple[_Volt, _Volt, _Volt, _Volt]
 _Coord = Annotated[float, Field(ge=-100.0, le=100.0)]
 _Point = tuple[_Coord, _Coord, _Coord]
 
