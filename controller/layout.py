@@ -291,6 +291,22 @@ def require_feasible(wf: Any, q0: np.ndarray | None = None, **kwargs: Any) -> La
     return res
 
 
+def _layout_key(wf: Any, q0: np.ndarray, *extra: Any) -> str:
+    """A key of what a layout check or plan reads (the arm, the controller settings, the
+    joint limits, the path, the obstacles, the start posture) and ``extra``."""
+    from nmpc.workflows.schema import section_hash
+
+    return section_hash(
+        *extra,
+        wf.plant,
+        wf.controller,
+        wf.joint_limits_deg(),
+        wf.path,
+        list(wf.obstacles),
+        [float(v) for v in q0],
+    )
+
+
 _RUN_VERDICTS: dict[str, str] = {}  # geometry key -> "" (feasible) or the reason
 
 
@@ -301,18 +317,8 @@ def require_feasible_for_run(wf: Any, q0: np.ndarray, duration_s: float | None =
     (:func:`plan_branch`, else the greedy branch lap after lap). Remembered per layout for
     this process: the runs of a pipeline or of a sweep worker share a layout and pay for
     the check once."""
-    from nmpc.workflows.schema import section_hash
-
     laps = run_laps(wf, duration_s) if duration_s is not None else 1
-    key = section_hash(
-        wf.plant,
-        wf.controller,
-        wf.joint_limits_deg(),
-        wf.path,
-        list(wf.obstacles),
-        [float(v) for v in q0],
-        laps,
-    )
+    key = _layout_key(wf, q0, laps)
     if key not in _RUN_VERDICTS:
         # the check follows one branch greedily (the posture closest to the previous one),
         # so a coarse step or a tight clearance can lead it into a corner that a finer or
@@ -549,19 +555,7 @@ def _run_branch(wf: Any, q0: np.ndarray, laps: int, samples: int) -> LayoutCheck
     """:func:`plan_branch` over ``laps`` laps with the plan's soft margin
     (``controller.posture_margin_m``), remembered per layout for this process: the pre-run
     check and the posture plan of a run ask for the same branch."""
-    from nmpc.workflows.schema import section_hash
-
-    key = section_hash(
-        "branch",
-        wf.plant,
-        wf.controller,
-        wf.joint_limits_deg(),
-        wf.path,
-        list(wf.obstacles),
-        [float(v) for v in q0],
-        laps,
-        samples,
-    )
+    key = _layout_key(wf, q0, "branch", laps, samples)
     if key not in _BRANCHES:
         _BRANCHES[key] = plan_branch(
             wf,
@@ -618,21 +612,11 @@ def plan_postures(wf: Any, q0: np.ndarray, duration_s: float | None = None) -> P
     keep it). Where that finds none (its grid can miss a narrow passage), the greedy branch
     of :func:`check_layout` lap after lap, as far as it goes. Beyond the plan the last lap
     repeats. None when no branch is found. Remembered per layout for this process."""
-    from nmpc.workflows.schema import section_hash
 
     c = wf.controller
     lap = float(wf.path.lap_time_s)
     laps = run_laps(wf, duration_s)
-    key = section_hash(
-        "plan",
-        wf.plant,
-        c,
-        wf.joint_limits_deg(),
-        wf.path,
-        list(wf.obstacles),
-        [float(v) for v in q0],
-        laps,
-    )
+    key = _layout_key(wf, q0, "plan", laps)
     if key in _PLANS:
         return _PLANS[key]
     period = lap if wf.path.closed else None
