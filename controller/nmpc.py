@@ -32,7 +32,7 @@ from nmpc.controller.geometry import Arm, Spheres, link_points
 from nmpc.controller.kinds import ControlStep
 from nmpc.controller.path import Reference
 from nmpc.controller.predictors import Predictor
-from nmpc.controller.solver import SolveResult, solve_slsqp, solve_sqp
+from nmpc.controller.solver import SolveResult, solve_rti, solve_slsqp, solve_sqp
 
 if TYPE_CHECKING:
     from nmpc.workflows.schema import ControllerConfig, Obstacle
@@ -262,7 +262,7 @@ class NMPC:
 
         lb, ub = self.lb, self.ub
         u0 = np.clip(self._shift(self._u_prev), lb, ub)
-        solver = solve_slsqp if self.cfg.solver == "slsqp" else solve_sqp
+        solver = {"slsqp": solve_slsqp, "sqp": solve_sqp, "rti": solve_rti}[self.cfg.solver]
         t0 = time.perf_counter()
         res: SolveResult | None = None
         reason = ""

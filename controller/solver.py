@@ -19,6 +19,13 @@ where ``evaluate(u, jac)`` returns a :class:`~nmpc.controller.cost.CostEval`
   full step is rejected because the constraint violation grew. Trial points are
   evaluated without Jacobians, except a full step right after an accepted full
   step (then it usually becomes the next iterate).
+* :func:`solve_rti` — a real-time iteration (after acados' SQP-RTI): one iteration of
+  :func:`solve_sqp` per control step from the warm start (the previous solution
+  shifted), Gauss-Newton Hessian; the full step is taken when the merit accepts it
+  (acados takes it always: here a full step from a cold start can oscillate on cost
+  eq. 10) and backtracked otherwise. One evaluation with derivatives per control step.
+  With single shooting the linearisation depends on the measured state, so the whole
+  iteration runs after the measurement (no separate preparation phase).
 * :func:`solve_slsqp` — the reference: scipy's SLSQP on the same functions.
 
 Convergence of :func:`solve_sqp`: feasible (violation <= 1e-9) and the QP model's
@@ -38,7 +45,7 @@ from scipy.optimize import minimize
 
 from nmpc.controller.cost import CostEval
 
-__all__ = ["SolveResult", "solve_qp", "solve_sqp", "solve_slsqp"]
+__all__ = ["SolveResult", "solve_qp", "solve_rti", "solve_sqp", "solve_slsqp"]
 
 Evaluate = Callable[[np.ndarray, bool], CostEval]
 
@@ -46,8 +53,8 @@ Evaluate = Callable[[np.ndarray, bool], CostEval]
 @dataclass
 class SolveResult:
     """Outcome of a solve: ``u``, cost ``f``, its evaluation ``ev`` at ``u``, ``status``
-    (``"converged"``, ``"max_iter"``, ``"line_search"``, ``"qp_failed"``, ``"non_finite"``
-    or scipy's message), ``iterations``, ``converged`` and ``max_violation`` of g >= 0."""
+    (``"converged"``, ``"max_iter"``, ``"line_search"``, ``"qp_failed"``, ``"non_finite"``,
+    ``"rti"`` (one real-time iteration) or scipy's message), ``iterations``, ``converged`` and ``max_violation`` of g >= 0."""
 
     u: np.ndarray
     f: float
@@ -237,6 +244,65 @@ def _viol(g: np.ndarray) -> float:
     return float(np.sum(np.maximum(-g, 0.0)))
 
 
+def _qp_rows(ng: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The QP's rows ``A p >= b`` for ``ng`` constraints and ``n`` variables: linearised g
+    (rows filled per iteration), ``p >= lb - u``, ``-p >= u - ub``; and ``b`` (to fill)."""
+    A = np.zeros((ng + 2 * n, n))
+    A[ng : ng + n] = np.eye(n)
+    A[ng + n :] = -np.eye(n)
+    return A, np.empty(ng + 2 * n)
+
+
+def _qp_step(
+    T: np.ndarray,
+    G: np.ndarray,
+    grad: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    ng: int,
+    W: np.ndarray,
+    elastic_weight: float,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The SQP's QP: the working set ``W`` first, then the dual active-set method, then the
+    elastic QP; ``(p, multipliers)`` or None when all three fail."""
+    sol = _qp_on_working_set(G, grad, A, b, W)
+    if sol is not None:
+        return sol
+    p, lam, st = _qp_dual(T, grad, A, b)
+    if st != QP_OK:
+        p, lam, st = _elastic_qp(T, grad, A, b, ng, elastic_weight)
+        if st != QP_OK:
+            return None
+    return p, lam
+
+
+def solve_rti(
+    evaluate: Evaluate,
+    u0: np.ndarray,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    max_iter: int = 1,
+    tol: float = 1e-8,
+    elastic_weight: float = 1e3,
+) -> SolveResult:
+    """One real-time iteration from ``u0`` (clipped to the bounds): one iteration of
+    :func:`solve_sqp` (Gauss-Newton Hessian: nothing is learnt yet), whose full step is
+    taken when the merit accepts it and backtracked otherwise, without the derivatives
+    at the new point that a next iteration would need. ``max_iter`` is accepted for a
+    common signature and not used; ``tol`` is :func:`solve_sqp`'s convergence test, and
+    ``converged`` is set only when ``u0`` already passes it. ``ev`` is the evaluation
+    (without derivatives) at the returned ``u``."""
+    del max_iter
+    res = solve_sqp(evaluate, u0, lb, ub, 1, tol, elastic_weight, final_derivatives=False)
+    if res.status == "max_iter":
+        res.status = "rti"
+    return res
+
+
+def _viol_max(g: np.ndarray) -> float:
+    return float(np.max(-g, initial=0.0))
+
+
 def solve_sqp(
     evaluate: Evaluate,
     u0: np.ndarray,
@@ -246,11 +312,13 @@ def solve_sqp(
     tol: float = 1e-8,
     elastic_weight: float = 1e3,
     kkt_tol: float | None = None,
+    final_derivatives: bool = True,
 ) -> SolveResult:
     """Dedicated SQP from ``u0`` (clipped to the bounds); ``tol``, ``kkt_tol``: see the module
     docstring.
     The returned ``ev`` is the evaluation (with derivatives) at ``u``, the last point
-    evaluated."""
+    evaluated; with ``final_derivatives = False`` the last iteration's new point is not
+    differentiated (its ``ev`` may lack them)."""
     lb = np.asarray(lb, dtype=float)
     ub = np.asarray(ub, dtype=float)
     u = np.clip(np.asarray(u0, dtype=float), lb, ub)
@@ -259,12 +327,7 @@ def solve_sqp(
     if not _finite(ev, True):
         return SolveResult(u, float(ev.f), ev, "non_finite", 0, False, np.inf)
     ng = ev.g.size
-    m = ng + 2 * n
-    # QP rows, A p >= b: linearised g, p >= lb - u, -p >= u - ub
-    A = np.zeros((m, n))
-    A[ng : ng + n] = np.eye(n)
-    A[ng + n :] = -np.eye(n)
-    b = np.empty(m)
+    A, b = _qp_rows(ng, n)
     S = np.zeros((n, n))  # secant correction to the Gauss-Newton Hessian
     rho = 0.0
     scale_g = 1.0 + float(np.abs(ev.g).max(initial=0.0))
@@ -279,16 +342,11 @@ def solve_sqp(
         b[:ng] = -g
         b[ng : ng + n] = lb - u
         b[ng + n :] = u - ub
-        sol = _qp_on_working_set(G, grad, A, b, W)
-        if sol is not None:
-            p, lam = sol
-        else:
-            p, lam, st = _qp_dual(T, grad, A, b)
-            if st != QP_OK:
-                p, lam, st = _elastic_qp(T, grad, A, b, ng, elastic_weight)
-                if st != QP_OK:
-                    status = "qp_failed"
-                    break
+        sol = _qp_step(T, G, grad, A, b, ng, W, elastic_weight)
+        if sol is None:
+            status = "qp_failed"
+            break
+        p, lam = sol
         W = np.flatnonzero(lam > 0.0)
         lam_g = lam[:ng]
         v0 = _viol(g)
@@ -344,6 +402,9 @@ def solve_sqp(
                 v0 <= 1e-9 and model <= 1e3 * tol * (1.0 + abs(ev.f))
             )
             break
+        if it == max_iter and not final_derivatives:
+            u, ev = un, evn
+            break
         if evn.grad is None:
             evn = evaluate(un, True)
         if not _finite(evn, True):
@@ -357,7 +418,7 @@ def solve_sqp(
         if abs(den) > 1e-8 * float(np.linalg.norm(r) * np.linalg.norm(s)) and den != 0.0:
             S += np.outer(r, r) / den
         u, ev = un, evn
-    return SolveResult(u, float(ev.f), ev, status, it, converged, float(np.max(-ev.g, initial=0.0)))
+    return SolveResult(u, float(ev.f), ev, status, it, converged, _viol_max(ev.g))
 
 
 def _elastic_qp(T: np.ndarray, c: np.ndarray, A: np.ndarray, b: np.ndarray, ng: int, weight: float):

@@ -14,9 +14,11 @@ from nmpc.workflows.schema import ControllerConfig
 NO_OBS = Spheres(np.zeros((0, 3)), np.zeros(0))
 
 
-def test_tracks_a_straight_segment_at_Ts_0_1_exact_model() -> None:
+@pytest.mark.parametrize("solver", ["slsqp", "sqp", "rti"])
+def test_tracks_a_straight_segment_at_Ts_0_1_exact_model(solver: str) -> None:
+    """Within 2 mm after 1 s, with every solver (rti: one QP per control step)."""
     Ts = 0.1
-    cfg = ControllerConfig(Np=10, Nc=2, Q=1.0, R=0.02)
+    cfg = ControllerConfig(Np=10, Nc=2, Q=1.0, R=0.02, solver=solver)
     path = PolylinePath([(0.5, -0.3, 0.5), (0.5, 0.3, 0.5)], closed=False, lap_time_s=7.5)
     toy = LinearToyPredictor(Ts)
     ctrl = NMPC(cfg, path, NO_OBS, toy, Ts)
@@ -43,9 +45,10 @@ class _Broken:
         raise RuntimeError("model diverged")
 
 
-def test_failed_solve_falls_back_and_predictor_is_swappable() -> None:
+@pytest.mark.parametrize("solver", ["slsqp", "rti"])
+def test_failed_solve_falls_back_and_predictor_is_swappable(solver: str) -> None:
     Ts = 0.1
-    cfg = ControllerConfig(Np=5, Nc=1)
+    cfg = ControllerConfig(Np=5, Nc=1, solver=solver)
     path = PolylinePath([(0.5, -0.3, 0.5), (0.5, 0.3, 0.5)], closed=False, lap_time_s=7.5)
     ctrl = NMPC(cfg, path, NO_OBS, _Broken(), Ts)
     dq = np.array([0.5, -0.2, 0.1, 0.0])

@@ -11,7 +11,7 @@ from nmpc.controller.cost import CostEval
 from nmpc.controller.nmpc import NMPC
 from nmpc.controller.path import PolylinePath
 from nmpc.controller.predictors import LinearToyPredictor
-from nmpc.controller.solver import solve_qp, solve_slsqp, solve_sqp
+from nmpc.controller.solver import solve_qp, solve_rti, solve_slsqp, solve_sqp
 from nmpc.workflows.schema import ControllerConfig, builtin_workflow
 
 
@@ -211,6 +211,68 @@ def test_sqp_convex_quadratic_known_optimum(rng: np.random.Generator) -> None:
                 res.u, ref.x, atol=1e-3
             )  # the interior-point reference is the looser one
             assert _kkt_residual(f, res, lb, ub) <= 1e-8
+
+
+def test_rti_one_iteration_solves_a_convex_quadratic(rng: np.random.Generator) -> None:
+    """On a quadratic cost with linear constraints the Gauss-Newton model is exact, so one
+    real-time iteration from any start lands on the SQP's optimum."""
+    n, m = 8, 60
+    for _ in range(5):
+        L = rng.normal(size=(n, n))
+        P = L @ L.T + 0.1 * np.eye(n)
+        f = _QuadEval(P, rng.normal(size=n) * 20, rng.normal(size=(m, n)), rng.uniform(0.5, 3, m))
+        lb, ub = np.full(n, -2.0), np.full(n, 2.0)
+        ref = solve_sqp(f, np.zeros(n), lb, ub, max_iter=20, tol=1e-12)
+        res = solve_rti(f, rng.uniform(-1, 1, n), lb, ub)
+        assert res.status == "rti" and res.iterations == 1 and not res.converged
+        assert res.max_violation <= 1e-8
+        np.testing.assert_allclose(res.u, ref.u, atol=1e-7)
+        assert res.f == pytest.approx(ref.f, rel=1e-9, abs=1e-9)
+
+
+def test_repeated_rti_descends_and_keeps_the_sqp_optimum(rng: np.random.Generator) -> None:
+    """Real-time iterations repeated at one state (an SQP without its learnt curvature) lower
+    the cost at every iteration while staying feasible, and started at the dedicated SQP's
+    optimum they stay there (its first-order conditions hold for the Gauss-Newton QP too)."""
+    wf = builtin_workflow("paper")
+    q_start = np.radians(wf.simulate.q0_deg)
+    for _ in range(3):
+        cfg = ControllerConfig(Np=5, Nc=2, Q=1.0, R=0.2)
+        pred = LinearToyPredictor(
+            0.5, gain=rng.uniform(0.2, 0.35, 4), tau=rng.uniform(0.02, 0.1, 4)
+        )
+        evaluate, lb, ub = _problem(pred, cfg, q_start + rng.normal(0, 0.05, 4), np.zeros(4), 1.0)
+        ref = solve_sqp(evaluate, np.zeros(8), lb, ub, max_iter=200, tol=1e-12)
+        assert ref.converged
+        u, f_prev = np.zeros(8), evaluate(np.zeros(8), False).f
+        for _ in range(15):
+            res = solve_rti(evaluate, u, lb, ub)
+            assert res.max_violation <= 1e-8 and res.f <= f_prev + 1e-12
+            u, f_prev = res.u, res.f
+        assert f_prev < evaluate(np.zeros(8), False).f
+        at_opt = solve_rti(evaluate, ref.u, lb, ub)
+        np.testing.assert_allclose(at_opt.u, ref.u, atol=1e-5)
+        assert at_opt.f == pytest.approx(ref.f, rel=1e-9)
+
+
+def test_rti_qp_failure_and_non_finite_are_reported() -> None:
+    # x1 <= -1 and x1 >= 0 cannot both hold: the elastic QP gives the least violation, and
+    # the result reports what is left of it
+    f = _QuadEval(
+        np.eye(2), np.zeros(2), np.array([[1.0, 0.0], [-1.0, 0.0]]), np.array([-1.0, 0.0])
+    )
+    res = solve_rti(f, np.zeros(2), np.full(2, -5.0), np.full(2, 5.0))
+    assert res.status in ("rti", "line_search", "qp_failed") and res.max_violation > 0.1
+    assert not res.converged
+
+    class _NaN(_QuadEval):
+        def __call__(self, u, jac):
+            ev = super().__call__(u, jac)
+            ev.f = float("nan")
+            return ev
+
+    bad = _NaN(np.eye(2), np.zeros(2), np.zeros((1, 2)), np.ones(1))
+    assert solve_rti(bad, np.zeros(2), np.full(2, -1.0), np.full(2, 1.0)).status == "non_finite"
 
 
 def test_qp_dual_detects_infeasible_and_elastic_sqp_recovers() -> None:

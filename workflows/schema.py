@@ -469,7 +469,11 @@ class ControllerConfig(_Section):
     joint_tube_max_deg: float = Field(
         5.0, ge=0.0, le=90.0, description="largest tightening of a joint bound by the tube [deg]"
     )
-    solver: Literal["sqp", "slsqp"] = Field("slsqp", description="scipy SLSQP or the dedicated SQP")
+    solver: Literal["sqp", "slsqp", "rti"] = Field(
+        "slsqp",
+        description="scipy SLSQP, the dedicated SQP, or one real-time iteration of it per step "
+        "(rti: one QP on the Gauss-Newton model, full step; max_iter and tol unused)",
+    )
     max_iter: int = Field(50, ge=1, le=10_000)
     tol: float = Field(1e-8, gt=0.0, le=1.0)
 
