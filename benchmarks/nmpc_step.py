@@ -1,8 +1,10 @@
-"""One NMPC control step (solve): dedicated SQP vs scipy SLSQP on the same problems,
+"""One NMPC control step (solve): dedicated SQP, one real-time iteration of it (rti) and
+scipy SLSQP on the same problems,
 with a random-weight MLP predictor (FastPredictor, paper architecture 9-10-1), for
 Np in {5, 10} x Nc in {1, 2} (paper workflow otherwise). Prints, per solver, the
 median/p99 solve time [ms] and mean iterations, then the SLSQP/SQP time ratios and the
-cost agreement (states where SQP's cost is within 1e-6 relative of SLSQP's, lower, higher).
+cost agreement (states where SQP's cost is within 1e-6 relative of SLSQP's, lower, higher),
+and how much above SLSQP's cost one real-time iteration ends (median, p90, relative).
 First, the time of one evaluation (rollout + cost + constraints with all derivatives,
 Np=5, Nc=1) on the compiled path and on the numpy path, and the kernels' load time.
 
@@ -90,7 +92,7 @@ def main() -> None:
             for k in range(args.steps)
         ]
         out = {}
-        for solver in ("sqp", "slsqp"):
+        for solver in ("sqp", "slsqp", "rti"):
             cfg = wf.controller.model_copy(update={"solver": solver, "Np": Np, "Nc": Nc})
             ctrl = NMPC(cfg, path, wf.obstacles, pred, wf.Ts)
             times, costs, its = [], [], []
@@ -111,6 +113,13 @@ def main() -> None:
             f"Np={Np:2d} Nc={Nc} SLSQP/SQP time: median {np.median(tb) / np.median(ta):.2f}x, "
             f"p99 {np.percentile(tb, 99) / np.percentile(ta, 99):.2f}x; cost: same {int(np.sum(np.abs(d) <= 1e-6))}, "
             f"SQP lower {int(np.sum(d < -1e-6))}, SQP higher {int(np.sum(d > 1e-6))} of {len(d)}"
+        )
+        tr, fr = out["rti"]
+        dr = (fr - fb) / (np.abs(fb) + 1e-3)
+        print(
+            f"Np={Np:2d} Nc={Nc} SLSQP/RTI time: median {np.median(tb) / np.median(tr):.2f}x, "
+            f"p99 {np.percentile(tb, 99) / np.percentile(tr, 99):.2f}x; RTI cost above SLSQP's: "
+            f"median {np.median(dr):.2e}, p90 {np.percentile(dr, 90):.2e}"
         )
 
 
