@@ -8,6 +8,7 @@ architecture; timing does not depend on the weight values).
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -130,6 +131,11 @@ def main() -> None:
             "context, k = 1, + rls residual",
             mctx,
             OnlineConfig(method="context", window=20, context_residual=True),
+        ),
+        (
+            "context shared by the nets, k = 1, + rls residual",
+            replace(mctx.params(), context_map=np.ones((4, 1, 1))),
+            OnlineConfig(method="context", window=20, context_residual=True, context_shared=True),
         ),
         ("rls", mrls, OnlineConfig(method="rls", window=20)),
     ]

@@ -42,7 +42,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["evaluate", "recursive_update", "rollout", "work_size"]
+__all__ = ["evaluate", "recursive_update", "rollout", "shared_context_update", "work_size"]
 
 
 def work_size(Np: int, Nc: int, M: int, nh: int, no: int) -> int:
@@ -660,3 +660,88 @@ def recursive_update(x, t, W1, b1, U, W2, b2, lin, z, Pz, Pr, cst, flags, ok):
                     b2[i, o] = theta[o, nh]
                     for q in range(n_in):
                         lin[i, o, q] = theta[o, nh + 1 + q]
+
+
+@njit(cache=True)
+def shared_context_update(x, t, W1, b1, U, A, W2, b2, lin, z, s, P, cst):
+    """The ``context`` step with one context ``s`` (ks,) shared by the four nets
+    (``z_i = A[i] s``): one extended-Kalman step observed through all ``4 no`` outputs at
+    once, for one-hidden-layer nets, arrays updated in place.
+
+    ``x``, ``t``, ``W1``, ``b1`` (the context folded in), ``U``, ``W2``, ``b2``, ``lin`` as in
+    :func:`recursive_update`; ``A`` (4, k, ks) the context map, ``z`` (4, k) the nets'
+    contexts, ``P`` (ks, ks) the covariance of ``s``. ``cst``: ``[R, Q, bound, p0]``.
+    Returns whether the step was taken; if not, the weights and ``s`` stay and ``P``
+    restarts at ``p0 * I``. The arithmetic is that of the learner's numpy stage
+    (``ekf_step``, the trace cap at ``p0 ks``, symmetrised, ``s`` clipped to the bound).
+    """
+    R, Q, bound, p0 = cst[0], cst[1], cst[2], cst[3]
+    nh, n_in = W1.shape[1], W1.shape[2]
+    no = W2.shape[1]
+    k = U.shape[2]
+    ks = A.shape[2]
+    M = 4 * no
+    h = np.empty(nh)
+    c = np.empty(nh)
+    dz = np.zeros(k)
+    Hs = np.zeros((M, ks))
+    e = np.empty(M)
+    for i in range(4):
+        _hidden(W1, b1, U, dz, x, i, h, c)
+        for o in range(no):
+            acc = 0.0
+            for r in range(nh):
+                acc += W2[i, o, r] * h[r]
+            acc += b2[i, o]
+            for q in range(n_in):
+                acc += lin[i, o, q] * x[i, q]
+            e[i * no + o] = t[i, o] - acc
+            for a in range(k):
+                ha = 0.0
+                for r in range(nh):
+                    ha += W2[i, o, r] * c[r] * U[i, r, a]
+                for col in range(ks):
+                    Hs[i * no + o, col] += ha * A[i, a, col]
+    PHt = P @ Hs.T  # (ks, M)
+    S = Hs @ PHt
+    for a in range(M):
+        S[a, a] += R
+    K = np.linalg.solve(S, PHt.T).T  # P H^T S^-1, (ks, M)
+    sn = s + K @ e
+    Pn = P - K @ PHt.T
+    good = True
+    tr = 0.0
+    for a in range(ks):
+        Pn[a, a] += Q
+        if not (math.isfinite(sn[a]) and Pn[a, a] > 0.0):
+            good = False
+        tr += Pn[a, a]
+        for b in range(ks):
+            if not math.isfinite(Pn[a, b]):
+                good = False
+    if not good:
+        for a in range(ks):
+            for b in range(ks):
+                P[a, b] = p0 if a == b else 0.0
+        return False
+    f = 1.0
+    if tr > p0 * ks:
+        f = p0 * ks / tr
+    for a in range(ks):
+        for b in range(ks):
+            P[a, b] = 0.5 * (Pn[a, b] * f + Pn[b, a] * f)
+    for a in range(ks):
+        s[a] = min(max(sn[a], -bound), bound)
+    for i in range(4):  # the nets' contexts z_i = A_i s, folded into the first-layer biases
+        for a in range(k):
+            zi = 0.0
+            for col in range(ks):
+                zi += A[i, a, col] * s[col]
+            dz[a] = zi - z[i, a]
+            z[i, a] = zi
+        for r in range(nh):
+            acc = 0.0
+            for a in range(k):
+                acc += U[i, r, a] * dz[a]
+            b1[i, r] += acc
+    return True

@@ -239,6 +239,7 @@ class OnlineLearner:
         self._reset_cov()
         self._use_kernel = self._kernel_ok()
         self._kernel_args: tuple | None = None
+        self._kernel_shared: tuple = (None, None)
         self._no_cov = np.zeros((N_JOINTS, 1, 1))
 
     @property
@@ -452,15 +453,16 @@ class OnlineLearner:
         return r, np.einsum("inj,inj->i", r, r) / (r.shape[1] * r.shape[2])
 
     def _kernel_ok(self) -> bool:
-        """Whether the compiled step (:func:`nmpc.controller._kernels.recursive_update`)
-        does this rule: ``rls`` or a per-net ``context`` filter (with or without the
-        residual) on one-hidden-layer nets, numba installed."""
+        """Whether the compiled step (:func:`nmpc.controller._kernels.recursive_update`,
+        with :func:`~nmpc.controller._kernels.shared_context_update` for a shared context)
+        does this rule: ``rls`` or a ``context`` filter (per net or shared, with or without
+        the residual) on one-hidden-layer nets, numba installed."""
         p, cfg = self._p0, self.cfg
         return (
             _kernels() is not None
             and len(p.weights) == 2
             and p.n_out <= 2
-            and (cfg.method == "rls" or (cfg.method == "context" and not cfg.context_shared))
+            and cfg.method in ("rls", "context")
             and "bias" not in self._stages()
         )
 
@@ -479,10 +481,15 @@ class OnlineLearner:
             cst = [cfg.measurement_noise, cfg.process_noise, cfg.context_bound]
             cst += [cfg.context_iterations, cfg.forgetting]
             cst += [self._stage_p0("context"), self._stage_p0("rls")]
-            flags = [int("context" in stages), int("rls" in stages), 0]
+            shared = "context" in stages and cfg.context_shared
+            flags = [int("context" in stages and not shared), int("rls" in stages), 0]
             no_lin = np.zeros((nj, p.n_out, p.n_in))  # read only: nets without a linear term
+            cst_shared = np.array(cst[:3] + [self._stage_p0("context")])
+            A = np.ascontiguousarray(p.context_map) if shared else None
             self._kernel_args = (U, np.array(cst), np.array(flags, np.int64), no_lin)
+            self._kernel_shared = (A, cst_shared)
         U, cst, flags, no_lin = self._kernel_args
+        A, cst_shared = self._kernel_shared
         W1, W2 = p.weights
         b1, b2 = p.biases[0].copy(), p.biases[1]
         z = p.context.copy() if p.context is not None else np.zeros((nj, U.shape[2]))
@@ -494,13 +501,20 @@ class OnlineLearner:
         # the covariances are the learner's own arrays: updated in place
         Pz = self._Ps.get("context", self._no_cov)
         Pr = self._Ps.get("rls", self._no_cov)
+        shared_ok = True
+        if A is not None:  # the shared context first, then (flags) the rls residual
+            shared_ok = kern.shared_context_update(
+                x, t, W1, b1, U, A, W2, b2, lin, z, self._s, Pz[0], cst_shared
+            )
         kern.recursive_update(x, t, W1, b1, U, W2, b2, lin, z, Pz, Pr, cst, flags, ok)
+        if A is not None:
+            ok[0] = shared_ok  # recursive_update did not do the context step
         p = replace(
             p,
             weights=(W1, W2),
             biases=(b1, b2),
             linear=lin if "rls" in stages else p.linear,
-            context=z if p.context is not None else None,
+            context=z if p.context is not None or A is not None else None,
         )
         ok_any = (ok[0] & ("context" in stages)) | (ok[1] & ("rls" in stages))
         return p, ok_any

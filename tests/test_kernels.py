@@ -230,18 +230,29 @@ def test_nmpc_steps_match_the_numpy_path(rng: np.random.Generator, solver: str) 
         assert abs(a.cost - b.cost) <= 1e-9 * abs(b.cost)
 
 
-def _context_params(rng: np.random.Generator, k: int, **kw) -> NetParams:
+def _context_params(rng: np.random.Generator, k: int, shared: bool = False, **kw) -> NetParams:
     from dataclasses import replace
 
     p = _params(rng, Ts=0.1, **kw)
     U = rng.normal(0, 0.5, (4, p.weights[0].shape[1], k))
-    return replace(p, context_weights=U, context=np.zeros((4, k)))
+    A = rng.normal(0, 1.0, (4, k, k)) if shared else None  # the shared context's map
+    return replace(p, context_weights=U, context=np.zeros((4, k)), context_map=A)
 
 
 RECURSIVE_CASES = [
     ("context", {"k": 1, "velocity": True, "inputs": "all_voltages"}, {"context_residual": True}),
     ("context", {"k": 2, "velocity": True, "inputs": "all_voltages"}, {"context_iterations": 3}),
     ("context", {"k": 1, "velocity": False, "inputs": "paper"}, {"context_residual": True}),
+    (
+        "context",
+        {"k": 1, "velocity": True, "inputs": "all_voltages", "shared": True},
+        {"context_shared": True, "context_residual": True},
+    ),
+    (
+        "context",
+        {"k": 2, "velocity": False, "inputs": "paper", "shared": True},
+        {"context_shared": True},
+    ),
     ("rls", {"velocity": True, "inputs": "paper"}, {}),
     ("rls", {"velocity": False, "inputs": "all_voltages"}, {"forgetting": 0.95}),
 ]
@@ -251,14 +262,16 @@ RECURSIVE_CASES = [
 def test_compiled_recursive_update_equals_numpy(
     rng: np.random.Generator, method: str, net: dict, online: dict
 ) -> None:
-    """The compiled learner step (context filter, its RLS residual, plain RLS) follows the
-    numpy rules to rounding over 300 samples with an abrupt change halfway."""
+    """The compiled learner step (context filter per net or shared, its RLS residual, plain
+    RLS) follows the numpy rules to rounding over 300 samples with an abrupt change halfway."""
     from nmpc.controller.learner import OnlineLearner
     from nmpc.workflows.schema import OnlineConfig
 
     net = dict(net)
     k = net.pop("k", 0)
     p = _context_params(rng, k, **net) if k else _params(rng, Ts=0.1, **net)
+    if online.get("context_shared"):
+        assert p.context_map is not None
     cfg = OnlineConfig(method=method, window=20, change_factor=4.0, **online)
     fast, ref = OnlineLearner(p, cfg), OnlineLearner(p, cfg)
     assert fast._use_kernel
