@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from nmpc import NmpcError
-from nmpc.controller.cost import NmpcCost
+from nmpc.controller.cost import CostEval, NmpcCost
 from nmpc.controller.geometry import Arm, Spheres, link_points
 from nmpc.controller.kinds import ControlStep
 from nmpc.controller.path import Reference
@@ -221,6 +221,25 @@ class NMPC:
         gain = float(self.cfg.V_max) / math.radians(float(self.cfg.dq_max_deg_s))
         return np.clip(-gain * dq, self.lb[:4], self.ub[:4])
 
+    def _solve(
+        self,
+        evaluate: Callable[[np.ndarray, bool], CostEval],
+        u0: np.ndarray,
+        q: np.ndarray,
+        dq: np.ndarray,
+        ref: np.ndarray,
+        q_ref: np.ndarray | None,
+    ) -> SolveResult:
+        """The step's optimal control problem: ``evaluate(u, jac)`` is the cost and constraints
+        of the decision vector ``u`` (4 Nc,) at the measurement ``q``, ``dq`` with the
+        references ``ref`` (Np, 3) and the planned postures ``q_ref`` (Np, 4) or None; ``u0``
+        is the shifted warm start. This project's SQP or SLSQP; a subclass may solve the same
+        problem another way (:mod:`nmpc.controller.dompc`)."""
+        solver = solve_slsqp if self.cfg.solver == "slsqp" else solve_sqp
+        return solver(
+            evaluate, u0, self.lb, self.ub, max_iter=int(self.cfg.max_iter), tol=float(self.cfg.tol)
+        )
+
     # -- the step --------------------------------------------------------------
     def step(self, t: float, q: np.ndarray, dq: np.ndarray) -> StepResult:
         """Voltages for the measurement ``q`` [rad], ``dq`` [rad/s] at time ``t`` [s]. Never raises
@@ -262,19 +281,11 @@ class NMPC:
 
         lb, ub = self.lb, self.ub
         u0 = np.clip(self._shift(self._u_prev), lb, ub)
-        solver = solve_slsqp if self.cfg.solver == "slsqp" else solve_sqp
         t0 = time.perf_counter()
         res: SolveResult | None = None
         reason = ""
         try:
-            res = solver(
-                evaluate,
-                u0,
-                lb,
-                ub,
-                max_iter=int(self.cfg.max_iter),
-                tol=float(self.cfg.tol),
-            )
+            res = self._solve(evaluate, u0, q, dq, ref, q_ref)
             if not (np.all(np.isfinite(res.u)) and math.isfinite(res.f)):
                 reason = "non_finite"
             elif res.status in ("qp_failed", "non_finite"):
