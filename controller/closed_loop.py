@@ -198,7 +198,12 @@ def make_controller(
         predictor = learner.predictor
     else:
         predictor = model.predictor()
-    nmpc = NMPC(cfg, setup.path, setup.obstacles, predictor, wf.Ts, arm=setup.arm)
+    if kind.name == "dompc":  # do-mpc as a peer (the dompc extra), imported only when asked for
+        from nmpc.controller.dompc import DoMpcController
+
+        nmpc = DoMpcController(cfg, setup.path, setup.obstacles, predictor, wf.Ts, arm=setup.arm)
+    else:
+        nmpc = NMPC(cfg, setup.path, setup.obstacles, predictor, wf.Ts, arm=setup.arm)
     ctrl = ClosedLoopController(nmpc, learner)
     return _with_posture_plan(ctrl, wf, setup.q0, duration_s), sha256_dir(model_dir)
 
@@ -229,7 +234,8 @@ def preflight(
 ) -> RunSetup:
     """Every check that can fail before a run, in one place; returns the run's set-up.
 
-    Unknown scenario or controller, a missing or incompatible model, an existing
+    Unknown scenario or controller, a controller's missing optional extra (``dompc``), a
+    missing or incompatible model, an existing
     output without ``force``, an unreachable path, a path through an obstacle, a
     start posture in collision or off the first waypoint, a layout without a
     collision-free inverse-kinematics branch along the path (coarse
@@ -239,6 +245,10 @@ def preflight(
 
     wf.scenario(scenario)
     kind = controller_kind(controller)
+    if kind.name == "dompc":  # the optional extra, before anything starts
+        from nmpc.controller.dompc import import_do_mpc
+
+        import_do_mpc()
     model, meta = None, None
     mdir = Path(model_dir) if model_dir is not None else None
     if kind.needs_model:

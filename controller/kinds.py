@@ -11,6 +11,7 @@ frozen    yes          no      no           the same NMPC on the pretrained MLPs
 oracle    no           no      yes          the same NMPC on the true plant (FMU rollouts)
 jacobian  no           no      motors+kin.  classical pseudo-inverse with null-space avoidance
 qpik      no           no      motors+kin.  QP differential IK with velocity-damper collision constraints
+dompc     yes          no      no           the frozen NMPC's problem in do-mpc, solved by IPOPT
 ========  ===========  ======  ===========  =================================================
 
 This module imports nothing heavy: :mod:`nmpc.workflows.schema` validates against it.
@@ -82,6 +83,9 @@ KINDS: dict[str, ControllerKind] = {
         ),
         ControllerKind(
             "qpik", False, False, True, False, "QP differential IK, hard collision constraints"
+        ),
+        ControllerKind(
+            "dompc", True, False, False, True, "the same NMPC in do-mpc (IPOPT), frozen MLPs"
         ),
     )
 }

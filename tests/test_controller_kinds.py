@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -91,3 +92,20 @@ def test_preflight_returns_the_run_setup(model_dir, tmp_path):
     assert free.model is None and free.model_dir is None
     with pytest.raises(NmpcError, match="needs a trained model"):
         preflight(wf, None, "nominal", "frozen", tmp_path / "run.mcap")
+
+
+def test_dompc_without_the_extra_is_one_line_error(model_dir, tmp_path, monkeypatch):
+    """``--controller dompc`` without do-mpc: one line naming the extra, exit 2, no run."""
+    from typer.testing import CliRunner
+
+    from nmpc.cli.main import app
+
+    monkeypatch.setitem(sys.modules, "do_mpc", None)  # import do_mpc raises ImportError
+    out = tmp_path / "never.mcap"
+    res = CliRunner().invoke(
+        app, ["simulate", "smoke", "--model", str(model_dir), "-c", "dompc", "--out", str(out)]
+    )
+    assert res.exit_code == 2, res.output
+    assert "pip install 'nmpc-arm[dompc]'" in res.output
+    assert len(res.output.strip().splitlines()) == 1 and "Traceback" not in res.output
+    assert not out.exists()
