@@ -58,6 +58,7 @@ _CONTROLLER_COLORS = {
     "oracle": "#2ca02c",
     "jacobian": "#9467bd",
     "qpik": "#8c564b",
+    "dompc": "#e377c2",
 }
 #: controllers that are not an NMPC: no NMPC cost, no NMPC solve time
 NON_NMPC_CONTROLLERS = frozenset(k.name for k in KINDS.values() if not k.nmpc)

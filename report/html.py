@@ -45,6 +45,7 @@ CONTROLLER_TEXT = {
     "oracle": "the same NMPC predicting with the true plant (FMU rollouts): what the formulation itself reaches",
     "jacobian": "classical pseudo-inverse tracking with null-space obstacle avoidance (knows the motor constants; not an NMPC)",
     "qpik": "QP differential inverse kinematics with hard velocity-damper collision constraints (knows the motor constants; not an NMPC)",
+    "dompc": "the frozen NMPC's problem (same nets, cost, constraints and horizons) formulated in do-mpc and solved by its IPOPT; no online learning",
 }
 
 #: summary table: (header, metric key, scale, better: "min" | "max" | None)
@@ -102,7 +103,8 @@ _ORDER = tuple(CONTROLLER_TEXT)
 
 
 def _by_controller(runs: list[RunLog], idx: list[int]) -> list[int]:
-    """``idx`` in the canonical controller order (neuro, frozen, oracle, jacobian, qpik, others)."""
+    """``idx`` in the canonical controller order (neuro, frozen, oracle, jacobian, qpik, dompc,
+    others)."""
 
     def key(i: int) -> tuple[int, int]:
         c = _controller(runs[i])
