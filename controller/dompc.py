@@ -30,8 +30,13 @@ clearance on every prediction, the safety tubes — formulated in `do-mpc
   space comes from move blocking: equality rows u_k - u_{Nc-1} = 0 for k = Nc..Np-1, added
   to do-mpc's NLP between ``prepare_nlp`` and ``create_nlp`` (do-mpc's documented route to
   extra constraints).
-* **Solver**: IPOPT as do-mpc sets it up (its options, exact Hessian, MUMPS), output off,
-  warm-started as do-mpc does: from its previous solution and multipliers, not shifted.
+* **Solver**: IPOPT as do-mpc sets it up (its options, exact Hessian, MUMPS), output off.
+  Warm start (:attr:`DoMpcController.warm_start`): ``"shift"`` (default) moves do-mpc's
+  previous solution one stage on before each solve (the last stage repeated), as ours
+  shifts its warm start; ``"dompc"`` leaves do-mpc's own (the previous solution as it is).
+  IPOPT's multipliers are reused as do-mpc reuses them. On the fast workflow do-mpc's own
+  warm start led IPOPT to local infeasibility after 12 s and the run off the path
+  (README, "do-mpc as an NMPC peer").
 
 The applied input is do-mpc's u_0 (clipped to the voltage bounds, which IPOPT may pass by
 its bound relaxation, ~1e-8 V). The step's cost, constraint check and predictions are this
@@ -88,6 +93,10 @@ class DoMpcController(NMPC):
     ``predictor`` must be a :class:`~nmpc.controller.fastpred.FastPredictor` (the trained
     nets): its weights are written into the do-mpc model once, when the controller is built.
     """
+
+    warm_start: str = "shift"
+    """``"shift"``: do-mpc's previous solution moved one stage on before each solve;
+    ``"dompc"``: do-mpc's own warm start (the previous solution unchanged)."""
 
     def __init__(
         self,
@@ -240,6 +249,11 @@ class DoMpcController(NMPC):
             mpc.u0 = np.zeros((4, 1))
             mpc.set_initial_guess()
             self._guessed = True
+        elif self.warm_start == "shift":
+            x = mpc.opt_x_num
+            for k in range(self.Np):  # stage k starts from the previous solution's stage k + 1
+                x["_x", k, 0, -1] = x["_x", k + 1, 0, -1]
+                x["_u", k, 0] = x["_u", min(k + 1, self.Np - 1), 0]
         mpc.make_step(x0)
         stats = mpc.solver_stats
         U = np.concatenate([np.asarray(mpc.opt_x_num["_u", k, 0]).ravel() for k in range(self.Nc)])
