@@ -235,7 +235,16 @@ class NMPC:
         references ``ref`` (Np, 3) and the planned postures ``q_ref`` (Np, 4) or None; ``u0``
         is the shifted warm start. This project's SQP, one real-time iteration of it, or SLSQP;
         a subclass may solve the same problem another way (:mod:`nmpc.controller.dompc`)."""
-        solver = {"slsqp": solve_slsqp, "sqp": solve_sqp, "rti": solve_rti}[self.cfg.solver]
+        if self.cfg.solver == "rti":
+            return solve_rti(
+                evaluate,
+                u0,
+                self.lb,
+                self.ub,
+                tol=float(self.cfg.tol),
+                hess_floor=float(self.cfg.rti_hessian_floor),
+            )
+        solver = solve_slsqp if self.cfg.solver == "slsqp" else solve_sqp
         return solver(
             evaluate, u0, self.lb, self.ub, max_iter=int(self.cfg.max_iter), tol=float(self.cfg.tol)
         )

@@ -284,16 +284,23 @@ def solve_rti(
     max_iter: int = 1,
     tol: float = 1e-8,
     elastic_weight: float = 1e3,
+    hess_floor: float = 1e-4,
 ) -> SolveResult:
     """One real-time iteration from ``u0`` (clipped to the bounds): one iteration of
     :func:`solve_sqp` (Gauss-Newton Hessian: nothing is learnt yet), whose full step is
     taken when the merit accepts it and backtracked otherwise, without the derivatives
-    at the new point that a next iteration would need. ``max_iter`` is accepted for a
+    at the new point that a next iteration would need. ``hess_floor``: the Hessian's
+    eigenvalues are raised to at least ``hess_floor`` times the largest, a
+    Levenberg-Marquardt damping of the directions the Gauss-Newton model leaves flat (the
+    arm's redundancy); with the SQP's own 1e-8 the 50 Hz workflow's closed loop
+    oscillated into the obstacles within 7 s. ``max_iter`` is accepted for a
     common signature and not used; ``tol`` is :func:`solve_sqp`'s convergence test, and
     ``converged`` is set only when ``u0`` already passes it. ``ev`` is the evaluation
     (without derivatives) at the returned ``u``."""
     del max_iter
-    res = solve_sqp(evaluate, u0, lb, ub, 1, tol, elastic_weight, final_derivatives=False)
+    res = solve_sqp(
+        evaluate, u0, lb, ub, 1, tol, elastic_weight, final_derivatives=False, hess_floor=hess_floor
+    )
     if res.status == "max_iter":
         res.status = "rti"
     return res
@@ -313,9 +320,11 @@ def solve_sqp(
     elastic_weight: float = 1e3,
     kkt_tol: float | None = None,
     final_derivatives: bool = True,
+    hess_floor: float = 1e-8,
 ) -> SolveResult:
     """Dedicated SQP from ``u0`` (clipped to the bounds); ``tol``, ``kkt_tol``: see the module
-    docstring.
+    docstring; ``hess_floor``: the eigenvalue floor of the QP's Hessian, relative to its
+    largest eigenvalue.
     The returned ``ev`` is the evaluation (with derivatives) at ``u``, the last point
     evaluated; with ``final_derivatives = False`` the last iteration's new point is not
     differentiated (its ``ev`` may lack them)."""
@@ -337,7 +346,7 @@ def solve_sqp(
     for it in range(1, max_iter + 1):
         g = ev.g
         grad, hess, J = ev.derivatives()
-        T, G = _convexify(hess + S)
+        T, G = _convexify(hess + S, hess_floor)
         A[:ng] = J
         b[:ng] = -g
         b[ng : ng + n] = lb - u

@@ -474,6 +474,13 @@ class ControllerConfig(_Section):
         description="scipy SLSQP, the dedicated SQP, or one real-time iteration of it per step "
         "(rti: one QP on the Gauss-Newton model, full step; max_iter and tol unused)",
     )
+    rti_hessian_floor: float = Field(
+        1e-4,
+        gt=0.0,
+        lt=1.0,
+        description="(ours) solver = 'rti': the QP Hessian's eigenvalues are raised to this "
+        "fraction of its largest (damping of the flat, redundant directions)",
+    )
     max_iter: int = Field(50, ge=1, le=10_000)
     tol: float = Field(1e-8, gt=0.0, le=1.0)
 
