@@ -21,7 +21,9 @@ where ``evaluate(u, jac)`` returns a :class:`~nmpc.controller.cost.CostEval`
   step (then it usually becomes the next iterate).
 * :func:`solve_rti` — a real-time iteration (after acados' SQP-RTI): one iteration of
   :func:`solve_sqp` per control step from the warm start (the previous solution
-  shifted), Gauss-Newton Hessian; the full step is taken when the merit accepts it
+  shifted), Gauss-Newton Hessian with its eigenvalues floored at ``hess_floor`` (1e-4)
+  of the largest (damping along the arm's redundancy); the full step is taken when the
+  merit accepts it
   (acados takes it always: here a full step from a cold start can oscillate on cost
   eq. 10) and backtracked otherwise. One evaluation with derivatives per control step.
   With single shooting the linearisation depends on the measured state, so the whole
