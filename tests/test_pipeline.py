@@ -186,3 +186,57 @@ def test_stdout_carries_results_and_the_stage_log_goes_to_stderr(setup):
     assert all(ln.startswith(("running", "up to date")) for ln in res.stderr.strip().splitlines())
     res = CliRunner().invoke(app, ["pipeline", str(wf_file), "--out", str(out), "--quiet"])
     assert res.exit_code == 0 and res.stderr == ""
+
+
+def _metrics(rms: float, collisions: int = 0) -> dict:
+    return {"rms_tracking_error_m": rms, "collision_count": collisions, "violation_count": 0}
+
+
+def test_checks_scoped_to_scenarios_and_the_learning_gain() -> None:
+    """The limits gate only ``checks.scenarios``; ``min_learning_gain`` compares the frozen and
+    neuro runs of its scenario, and fails when either run is missing."""
+    from nmpc.workflows.pipeline import evaluate_checks
+    from nmpc.workflows.schema import builtin_workflow
+
+    wf = builtin_workflow("smoke")
+    assert wf.checks.scenarios == ("nominal",) and wf.checks.min_learning_gain == {"payload": 1.5}
+    runs = {
+        "nominal/neuro": _metrics(0.01),
+        "nominal/frozen": _metrics(0.01),
+        "payload/neuro": _metrics(0.40, collisions=1),  # not gated by the limits
+        "payload/frozen": _metrics(0.95, collisions=1),
+    }
+    res = evaluate_checks(wf, runs)
+    assert {r.run for r in res if r.name != "min_learning_gain"} == {
+        "nominal/neuro",
+        "nominal/frozen",
+    }
+    gain = [r for r in res if r.name == "min_learning_gain"]
+    assert len(gain) == 1 and gain[0].passed and gain[0].value == pytest.approx(0.95 / 0.40)
+    assert all(r.passed for r in res)
+    # a learner that does nothing: frozen and neuro alike
+    runs["payload/neuro"] = _metrics(0.90)
+    (g,) = [r for r in evaluate_checks(wf, runs) if r.name == "min_learning_gain"]
+    assert not g.passed and "FAILED: min_learning_gain [payload/neuro]" in g.describe()
+    # the frozen run was not simulated
+    del runs["payload/frozen"]
+    (g,) = [r for r in evaluate_checks(wf, runs) if r.name == "min_learning_gain"]
+    assert not g.passed and g.value is None
+    # without checks.scenarios every run is gated
+    wf_all = wf.model_copy(update={"checks": wf.checks.model_copy(update={"scenarios": None})})
+    runs["payload/frozen"] = _metrics(0.95, collisions=1)
+    failed = [r for r in evaluate_checks(wf_all, runs) if not r.passed]
+    assert ("max_collisions", "payload/frozen") in {(r.name, r.run) for r in failed}
+
+
+def test_checks_refuse_unknown_scenarios() -> None:
+    from nmpc.workflows.schema import Workflow, builtin_workflow
+
+    base = builtin_workflow("smoke").to_dict()
+    for bad in ({"scenarios": ["nope"]}, {"min_learning_gain": {"nope": 2.0}}):
+        d = {**base, "checks": {**base["checks"], **bad}}
+        with pytest.raises(ValueError, match="unknown scenario 'nope'"):
+            Workflow.model_validate(d)
+    d = {**base, "checks": {**base["checks"], "min_learning_gain": {"payload": -1.0}}}
+    with pytest.raises(ValueError, match="positive"):
+        Workflow.model_validate(d)

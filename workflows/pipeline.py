@@ -170,19 +170,35 @@ _CHECKS: dict[str, tuple[tuple[str, ...], bool]] = {
 
 
 def evaluate_checks(wf: Workflow, run_metrics: dict[str, dict[str, Any]]) -> list[CheckResult]:
-    """Evaluate ``[checks]`` on every run's metrics (``run name -> compute_metrics``)."""
+    """Evaluate ``[checks]`` on every run's metrics (``"scenario/controller" ->
+    compute_metrics``): the limits on the runs of ``checks.scenarios`` (all when None), and
+    ``min_learning_gain``: per named scenario, the frozen run's RMS tracking error over the
+    neuro run's (a missing run fails the check)."""
+    checks = wf.checks
+    gated = None if checks.scenarios is None else set(checks.scenarios)
     results: list[CheckResult] = []
-    for name, limit in wf.checks.model_dump().items():
+    for name, limit in checks.model_dump(exclude={"scenarios", "min_learning_gain"}).items():
         if limit is None:
             continue
         metric_names, lower = _CHECKS[name]
         for run, metrics in run_metrics.items():
+            if gated is not None and run.split("/", 1)[0] not in gated:
+                continue
             value = _metric(metrics, *metric_names)
             if value is None:
                 passed = False
             else:
                 passed = value >= limit if lower else value <= limit
             results.append(CheckResult(name, run, value, limit, bool(passed)))
+    for scen, gain in checks.min_learning_gain.items():
+        neuro, frozen = run_metrics.get(f"{scen}/neuro"), run_metrics.get(f"{scen}/frozen")
+        value = None
+        if neuro is not None and frozen is not None:
+            a, b = (_metric(m, "rms_tracking_error_m") for m in (frozen, neuro))
+            if a is not None and b is not None and b > 0.0:
+                value = float(a / b)
+        passed = value is not None and value >= gain
+        results.append(CheckResult("min_learning_gain", f"{scen}/neuro", value, gain, passed))
     return results
 
 

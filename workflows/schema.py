@@ -665,6 +665,25 @@ class ChecksConfig(_Section):
     max_collisions: int | None = Field(0, ge=0)
     max_violations: int | None = Field(0, ge=0)
     max_step_time_p99_s: float | None = Field(None, gt=0.0)
+    scenarios: tuple[str, ...] | None = Field(
+        None,
+        max_length=100,
+        description="the scenarios the limits above gate (None: every simulated scenario)",
+    )
+    min_learning_gain: dict[str, float] = Field(
+        default_factory=dict,
+        max_length=100,
+        description="scenario -> least frozen / neuro RMS tracking error: online learning "
+        "must beat the same nets frozen by this factor there",
+    )
+
+    @field_validator("min_learning_gain")
+    @classmethod
+    def _gains_positive(cls, v: dict[str, float]) -> dict[str, float]:
+        bad = [k for k, g in v.items() if not (math.isfinite(g) and g > 0.0)]
+        if bad:
+            raise ValueError(f"min_learning_gain must be positive and finite ({', '.join(bad)})")
+        return v
 
 
 class Workflow(_Section):
@@ -742,6 +761,11 @@ class Workflow(_Section):
                 raise ValueError(
                     f"scenarios.{name}.duration_s / Ts = {sc.duration_s / self.Ts:g} steps "
                     f"exceeds the limit of {MAX_STEPS}"
+                )
+        for s in (*(self.checks.scenarios or ()), *self.checks.min_learning_gain):
+            if s not in self.scenarios:
+                raise ValueError(
+                    f"checks: unknown scenario {s!r} (defined: {sorted(self.scenarios)})"
                 )
         for s in self.simulate.scenarios:
             if s not in self.scenarios:
