@@ -161,7 +161,10 @@ def test_simulate_draws_its_bar_on_a_terminal(tmp_path, monkeypatch):
     wf = builtin_workflow("smoke")
     wf = wf.model_copy(
         update={
-            "scenarios": {"nominal": wf.scenarios["nominal"].model_copy(update={"duration_s": 1.0})}
+            "scenarios": {
+                **wf.scenarios,
+                "nominal": wf.scenarios["nominal"].model_copy(update={"duration_s": 1.0}),
+            }
         }
     )
     out = simulate(wf, None, "nominal", "jacobian", tmp_path / "r.mcap")

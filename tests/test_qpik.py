@@ -289,7 +289,10 @@ def test_simulate_runs_qpik_end_to_end(tmp_path) -> None:
     wf = builtin_workflow("smoke")
     wf = wf.model_copy(
         update={
-            "scenarios": {"nominal": wf.scenarios["nominal"].model_copy(update={"duration_s": 4.0})}
+            "scenarios": {
+                **wf.scenarios,
+                "nominal": wf.scenarios["nominal"].model_copy(update={"duration_s": 4.0}),
+            }
         }
     )
     out = simulate(wf, None, "nominal", "qpik", tmp_path / "r.mcap", quiet=True)
