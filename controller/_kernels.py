@@ -469,6 +469,27 @@ def _hidden(W1, b1, U, dz, x, i, h, c):
 
 
 @njit(cache=True)
+def _output(W2, b2, lin, x, i, o, h):
+    """Output ``o`` of net ``i`` from its hidden activations ``h``: W2 h + b2 + lin x."""
+    acc = 0.0
+    for r in range(h.shape[0]):
+        acc += W2[i, o, r] * h[r]
+    acc += b2[i, o]
+    for q in range(x.shape[1]):
+        acc += lin[i, o, q] * x[i, q]
+    return acc
+
+
+@njit(cache=True)
+def _context_slope(W2, U, c, i, o, a):
+    """d (output ``o`` of net ``i``) / d (its context ``a``), with ``c = 1 - h²``."""
+    s = 0.0
+    for r in range(c.shape[0]):
+        s += W2[i, o, r] * c[r] * U[i, r, a]
+    return s
+
+
+@njit(cache=True)
 def _store_cov(Pn, P, i, good, p0, sym):
     """Store the new covariance ``Pn`` (n, n) as ``P[i]`` if ``good`` and it is finite with a
     positive diagonal: trace capped at ``p0 * n``, symmetrised with ``sym``; else restart
@@ -547,18 +568,9 @@ def recursive_update(x, t, W1, b1, U, W2, b2, lin, z, Pz, Pr, cst, flags, ok):
             for _ in range(iters):
                 _hidden(W1, b1, U, dz, x, i, h, c)
                 for o in range(no):
-                    acc = 0.0
-                    for r in range(nh):
-                        acc += W2[i, o, r] * h[r]
-                    acc += b2[i, o]
-                    for q in range(n_in):
-                        acc += lin[i, o, q] * x[i, q]
-                    y[o] = acc
+                    y[o] = _output(W2, b2, lin, x, i, o, h)
                     for a in range(k):
-                        s = 0.0
-                        for r in range(nh):
-                            s += W2[i, o, r] * c[r] * U[i, r, a]
-                        Hz[o, a] = s
+                        Hz[o, a] = _context_slope(W2, U, c, i, o, a)
                     # innovation linearised at z + dz: t - y - H (z - (z + dz))
                     lin_e = 0.0
                     for a in range(k):
@@ -676,7 +688,7 @@ def shared_context_update(x, t, W1, b1, U, A, W2, b2, lin, z, s, P, cst):
     (``ekf_step``, the trace cap at ``p0 ks``, symmetrised, ``s`` clipped to the bound).
     """
     R, Q, bound, p0 = cst[0], cst[1], cst[2], cst[3]
-    nh, n_in = W1.shape[1], W1.shape[2]
+    nh = W1.shape[1]
     no = W2.shape[1]
     k = U.shape[2]
     ks = A.shape[2]
@@ -689,17 +701,9 @@ def shared_context_update(x, t, W1, b1, U, A, W2, b2, lin, z, s, P, cst):
     for i in range(4):
         _hidden(W1, b1, U, dz, x, i, h, c)
         for o in range(no):
-            acc = 0.0
-            for r in range(nh):
-                acc += W2[i, o, r] * h[r]
-            acc += b2[i, o]
-            for q in range(n_in):
-                acc += lin[i, o, q] * x[i, q]
-            e[i * no + o] = t[i, o] - acc
+            e[i * no + o] = t[i, o] - _output(W2, b2, lin, x, i, o, h)
             for a in range(k):
-                ha = 0.0
-                for r in range(nh):
-                    ha += W2[i, o, r] * c[r] * U[i, r, a]
+                ha = _context_slope(W2, U, c, i, o, a)
                 for col in range(ks):
                     Hs[i * no + o, col] += ha * A[i, a, col]
     PHt = P @ Hs.T  # (ks, M)
