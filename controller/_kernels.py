@@ -678,16 +678,18 @@ def recursive_update(x, t, W1, b1, U, W2, b2, lin, z, Pz, Pr, cst, flags, ok):
 def shared_context_update(x, t, W1, b1, U, A, W2, b2, lin, z, s, P, cst):
     """The ``context`` step with one context ``s`` (ks,) shared by the four nets
     (``z_i = A[i] s``): one extended-Kalman step observed through all ``4 no`` outputs at
-    once, for one-hidden-layer nets, arrays updated in place.
+    once (``iterations`` Gauss-Newton relinearisations of that one-sample MAP problem: an
+    iterated EKF), for one-hidden-layer nets, arrays updated in place.
 
     ``x``, ``t``, ``W1``, ``b1`` (the context folded in), ``U``, ``W2``, ``b2``, ``lin`` as in
     :func:`recursive_update`; ``A`` (4, k, ks) the context map, ``z`` (4, k) the nets'
-    contexts, ``P`` (ks, ks) the covariance of ``s``. ``cst``: ``[R, Q, bound, p0]``.
+    contexts, ``P`` (ks, ks) the covariance of ``s``. ``cst``: ``[R, Q, bound, p0, iterations]``.
     Returns whether the step was taken; if not, the weights and ``s`` stay and ``P``
     restarts at ``p0 * I``. The arithmetic is that of the learner's numpy stage
     (``ekf_step``, the trace cap at ``p0 ks``, symmetrised, ``s`` clipped to the bound).
     """
     R, Q, bound, p0 = cst[0], cst[1], cst[2], cst[3]
+    n_it = max(int(cst[4]), 1)
     nh = W1.shape[1]
     no = W2.shape[1]
     k = U.shape[2]
@@ -696,23 +698,41 @@ def shared_context_update(x, t, W1, b1, U, A, W2, b2, lin, z, s, P, cst):
     h = np.empty(nh)
     c = np.empty(nh)
     dz = np.zeros(k)
-    Hs = np.zeros((M, ks))
     e = np.empty(M)
-    for i in range(4):
-        _hidden(W1, b1, U, dz, x, i, h, c)
-        for o in range(no):
-            e[i * no + o] = t[i, o] - _output(W2, b2, lin, x, i, o, h)
-            for a in range(k):
-                ha = _context_slope(W2, U, c, i, o, a)
+    s_it = s.copy()
+    sn = s.copy()
+    Pn = P.copy()
+    for _ in range(n_it):  # Gauss-Newton relinearisations at s_it (1: the plain EKF)
+        Hs = np.zeros((M, ks))
+        for i in range(4):
+            for a in range(k):  # the net's context offset from its folded z_i = A_i s
+                acc = 0.0
                 for col in range(ks):
-                    Hs[i * no + o, col] += ha * A[i, a, col]
-    PHt = P @ Hs.T  # (ks, M)
-    S = Hs @ PHt
-    for a in range(M):
-        S[a, a] += R
-    K = np.linalg.solve(S, PHt.T).T  # P H^T S^-1, (ks, M)
-    sn = s + K @ e
-    Pn = P - K @ PHt.T
+                    acc += A[i, a, col] * (s_it[col] - s[col])
+                dz[a] = acc
+            _hidden(W1, b1, U, dz, x, i, h, c)
+            for o in range(no):
+                e[i * no + o] = t[i, o] - _output(W2, b2, lin, x, i, o, h)
+                for a in range(k):
+                    ha = _context_slope(W2, U, c, i, o, a)
+                    for col in range(ks):
+                        Hs[i * no + o, col] += ha * A[i, a, col]
+        e_lin = e - Hs @ (s - s_it)  # the innovation linearised at s_it
+        PHt = P @ Hs.T  # (ks, M)
+        S = Hs @ PHt
+        for a in range(M):
+            S[a, a] += R
+        K = np.linalg.solve(S, PHt.T).T  # P H^T S^-1, (ks, M)
+        sn = s + K @ e_lin
+        Pn = P - K @ PHt.T
+        finite = True
+        for a in range(ks):
+            if not math.isfinite(sn[a]):
+                finite = False
+        if not finite:
+            break
+        for a in range(ks):
+            s_it[a] = min(max(sn[a], -bound), bound)
     good = True
     tr = 0.0
     for a in range(ks):

@@ -62,7 +62,9 @@ Step rules (``[online] method``):
   ``context_shared`` the four nets share one context ``s`` (k,), ``z_i = M_i s``
   with ``M = NetParams.context_map`` (the main axes of the training plants'
   contexts): one filter observes all eight outputs, so a change that moves every
-  net (a payload) is found from the whole arm at once. A plant change then
+  net (a payload) is found from the whole arm at once (``context_iterations`` applies
+  to it too: the innovation ``t - y(M s_j) - H_j (s_0 - s_j)`` relinearised at the
+  latest ``s_j``, converging to the one-sample MAP estimate). A plant change then
   costs one small filter step per sample: the nets already know the family of
   plants they were trained across and only have to find where in it they are.
   ``context_residual`` follows the context step with a residual step on the output
@@ -484,7 +486,7 @@ class OnlineLearner:
             shared = "context" in stages and cfg.context_shared
             flags = [int("context" in stages and not shared), int("rls" in stages), 0]
             no_lin = np.zeros((nj, p.n_out, p.n_in))  # read only: nets without a linear term
-            cst_shared = np.array(cst[:3] + [self._stage_p0("context")])
+            cst_shared = np.array(cst[:3] + [self._stage_p0("context"), cfg.context_iterations])
             A = np.ascontiguousarray(p.context_map) if shared else None
             self._kernel_args = (U, np.array(cst), np.array(flags, np.int64), no_lin)
             self._kernel_shared = (A, cst_shared)
@@ -565,10 +567,17 @@ class OnlineLearner:
         A = p.context_map
         assert A is not None
         P_old = self._Ps["context"]
-        y, H = p.context_jacobian(x[:, None])
-        Hs = np.einsum("iok,ikl->iol", H[:, 0], A).reshape(1, -1, A.shape[2])
-        e = (t - y[:, 0]).reshape(1, -1)
-        s_new, P = ekf_step(self._s[None], P_old, Hs, e, cfg.measurement_noise, cfg.process_noise)
+        s0 = self._s
+        s_it = s0
+        for _ in range(cfg.context_iterations):  # Gauss-Newton relinearisations (1: the EKF)
+            y, H = p.with_context(np.einsum("ikl,l->ik", A, s_it)).context_jacobian(x[:, None])
+            Hs = np.einsum("iok,ikl->iol", H[:, 0], A).reshape(1, -1, A.shape[2])
+            # innovation linearised at s_it: t - y(s_it) - H (s0 - s_it)
+            e = (t - y[:, 0]).reshape(1, -1) - Hs[0] @ (s0 - s_it)
+            s_new, P = ekf_step(s0[None], P_old, Hs, e, cfg.measurement_noise, cfg.process_noise)
+            if not np.isfinite(s_new).all():
+                break
+            s_it = np.clip(s_new[0], -cfg.context_bound, cfg.context_bound)
         tr_max = cfg.covariance_init * A.shape[2]
         if not (
             np.isfinite(s_new).all() and np.isfinite(P).all() and (np.diagonal(P[0]) > 0).all()

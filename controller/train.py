@@ -5,7 +5,9 @@ the count; the count is recorded in ``model.json``), split **by episode** into
 training and validation sets (``[train] val_fraction``, seeded), fit the
 normalisation statistics on the training rows, train the four nets, keep the
 weights with the lowest validation loss (early stopping after ``patience``
-epochs without improvement) and write the model artefact.
+epochs without improvement, or, with ``[train] plateau`` > 0, when the best
+validation loss fell by less than that fraction over ``patience`` epochs) and
+write the model artefact.
 
 Optimisers (``[train] optimizer``):
 
@@ -13,7 +15,13 @@ Optimisers (``[train] optimizer``):
   independent): exact per-sample parameter Jacobian from
   :meth:`nmpc.controller.fastpred.NetParams.jacobian`, damped Gauss-Newton step
   ``(J^T J + mu I) d = -J^T e``, ``mu`` divided by 10 after an accepted step and
-  multiplied by 10 after a rejected one (MATLAB ``trainlm``'s schedule);
+  multiplied by 10 after a rejected one (MATLAB ``trainlm``'s schedule).
+  Options (ours, off by default): ``lm_float32`` forms ``J^T J`` and ``J^T e`` in
+  single precision (the solve and the weights stay double); ``lm_geodesic`` adds
+  the geodesic acceleration ``a = -(J^T J + mu I)^-1 J^T r_vv`` (Transtrum &
+  Sethna 2012), ``r_vv`` the residuals' second derivative along ``d`` by one extra
+  forward pass, and takes ``d + a/2`` where ``2|a|/|d| <= lm_geodesic_alpha``
+  (the plain ``d`` elsewhere);
 * ``adam`` — torch Adam on mini-batches of ``batch_size``;
 * ``lbfgs`` — torch L-BFGS, full batch, strong-Wolfe line search.
 
@@ -278,26 +286,33 @@ def _fit_lm(
     eye = np.eye(P)
     epoch = 0
     stale = 0
+    dt = np.float32 if cfg.lm_float32 else np.float64
+    best_hist = [float(best_val.mean())]
     for epoch in range(1, cfg.max_epochs + 1):
         y, J = p.jacobian(dtr.x)
         n = J.shape[1] * J.shape[2]
-        J = J.reshape(N_JOINTS, n, P)
+        J = J.reshape(N_JOINTS, n, P).astype(dt, copy=False)
         e = (y - dtr.t).reshape(N_JOINTS, n)
-        JtJ = J.transpose(0, 2, 1) @ J
-        g = np.einsum("inp,in->ip", J, e)
+        Jt = J.transpose(0, 2, 1)
+        JtJ = (Jt @ J).astype(np.float64)
+        g = (Jt @ e.astype(dt)[..., None])[..., 0].astype(np.float64)
         active = mu < _MU_MAX
         improved = np.zeros(N_JOINTS, dtype=bool)
         while active.any():
             A = JtJ + mu[:, None, None] * eye
             try:
                 step = np.linalg.solve(A, -g[..., None])[..., 0]
+                keep = np.ones(N_JOINTS, dtype=bool)
+                if cfg.lm_geodesic:
+                    acc, small = _geodesic(p, dtr, theta, J, e, A, step, cfg.lm_geodesic_alpha)
+                    step = np.where(small[:, None], acc, step)
             except np.linalg.LinAlgError:
                 mu = np.where(active, mu * 10.0, mu)
                 continue
-            cand = np.where((active & ~improved)[:, None], theta + step, theta)
+            cand = np.where((active & ~improved & keep)[:, None], theta + step, theta)
             pc = p.with_flat(cand)
             lc = _net_loss(pc, dtr)
-            ok = active & ~improved & np.isfinite(lc) & (lc < loss)
+            ok = active & ~improved & keep & np.isfinite(lc) & (lc < loss)
             theta = np.where(ok[:, None], cand, theta)
             loss = np.where(ok, lc, loss)
             mu = np.where(ok, np.maximum(mu / 10.0, 1e-20), mu)
@@ -315,7 +330,10 @@ def _fit_lm(
         hist["val_loss"].append(float(vl.mean()))
         prog.update(epoch, float(loss.mean()), float(vl.mean()))
         stale = 0 if better.any() else stale + 1
+        best_hist.append(float(best_val.mean()))
         if stale >= cfg.patience or not improved.any() and (mu >= _MU_MAX).all():
+            break
+        if _plateau(best_hist, cfg):
             break
     model.load_params(p.with_flat(best_theta))
     hist.update(
@@ -325,6 +343,43 @@ def _fit_lm(
         best_val_loss=best_val.tolist(),
     )
     return hist
+
+
+def _plateau(best_hist: list[float], cfg: TrainConfig) -> bool:
+    """``[train] plateau``: the best validation loss fell by less than that fraction over
+    the last ``patience`` epochs."""
+    if cfg.plateau <= 0.0 or len(best_hist) <= cfg.patience:
+        return False
+    old, new = best_hist[-1 - cfg.patience], best_hist[-1]
+    return bool(old - new < cfg.plateau * old)
+
+
+def _geodesic(
+    p: NetParams,
+    d: _Data,
+    theta: np.ndarray,
+    J: np.ndarray,
+    e: np.ndarray,
+    A: np.ndarray,
+    v: np.ndarray,
+    alpha: float,
+    h: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The geodesic acceleration of a Levenberg-Marquardt step ``v`` (Transtrum & Sethna,
+    arXiv:1201.5885, eq. 15-17): ``a = -A^-1 J^T r_vv`` with the residuals' second
+    directional derivative ``r_vv ~ (2/h) ((r(theta + h v) - r(theta)) / h - J v)``.
+    Returns the step ``v + a/2`` and, per net, whether ``2 |a| / |v| <= alpha`` (where it
+    fails, the caller takes the plain ``v``: Transtrum & Sethna reject that step instead,
+    which on these nets raised the damping so often that training slowed)."""
+    n = e.shape[1]
+    r_h = (p.with_flat(theta + h * v).forward(d.x) - d.t).reshape(N_JOINTS, n)
+    Jv = (J @ v.astype(J.dtype)[..., None])[..., 0]
+    r_vv = (2.0 / h) * ((r_h - e) / h - Jv)
+    rhs = (J.transpose(0, 2, 1) @ r_vv.astype(J.dtype)[..., None])[..., 0].astype(np.float64)
+    a = np.linalg.solve(A, -rhs[..., None])[..., 0]
+    ratio = 2.0 * np.linalg.norm(a, axis=1) / np.maximum(np.linalg.norm(v, axis=1), 1e-300)
+    keep = np.isfinite(ratio) & (ratio <= alpha)
+    return v + 0.5 * a, keep
 
 
 def _episode_index(tr: Transitions) -> tuple[np.ndarray, np.ndarray]:
@@ -429,6 +484,7 @@ def _fit_lm_context(
     best = (theta.copy(), z.copy())
     best_epoch = np.zeros(N_JOINTS, dtype=int)
     hist: dict[str, Any] = {"train_loss": [float(cur.mean())], "val_loss": [float(best_val.mean())]}
+    best_hist = [float(best_val.mean())]
     eye = np.eye(P + E * k)
     rows = None
     epoch = stale = 0
@@ -478,7 +534,10 @@ def _fit_lm_context(
         hist["val_loss"].append(float(vl.mean()))
         prog.update(epoch, float(cur.mean()), float(vl.mean()))
         stale = 0 if better.any() else stale + 1
+        best_hist.append(float(best_val.mean()))
         if stale >= cfg.patience or not improved.any() and (mu >= _MU_MAX).all():
+            break
+        if _plateau(best_hist, cfg):
             break
     pa = pa.with_flat(best[0])
     z = best[1]

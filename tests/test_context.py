@@ -251,19 +251,26 @@ def test_schema_refuses_inconsistent_context_settings() -> None:
         )
 
 
-def test_iterated_step_is_the_one_sample_map_estimate(rng: np.random.Generator) -> None:
-    """With enough relinearisations the context step solves
-    min |t - y(z)|^2 / R + |z - z0|^2 / P0 (its gradient vanishes at the result)."""
-    p, _ = _teacher(rng)
-    R, P0 = 1e-2, 2.0
-    cfg = OnlineConfig(
+def _map_cfg(R: float, P0: float, **kw: object) -> OnlineConfig:
+    """A context filter that solves one sample's MAP problem: no process noise, no change
+    test, 30 relinearisations."""
+    return OnlineConfig(
         method="context",
         covariance_init=P0,
         measurement_noise=R,
         process_noise=0.0,
         change_factor=0.0,
         context_iterations=30,
+        **kw,
     )
+
+
+def test_iterated_step_is_the_one_sample_map_estimate(rng: np.random.Generator) -> None:
+    """With enough relinearisations the context step solves
+    min |t - y(z)|^2 / R + |z - z0|^2 / P0 (its gradient vanishes at the result)."""
+    p, _ = _teacher(rng)
+    R, P0 = 1e-2, 2.0
+    cfg = _map_cfg(R, P0)
     lr = OnlineLearner(p, cfg)
     q, dq, V = (a[0] for a in _samples(rng, 1))
     truth = p.with_context(np.full((4, 1), 1.5))
@@ -279,6 +286,41 @@ def test_iterated_step_is_the_one_sample_map_estimate(rng: np.random.Generator) 
     lr1 = OnlineLearner(p, cfg.model_copy(update={"context_iterations": 1}))
     lr1.update(q, dq, V, qn[0], dqn[0])
     assert np.abs(lr1.params.context - z).max() > 1e-3
+
+
+@pytest.mark.parametrize("kernel", [True, False])
+def test_iterated_shared_step_is_the_one_sample_map_estimate(
+    rng: np.random.Generator, kernel: bool
+) -> None:
+    """The shared context's relinearised step solves the same one-sample MAP problem,
+    min_s |t - y(M s)|^2 / R + |s - s0|^2 / P0, compiled and in numpy: its minimiser from
+    a bounded scalar search (scipy, an independent oracle) within 1e-6."""
+    from scipy.optimize import minimize_scalar
+
+    p, _ = _teacher(rng)
+    M = np.array([1.5, -0.7, 1.1, -1.3]).reshape(4, 1, 1)
+    p = replace(p, context_map=M)
+    R, P0 = 1e-2, 1.0
+    cfg = _map_cfg(R, P0, context_shared=True)
+    lr = OnlineLearner(p, cfg)
+    assert lr._use_kernel  # numba is a dependency: the compiled step is the default
+    lr._use_kernel = kernel
+    q, dq, V = (a[0] for a in _samples(rng, 1))
+    qn, dqn = p.with_context(M[:, :, 0] * 2.0).predict(q, dq, V)
+    lr.update(q, dq, V, qn[0], dqn[0])
+    x = p.inputs(q, dq, V)
+    t = p.targets(q, dq, qn, dqn)[:, 0]
+
+    def objective(sv: float) -> float:
+        y = p.with_context(M[:, :, 0] * sv).forward(x)[:, 0]
+        return float(((t - y) ** 2).sum() / R + sv**2 / P0)
+
+    ref = minimize_scalar(objective, bounds=(-4.0, 4.0), method="bounded", options={"xatol": 1e-10})
+    assert abs(lr._s[0] - ref.x) < 1e-6, (lr._s[0], ref.x)
+    lr1 = OnlineLearner(p, cfg.model_copy(update={"context_iterations": 1}))
+    lr1._use_kernel = kernel
+    lr1.update(q, dq, V, qn[0], dqn[0])
+    assert abs(lr1._s[0] - ref.x) > 1e-3  # one linearisation stops short on this net
 
 
 def _offset_stream(

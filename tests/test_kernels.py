@@ -253,6 +253,16 @@ RECURSIVE_CASES = [
         {"k": 2, "velocity": False, "inputs": "paper", "shared": True},
         {"context_shared": True},
     ),
+    (
+        "context",
+        {"k": 1, "velocity": True, "inputs": "all_voltages", "shared": True},
+        {"context_shared": True, "context_residual": True, "context_iterations": 4},
+    ),
+    (
+        "context",
+        {"k": 2, "velocity": False, "inputs": "paper", "shared": True},
+        {"context_shared": True, "context_iterations": 3},
+    ),
     ("rls", {"velocity": True, "inputs": "paper"}, {}),
     ("rls", {"velocity": False, "inputs": "all_voltages"}, {"forgetting": 0.95}),
 ]

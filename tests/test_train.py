@@ -147,3 +147,87 @@ def test_nan_rows_are_dropped_with_count(dataset: Path, tmp_path: Path) -> None:
     meta = json.loads((out / "model.json").read_text())
     assert meta["dataset"]["dropped_nonfinite_rows"] == 3
     assert meta["dataset"]["train_rows"] + meta["dataset"]["val_rows"] == table.num_rows - 3
+
+
+def _lm_variant(max_epochs: int = 40, **upd: object) -> object:
+    wf = small_workflow(max_epochs=max_epochs)
+    return wf.model_copy(update={"train": wf.train.model_copy(update=upd)})
+
+
+def test_geodesic_acceleration_is_the_second_directional_derivative() -> None:
+    """`_geodesic`'s r_vv equals the residuals' second derivative along the step from torch
+    autograd (an independent oracle), so its acceleration is A^-1 J^T r_vv exactly."""
+    from nmpc.controller import train as T
+    from nmpc.controller.model import NeuralModel
+    from nmpc.workflows.schema import ModelConfig
+
+    rng = np.random.default_rng(0)
+    model = NeuralModel(ModelConfig(hidden=[6]), Ts=0.5)
+    p = model.params()
+    theta = p.flat()
+    x = rng.normal(size=(4, 50, p.weights[0].shape[2]))
+    t = rng.normal(size=(4, 50, 1))
+    d = T._Data(x, t)
+    v = 0.05 * rng.normal(size=theta.shape)
+    y, J = p.jacobian(x)
+    J = J.reshape(4, 50, -1)
+    e = (y - t).reshape(4, 50)
+    A = J.transpose(0, 2, 1) @ J + 1e-2 * np.eye(theta.shape[1])
+    step, keep = T._geodesic(p, d, theta, J, e, A, v, alpha=1e9, h=1e-4)
+
+    def resid(th: torch.Tensor) -> torch.Tensor:
+        out = []
+        for i in range(4):
+            q = p.with_flat(np.zeros_like(theta))  # shapes only
+            o, a = 0, torch.as_tensor(x[i])
+            for li, (w, b) in enumerate(zip(q.weights, q.biases, strict=True)):
+                nw = w.shape[1] * w.shape[2]
+                W = th[i, o : o + nw].reshape(w.shape[1], w.shape[2])
+                o += nw
+                a = a @ W.T + th[i, o : o + b.shape[1]]
+                o += b.shape[1]
+                if li < len(q.weights) - 1:
+                    a = torch.tanh(a)
+            out.append(a[:, 0] - torch.as_tensor(t[i, :, 0]))
+        return torch.stack(out)
+
+    th0, vt = torch.as_tensor(theta), torch.as_tensor(v)
+    first = lambda th: torch.func.jvp(resid, (th,), (vt,))[1]  # noqa: E731
+    r_vv = torch.func.jvp(first, (th0,), (vt,))[1].numpy()
+    a_ref = np.linalg.solve(A, -(J.transpose(0, 2, 1) @ r_vv[..., None]))[..., 0]
+    # the difference quotient is exact to O(h): 1e-3 of the acceleration's size
+    np.testing.assert_allclose(step - v, 0.5 * a_ref, rtol=0, atol=1e-3 * np.abs(0.5 * a_ref).max())
+    assert keep.all()
+    # the acceptance test: a tiny alpha rejects every net's step
+    assert not T._geodesic(p, d, theta, J, e, A, v, alpha=1e-12)[1].any()
+
+
+@pytest.mark.parametrize(
+    "upd", [{"lm_float32": True}, {"lm_geodesic": True}, {"lm_float32": True, "lm_geodesic": True}]
+)
+def test_lm_variants_reach_the_default_accuracy(
+    upd: dict[str, bool], trained: Path, dataset: Path, tmp_path: Path
+) -> None:
+    """Single precision and the geodesic acceleration train to the held-out accuracy of
+    the double-precision LM (within 10 %, the issue's tolerance) in the same epochs, and
+    stay deterministic."""
+    ref = read_model_meta(trained)
+    wf = _lm_variant(**upd)
+    a = read_model_meta(train(dataset, wf, tmp_path / "a", seed=3, quiet=True))
+    b = read_model_meta(train(dataset, wf, tmp_path / "b", seed=3, quiet=True))
+    assert a["metrics"] == b["metrics"]
+    r, r0 = (np.asarray(m["metrics"]["one_step_rmse"]["model"]) for m in (a, ref))
+    assert np.all(r <= 1.1 * r0), (r, r0)
+    assert a["train_config"]["lm_float32"] == upd.get("lm_float32", False)
+
+
+def test_plateau_stops_training_early(dataset: Path, tmp_path: Path) -> None:
+    """With ``plateau`` the run ends once the best validation loss falls by less than that
+    fraction over ``patience`` epochs; without it the same run goes on to max_epochs."""
+    wf = _lm_variant(max_epochs=60, patience=5, plateau=0.2)
+    h = read_model_meta(train(dataset, wf, tmp_path / "p", seed=3, quiet=True))["history"]
+    assert h["stopped_early"] and h["epochs"] < 60
+    best = np.minimum.accumulate(h["val_loss"])
+    e = h["epochs"]
+    assert best[e - 5] - best[e] < 0.2 * best[e - 5]  # the stop's own condition held
+    assert all(best[k - 5] - best[k] >= 0.2 * best[k - 5] for k in range(5, e))  # not before

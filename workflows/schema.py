@@ -287,6 +287,30 @@ class TrainConfig(_Section):
     lm_mu: float = Field(
         1e-3, gt=0.0, le=1e10, description="initial Levenberg-Marquardt damping [-]"
     )
+    lm_float32: bool = Field(
+        False,
+        description="(ours) 'lm' forms the Jacobian's Gauss-Newton matrix J^T J and gradient "
+        "in single precision (the solve and the weights stay double) [-]",
+    )
+    lm_geodesic: bool = Field(
+        False,
+        description="(ours) 'lm' adds the geodesic acceleration to each step (Transtrum & "
+        "Sethna 2012): a second-order correction from one extra forward pass [-]",
+    )
+    lm_geodesic_alpha: float = Field(
+        0.75,
+        gt=0.0,
+        le=10.0,
+        description="where the acceleration is larger than this fraction of the velocity "
+        "(2|a|/|v|), the plain step is taken instead [-]",
+    )
+    plateau: float = Field(
+        0.0,
+        ge=0.0,
+        lt=1.0,
+        description="(ours) also stop when the best validation loss fell by less than this "
+        "fraction over the last 'patience' epochs (0: off) [-]",
+    )
 
 
 class OnlineConfig(_Section):
