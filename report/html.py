@@ -56,6 +56,7 @@ SUMMARY_COLUMNS: tuple[tuple[str, str, float, str | None], ...] = (
     ("collisions", "collision_count", 1.0, "min"),
     ("violations", "violation_count", 1.0, "min"),
     ("recovery [s]", "recovery_time_s", 1.0, "min"),
+    ("settling [s]", "settling_time_s", 1.0, "min"),
     ("step time median [ms]", "runtime_median_s", 1e3, "min"),
     ("step time p99 [ms]", "runtime_p99_s", 1e3, "min"),
 )
@@ -133,7 +134,7 @@ def summary_rows(runs: list[RunLog], metrics: list[dict[str, Any]]) -> list[dict
             cells = []
             for _, key, scale, _ in SUMMARY_COLUMNS:
                 v = m.get(key)
-                if key == "recovery_time_s" and v is None:
+                if key in ("recovery_time_s", "settling_time_s") and v is None:
                     cells.append(("never" if has_event else "—", False))
                     continue
                 b = best[key]
@@ -185,12 +186,14 @@ def _events_section(runs: list[RunLog], labels: list[str], metrics: list[dict[st
     for lab, m in zip(labels, metrics, strict=True):
         for ev in m.get("events", []):
             rec = ev["recovery_time_s"]
+            sett = ev.get("settling_time_s")
             rows.append(
                 "<tr>"
                 f'<td class="k">{escape(lab)}</td>'
                 f'<td class="k">t = {ev["t"]:g} s: {escape(event_text(ev["kind"], ev["detail"]))}</td>'
                 f"<td>{_fmt(ev['tracking_rms_before_m'], 1e3)}</td><td>{_fmt(ev['tracking_rms_after_m'], 1e3)}</td>"
                 f"<td>{'never' if rec is None else _fmt(rec, 1.0)}</td>"
+                f"<td>{'never' if sett is None else _fmt(sett, 1.0)}</td>"
                 f"<td>{_fmt(ev['nn_rms_before_rad'], 1e3)}</td><td>{_fmt(ev['nn_rms_after_first_rad'], 1e3)}</td>"
                 f"<td>{_fmt(ev['nn_rms_after_last_rad'], 1e3)}</td></tr>"
             )
@@ -199,14 +202,15 @@ def _events_section(runs: list[RunLog], labels: list[str], metrics: list[dict[st
     w = metrics[0].get("event_window_s", 5.0)
     head = (
         '<tr><th class="k" rowspan="2">run</th><th class="k" rowspan="2">event</th>'
-        '<th colspan="3">tracking</th><th colspan="3">one-step prediction error of the model [mrad]</th></tr>'
-        "<tr><th>RMS before [mm]</th><th>RMS after [mm]</th><th>recovery [s]</th>"
+        '<th colspan="4">tracking</th><th colspan="3">one-step prediction error of the model [mrad]</th></tr>'
+        "<tr><th>RMS before [mm]</th><th>RMS after [mm]</th><th>recovery [s]</th><th>settling [s]</th>"
         f"<th>before</th><th>first {w:g} s after</th><th>last {w:g} s</th></tr>"
     )
     return (
         "<p>Recovery: the time after the event until the tracking error's RMS over the "
-        "trailing 2 s is back under its value before the event; <em>never</em>: not within "
-        "the run. The model error shows how fast online learning adapts the nets "
+        "trailing 2 s is back under its value before the event; settling: the time after "
+        "which the tracking error stays within the largest error before the event; "
+        "<em>never</em>: not within the run. The model error shows how fast online learning adapts the nets "
         "(the frozen nets do not).</p>"
         f'<div class="scroll"><table id="events">{head}{"".join(rows)}</table></div>'
     )

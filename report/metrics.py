@@ -52,6 +52,7 @@ METRIC_UNITS: dict[str, tuple[str, str, float]] = {
     "runtime_fraction_under_Ts": ("steps under Ts", "%", 100.0),
     "nn_rms_error_rad": ("NN one-step RMS error", "mrad", 1e3),
     "recovery_time_s": ("recovery time after payload change", "s", 1.0),
+    "settling_time_s": ("settling time after payload change", "s", 1.0),
 }
 
 
@@ -111,6 +112,24 @@ def _recovery(
     if after.size == 0:
         return None
     return _f(seg_t[above[0] + after[0] + n_w - 1] - t_e)
+
+
+def _settling(
+    t: np.ndarray, e: np.ndarray, t_e: float, t_next: float, bound: float | None
+) -> float | None:
+    """Time after ``t_e`` from which ``e`` stays at or under ``bound`` until the segment
+    ends (``docs/metrics.md``); 0 if it never exceeds it, None if it ends above it."""
+    if bound is None:
+        return None
+    idx = np.flatnonzero((t >= t_e) & (t < t_next))
+    if idx.size == 0:
+        return None
+    above = np.flatnonzero(e[idx] > bound)
+    if above.size == 0:
+        return 0.0
+    if above[-1] + 1 >= idx.size:
+        return None
+    return _f(t[idx[above[-1] + 1]] - t_e)
 
 
 def compute_metrics(
@@ -217,6 +236,14 @@ def compute_metrics(
                 "recovery_time_s": _recovery(
                     ref.t, ref.tracking_error_m, ev.t, t_next, n_w, rms_before
                 ),
+                "tracking_max_before_m": _f(e_before.max()) if e_before.size else None,
+                "settling_time_s": _settling(
+                    ref.t,
+                    ref.tracking_error_m,
+                    ev.t,
+                    t_next,
+                    float(e_before.max()) if e_before.size else None,
+                ),
             }
         )
     out["events"] = ev_out
@@ -224,4 +251,5 @@ def compute_metrics(
     out["event_window_s"] = event_window_s
     payload = [x for x in ev_out if "payload_mass" in x["detail"]] or ev_out
     out["recovery_time_s"] = payload[0]["recovery_time_s"] if payload else None
+    out["settling_time_s"] = payload[0]["settling_time_s"] if payload else None
     return out

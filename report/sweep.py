@@ -20,6 +20,7 @@ _COLS = [
     ("collision_count", "collisions", 1),
     ("violation_count", "violations", 1),
     ("recovery_time_s", "recovery [s]", 1),
+    ("settling_time_s", "settling [s]", 1),
     ("runtime_p99_s", "step p99 [ms]", 1e3),
 ]
 

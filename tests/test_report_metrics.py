@@ -166,8 +166,17 @@ def _oracle(a: dict, window_s: float = 2.0, ev_window_s: float = 5.0) -> dict:
             rec = tc[after[j]] - T_EV
             break
     ev["recovery_time_s"] = rec if went_above else 0.0
+    # settling: from the sample after the last one above the largest pre-event error
+    mx = max(err[i] for i, x in enumerate(tc) if WARMUP <= x < T_EV)
+    ev["tracking_max_before_m"] = mx
+    last = max((j for j, i in enumerate(after) if err[i] > mx), default=None)
+    if last is None:
+        ev["settling_time_s"] = 0.0
+    else:
+        ev["settling_time_s"] = tc[after[last + 1]] - T_EV if last + 1 < len(after) else None
     o["events"] = [ev]
     o["recovery_time_s"] = ev["recovery_time_s"]
+    o["settling_time_s"] = ev["settling_time_s"]
     return o
 
 
@@ -205,6 +214,8 @@ def test_hand_checked_values(synthetic):
     # error 0.05 at 20.0..22.5 s, then <= 0.008 (pre-event RMS ~ 0.0104): one 0.05 sample keeps
     # a 4-sample window above it, so the first window under it is 23.0..24.5 s -> 4.5 s
     assert got["recovery_time_s"] == pytest.approx(4.5)
+    # ... while the error itself is back within the pre-event envelope (<= 0.015) at 23.0 s
+    assert got["settling_time_s"] == pytest.approx(3.0)
     assert got["runtime_fraction_under_Ts"] == pytest.approx(1 - 2 / 81)
     assert got["min_clearance_m"] == pytest.approx(-0.01)
     assert got["truncated"] is False and got["control_steps"] == 81
@@ -233,3 +244,19 @@ def test_sweep_table_has_a_column_for_every_metric(synthetic):
     _, got = synthetic
     keys = {"run_status" if k == "status" else k for k in got}
     assert keys == set(METRIC_COLUMNS)
+
+
+@pytest.mark.parametrize(
+    "e,want",
+    [
+        ([0.1, 0.2, 0.1, 0.3], 0.0),  # never above the bound 0.5
+        ([0.9, 0.6, 0.2, 0.7, 0.1, 0.2], 2.0),  # last above at 1.5 s: within from 2.0 s
+        ([0.1, 0.2, 0.1, 0.9], None),  # above at the end: not settled
+    ],
+)
+def test_settling_time_cases(e: list[float], want: float | None) -> None:
+    from nmpc.report.metrics import _settling
+
+    t = 10.0 + 0.5 * np.arange(len(e))
+    got = _settling(np.r_[9.5, t], np.r_[5.0, e], 10.0, math.inf, 0.5)  # 9.5 s: before
+    assert got == (None if want is None else pytest.approx(want))

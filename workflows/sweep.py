@@ -127,6 +127,7 @@ METRIC_COLUMNS: dict[str, pa.DataType] = {
     "recovery_window_s": pa.float64(),
     "event_window_s": pa.float64(),
     "recovery_time_s": pa.float64(),
+    "settling_time_s": pa.float64(),
 }
 
 #: wall-clock metrics: the only ones that differ between two runs of the same job
