@@ -209,7 +209,7 @@ def _events_section(runs: list[RunLog], labels: list[str], metrics: list[dict[st
     return (
         "<p>Recovery: the time after the event until the tracking error's RMS over the "
         "trailing 2 s is back under its value before the event; settling: the time after "
-        "which the tracking error stays within the largest error before the event; "
+        "which the tracking error stays within the largest error before the event (at least 5 mm); "
         "<em>never</em>: not within the run. The model error shows how fast online learning adapts the nets "
         "(the frozen nets do not).</p>"
         f'<div class="scroll"><table id="events">{head}{"".join(rows)}</table></div>'

@@ -133,13 +133,17 @@ def _settling(
 
 
 def compute_metrics(
-    run: RunLog, recovery_window_s: float = 2.0, event_window_s: float = 5.0
+    run: RunLog,
+    recovery_window_s: float = 2.0,
+    event_window_s: float = 5.0,
+    settling_floor_m: float = 0.005,
 ) -> dict[str, Any]:
     """All run metrics as a JSON-able dict (SI units; ``None`` where undefined).
 
     ``recovery_window_s`` is the trailing window of the recovery time [s];
     ``event_window_s`` the windows of the NN error just after / at the end of the
-    segment after each event [s]. Definitions: ``docs/metrics.md``.
+    segment after each event [s]; ``settling_floor_m`` the smallest band of the
+    settling time [m]. Definitions: ``docs/metrics.md``.
     """
     if recovery_window_s <= 0 or event_window_s <= 0:
         raise NmpcError("recovery_window_s and event_window_s must be > 0")
@@ -242,12 +246,13 @@ def compute_metrics(
                     ref.tracking_error_m,
                     ev.t,
                     t_next,
-                    float(e_before.max()) if e_before.size else None,
+                    max(float(e_before.max()), settling_floor_m) if e_before.size else None,
                 ),
             }
         )
     out["events"] = ev_out
     out["recovery_window_s"] = recovery_window_s
+    out["settling_floor_m"] = settling_floor_m
     out["event_window_s"] = event_window_s
     payload = [x for x in ev_out if "payload_mass" in x["detail"]] or ev_out
     out["recovery_time_s"] = payload[0]["recovery_time_s"] if payload else None

@@ -169,6 +169,7 @@ def _oracle(a: dict, window_s: float = 2.0, ev_window_s: float = 5.0) -> dict:
     # settling: from the sample after the last one above the largest pre-event error
     mx = max(err[i] for i, x in enumerate(tc) if WARMUP <= x < T_EV)
     ev["tracking_max_before_m"] = mx
+    mx = max(mx, 0.005)  # the settling band's floor
     last = max((j for j, i in enumerate(after) if err[i] > mx), default=None)
     if last is None:
         ev["settling_time_s"] = 0.0
@@ -260,3 +261,16 @@ def test_settling_time_cases(e: list[float], want: float | None) -> None:
     t = 10.0 + 0.5 * np.arange(len(e))
     got = _settling(np.r_[9.5, t], np.r_[5.0, e], 10.0, math.inf, 0.5)  # 9.5 s: before
     assert got == (None if want is None else pytest.approx(want))
+
+
+def test_settling_band_has_a_floor(tmp_path) -> None:
+    """The settling band is max(pre-event max, settling_floor_m): the synthetic run
+    (pre-event max <= 0.015, error 0.05 until 22.5 s) settles at 3.0 s with floors of
+    5 mm and 2 cm, and with a 6 cm floor the error never leaves the band (0)."""
+    rng = np.random.default_rng(1234)
+    p = tmp_path / "syn.mcap"
+    _write(p, _synthetic(rng))
+    run = read_run(p)
+    assert compute_metrics(run)["settling_time_s"] == pytest.approx(3.0)
+    assert compute_metrics(run, settling_floor_m=0.06)["settling_time_s"] == 0.0
+    assert compute_metrics(run, settling_floor_m=0.02)["settling_time_s"] == pytest.approx(3.0)

@@ -125,6 +125,7 @@ METRIC_COLUMNS: dict[str, pa.DataType] = {
     "nn_rms_error_per_joint_rad": pa.string(),
     "events": pa.string(),
     "recovery_window_s": pa.float64(),
+    "settling_floor_m": pa.float64(),
     "event_window_s": pa.float64(),
     "recovery_time_s": pa.float64(),
     "settling_time_s": pa.float64(),
