@@ -221,10 +221,16 @@ class MotorServo:
         y = y_load[1:]
         lam = self.gains.forgetting
         S = Y @ self._P @ Y.T + lam * np.eye(3) * self._Vg_per_Nm**2
-        K = self._P @ Y.T @ np.linalg.inv(S)
-        self.theta = self.theta + K @ (y - Y @ self.theta)
-        self._P = (self._P - K @ Y @ self._P) / lam
-        self._P = 0.5 * (self._P + self._P.T)
+        try:
+            K = self._P @ Y.T @ np.linalg.inv(S)
+        except np.linalg.LinAlgError:
+            return  # a degenerate step (the covariance wound up): the estimate stays
+        theta = self.theta + K @ (y - Y @ self.theta)
+        P = (self._P - K @ Y @ self._P) / lam
+        if not (np.isfinite(theta).all() and np.isfinite(P).all()):
+            return
+        self.theta = theta
+        self._P = 0.5 * (P + P.T)
 
     def voltages(self, q: np.ndarray, dq: np.ndarray, dq_cmd: np.ndarray) -> np.ndarray:
         """Voltages (4,) [V] that drive the joints at ``dq_cmd`` [rad/s] over the next period,

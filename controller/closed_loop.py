@@ -300,7 +300,9 @@ def simulate(
     Everything is validated before the first step (unknown scenario/controller,
     model incompatible with the workflow, start posture in collision, unreachable
     path). A solver failure never stops the run: the controller falls back to a
-    safe input, which is counted and logged as an event. If anything else
+    safe input, which is counted and logged as an event; so does a numerical error
+    (arithmetic, value, linear algebra) raised by a controller's step, for which the
+    last voltages are held. If anything else
     fails mid-run, the log written so far stays readable (``*.partial.mcap``).
     ``setup``: the result of :func:`preflight` for the same arguments, when the caller
     already ran it (the checks are not repeated).
@@ -408,11 +410,28 @@ def simulate(
             _apply_events(meas.t)
             _log_plant(meas)
             tube_on = False
+            V_held = np.zeros(4)
             for k in range(n_steps):
                 t = k * Ts
                 q, dq = meas.q.copy(), meas.dq.copy()
-                res = ctrl.step(t, q, dq)
+                t_step = time.perf_counter()
+                try:
+                    res = ctrl.step(t, q, dq)
+                except (ArithmeticError, ValueError, np.linalg.LinAlgError) as err:
+                    # a controller's numerical failure never ends the run: the last
+                    # voltages are held for this period, logged as a fallback
+                    why = " ".join(f"controller error: {type(err).__name__}: {err}".split())
+                    res = ControlStep(
+                        V=V_held.copy(),
+                        cost=math.nan,
+                        status="fallback",
+                        iterations=0,
+                        solve_time_s=time.perf_counter() - t_step,
+                        solver_status=why[:300],
+                        fallback=True,
+                    )
                 V = np.asarray(res.V, dtype=float)
+                V_held = V
                 engaged = res.clearance_margin > 0.0 or res.joint_margin_deg > 0.0
                 if engaged != tube_on:
                     tube_on = engaged

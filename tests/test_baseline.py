@@ -175,3 +175,21 @@ def test_closed_loop_tracks_the_paper_path_from_an_offset_start(wf, q_start) -> 
     p = wf.plant
     V_true = ctrl.gravity_regressor(m.q) @ np.array([p.m2, p.m3, p.m4, p.payload_mass])
     assert np.abs(ctrl.load_voltage(m.q) - V_true).max() < 0.05
+
+
+def test_mass_estimate_survives_a_degenerate_step(wf, q_start) -> None:
+    """A wound-up (singular or non-finite) covariance skips the RLS step: no exception,
+    the estimate stays, and a good step afterwards still moves it."""
+    from nmpc.controller.baseline import MotorServo
+
+    servo = MotorServo(wf)
+    theta0 = servo.theta.copy()
+    servo._P = np.full((4, 4), np.inf)
+    servo._update_masses(q_start, np.ones(4))
+    assert np.array_equal(servo.theta, theta0)
+    servo._P = np.zeros((4, 4)) * np.nan
+    servo._update_masses(q_start, np.ones(4))
+    assert np.array_equal(servo.theta, theta0)
+    servo._P = np.eye(4) * wf.plant.m2**2
+    servo._update_masses(q_start, 5.0 * np.ones(4))
+    assert np.isfinite(servo.theta).all() and not np.array_equal(servo.theta, theta0)

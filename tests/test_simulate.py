@@ -125,6 +125,31 @@ def test_crash_leaves_a_readable_partial_log(wf, model_dir, tmp_path, monkeypatc
     assert log.control.t.size >= 3
 
 
+def test_a_controller_error_holds_the_voltages_and_the_run_goes_on(wf, tmp_path, monkeypatch):
+    """A numerical failure inside a controller's step (here the Jacobian baseline's, a
+    singular matrix from t = 1 s to 2 s) does not end the run: the last voltages are held,
+    each such step is a logged fallback naming the error, and the run completes."""
+    from nmpc.controller import baseline
+
+    real_step = baseline.JacobianController.step
+
+    def failing(self, t, q, dq):
+        if 1.0 <= t < 2.0:
+            raise np.linalg.LinAlgError("Singular matrix")
+        return real_step(self, t, q, dq)
+
+    monkeypatch.setattr(baseline.JacobianController, "step", failing)
+    log = read_run(simulate(_short(wf, 3.0), None, "nominal", "jacobian", tmp_path / "j.mcap"))
+    assert log.status == "complete"
+    ev = [e for e in log.events if e.kind == "solver_fallback"]
+    bad = (log.control.t >= 1.0) & (log.control.t < 2.0)
+    assert len(ev) == int(bad.sum()) > 0
+    assert all("LinAlgError: Singular matrix" in e.detail["solver_status"] for e in ev)
+    i0 = int(np.flatnonzero(bad)[0])
+    assert np.array_equal(log.control.V[bad], np.repeat(log.control.V[i0 - 1][None], bad.sum(), 0))
+    assert np.isfinite(log.control.V).all()
+
+
 def _invoke(*args):
     return runner.invoke(app, ["simulate", *map(str, args)])
 
