@@ -8,7 +8,13 @@ from typing import Any
 import numpy as np
 
 from nmpc import NmpcError
-from nmpc.data.runlog import EVENT_SOLVER_FALLBACK, RunEvent, RunLog
+from nmpc.data.runlog import (
+    EVENT_PARAM_CHANGE,
+    EVENT_PAYLOAD_CHANGE,
+    EVENT_SOLVER_FALLBACK,
+    RunEvent,
+    RunLog,
+)
 from nmpc.workflows.schema import Workflow, WorkflowError, parse_workflow
 
 __all__ = [
@@ -67,8 +73,11 @@ def run_workflow(run: RunLog) -> Workflow:
 
 
 def scenario_events(run: RunLog) -> list[RunEvent]:
-    """Plant-changing events (every kind except ``solver_fallback``), by time."""
-    return sorted((e for e in run.events if e.kind != EVENT_SOLVER_FALLBACK), key=lambda e: e.t)
+    """Plant-changing events (``parameter_change``, and the older ``payload_change``), by
+    time; the controller's own events (solver and learner fallbacks, the safety tube, the
+    posture plan) are not scenario events."""
+    kinds = (EVENT_PARAM_CHANGE, EVENT_PAYLOAD_CHANGE)
+    return sorted((e for e in run.events if e.kind in kinds), key=lambda e: e.t)
 
 
 def step_times(run: RunLog) -> np.ndarray:

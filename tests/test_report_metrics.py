@@ -74,6 +74,14 @@ def _write(path, a: dict) -> None:
                     log.event(t, "parameter_change", {"payload_mass": 20.0})
                 if c == 30:
                     log.event(t, "solver_fallback", {"status": "nonfinite"})
+                # the controller's own events are not scenario events: they neither show
+                # up in `events` nor cut the segments of the payload event
+                if c == 0:
+                    log.event(t, "posture_plan", {"planned": True})
+                if c == 1:
+                    log.event(t, "safety_margin", {"engaged": True, "margin_m": 0.01})
+                if c == 41:
+                    log.event(t, "learner_fallback", {"error": "LinAlgError"})
                 log.control(t, a["V"][c], 1.0, "ok", 2, a["solve"][c], a["learn"][c])
                 log.reference(t, z3, a["err"][c], a["dev"][c])
                 log.model_error(t, a["pq"][c], a["mq"][c])
@@ -196,7 +204,7 @@ def test_every_metric_matches_the_direct_computation(synthetic):
     want_events = want.pop("events")
     for key, val in want.items():
         assert got[key] == pytest.approx(val, rel=1e-9, abs=1e-12), key
-    assert len(got["events"]) == 1  # the solver fallback is not a scenario event
+    assert len(got["events"]) == 1  # fallbacks, the tube, the posture plan are not scenario events
     ev = got["events"][0]
     assert ev["t"] == T_EV and ev["detail"] == {"payload_mass": 20.0}
     for key, val in want_events[0].items():
