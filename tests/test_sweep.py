@@ -88,6 +88,7 @@ def test_builtin_sweeps_expand() -> None:
         sw = load_sweep(n)
         assert expand_jobs(sw)
     assert len(expand_jobs(load_sweep("layouts"))) == 60  # 20 layouts x neuro/jacobian/qpik
+    assert len(expand_jobs(load_sweep("event_times_fast50"))) == 5  # five event times
 
 
 def test_a_folder_named_like_a_builtin_sweep_does_not_shadow_it(tmp_path, monkeypatch) -> None:
