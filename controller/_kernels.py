@@ -725,11 +725,7 @@ def shared_context_update(x, t, W1, b1, U, A, W2, b2, lin, z, s, P, cst):
         K = np.linalg.solve(S, PHt.T).T  # P H^T S^-1, (ks, M)
         sn = s + K @ e_lin
         Pn = P - K @ PHt.T
-        finite = True
-        for a in range(ks):
-            if not math.isfinite(sn[a]):
-                finite = False
-        if not finite:
+        if not np.isfinite(sn).all():
             break
         for a in range(ks):
             s_it[a] = min(max(sn[a], -bound), bound)

@@ -570,7 +570,9 @@ class OnlineLearner:
         s0 = self._s
         s_it = s0
         for _ in range(cfg.context_iterations):  # Gauss-Newton relinearisations (1: the EKF)
-            y, H = p.with_context(np.einsum("ikl,l->ik", A, s_it)).context_jacobian(x[:, None])
+            # p is the nets at s0: refold the biases only to relinearise elsewhere
+            p_it = p if s_it is s0 else p.with_context(np.einsum("ikl,l->ik", A, s_it))
+            y, H = p_it.context_jacobian(x[:, None])
             Hs = np.einsum("iok,ikl->iol", H[:, 0], A).reshape(1, -1, A.shape[2])
             # innovation linearised at s_it: t - y(s_it) - H (s0 - s_it)
             e = (t - y[:, 0]).reshape(1, -1) - Hs[0] @ (s0 - s_it)

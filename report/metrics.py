@@ -234,6 +234,7 @@ def compute_metrics(
         seg_end = float(me.t[seg].max()) if seg.any() else ev.t
         e_before = ref.tracking_error_m[(ref.t >= lo) & (ref.t < ev.t)]
         rms_before = _rms(e_before)
+        max_before = float(e_before.max()) if e_before.size else None
         ev_out.append(
             {
                 "t": ev.t,
@@ -249,13 +250,13 @@ def compute_metrics(
                 "recovery_time_s": _recovery(
                     ref.t, ref.tracking_error_m, ev.t, t_next, n_w, rms_before
                 ),
-                "tracking_max_before_m": _f(e_before.max()) if e_before.size else None,
+                "tracking_max_before_m": _f(max_before),
                 "settling_time_s": _settling(
                     ref.t,
                     ref.tracking_error_m,
                     ev.t,
                     t_next,
-                    max(float(e_before.max()), settling_floor_m) if e_before.size else None,
+                    None if max_before is None else max(max_before, settling_floor_m),
                 ),
             }
         )
