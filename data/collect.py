@@ -30,7 +30,13 @@ Design (per episode, ``steps_per_episode`` steps of one held voltage each):
    default gain (3 V/rad) a step closes ≈ 40 % of the error — a stable,
    non-oscillating discrete loop — and when the arm sits near its target the
    pull settles on the voltage that holds it against gravity: this is where the
-   near-hold samples come from.
+   near-hold samples come from. Proportional alone, a heavy payload keeps the
+   arm far below its target (20 kg needs ≈ 10 V at the elbow: 0.8 rad of error
+   at 12 V/rad), so the loaded arm is seen hanging, never where a task holds
+   it up. With ``target_integral_time_s`` = Ti > 0 the pull is PI,
+   ``kp (e + (1/Ti) Σ e Ts)`` with ``e = q* - q`` and the sum kept within
+   ``±V_max`` (no wind-up): the integral learns the holding voltage, and the
+   loaded arm reaches its targets over the whole box.
 3. **Pseudo-random steps** on top: per joint a value in [-1, 1], redrawn each
    step except with probability ``hold_probability``, scaled by
    ``step_amplitude_V`` times an *activity level* shared by the four joints.
@@ -98,8 +104,14 @@ class ExcitationPolicy:
         The episode's generator (the only source of randomness).
     """
 
-    def __init__(self, cfg: CollectConfig, V_max: float, rng: np.random.Generator) -> None:
+    def __init__(
+        self, cfg: CollectConfig, V_max: float, rng: np.random.Generator, Ts: float = 0.0
+    ) -> None:
+        if cfg.target_integral_time_s > 0.0 and Ts <= 0.0:
+            raise ValueError("a PI pull (target_integral_time_s > 0) needs the sample time Ts")
         self.cfg = cfg
+        self.Ts = float(Ts)
+        self._integral = np.zeros(4)  # the pull's integral part [V]
         self.V_max = float(V_max)
         self.rng = rng
         margin = np.radians(cfg.edge_margin_deg)
@@ -120,6 +132,7 @@ class ExcitationPolicy:
         self.target = np.clip(np.asarray(q0, dtype=np.float64), self.inner_low, self.inner_high)
         self._u = self.rng.uniform(-1.0, 1.0, 4)
         self._level = self.rng.uniform() ** 2
+        self._integral = np.zeros(4)
 
     @property
     def level(self) -> float:
@@ -136,8 +149,21 @@ class ExcitationPolicy:
         self.target = lo + np.where(y > span, 2.0 * span - y, y)
 
     def pull(self, q: np.ndarray) -> np.ndarray:
-        """The proportional pull towards the current target [V]."""
-        return self.cfg.target_gain_V_per_rad * (self.target - np.asarray(q, dtype=np.float64))
+        """The pull towards the current target [V]: proportional, plus the integral part
+        (accumulated by :meth:`propose`, once per step) when the pull is PI."""
+        return (
+            self.cfg.target_gain_V_per_rad * (self.target - np.asarray(q, dtype=np.float64))
+            + self._integral
+        )
+
+    def _integrate(self, q: np.ndarray) -> None:
+        """One step of the PI pull's integral, ``kp Ts / Ti · e``, kept within ``±V_max``."""
+        Ti = self.cfg.target_integral_time_s
+        if Ti <= 0.0:
+            return
+        e = self.target - q
+        gain = self.cfg.target_gain_V_per_rad * self.Ts / Ti
+        self._integral = np.clip(self._integral + gain * e, -self.V_max, self.V_max)
 
     def propose(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """Voltages for the next step [V], given the measured ``q`` [rad], ``dq`` [rad/s].
@@ -152,6 +178,7 @@ class ExcitationPolicy:
         if level_change:
             self._level = level_new
         self._walk_target()
+        self._integrate(q)
         redraw = self.rng.uniform(size=4) >= self.cfg.hold_probability
         fresh = self.rng.uniform(-1.0, 1.0, 4)
         self._u = np.where(redraw, fresh, self._u)
@@ -233,7 +260,7 @@ def _episode(
     cfg = workflow.collect
     Ts = workflow.Ts
     n = cfg.steps_per_episode
-    policy = ExcitationPolicy(cfg, workflow.plant.V_max, rng)
+    policy = ExcitationPolicy(cfg, workflow.plant.V_max, rng, Ts)
     sup = Supervisor(cfg, workflow.plant.V_max)
     q0 = policy.start_posture()
     # the last `nominal_episodes` take the workflow's plant, nothing drawn (the others keep

@@ -96,3 +96,54 @@ def test_supervisor_violations_and_fallback():
     np.testing.assert_array_equal(f1, [1.0, 2.0, -1.0, 0.5])
     f3 = sup.fallback(3, current, pull, f1, viol)  # pull plus 2 V back into the box
     np.testing.assert_array_equal(f3, [3.0, 2.0, -3.0, 2.5])
+
+
+def _pi_cfg(Ti: float) -> CollectConfig:
+    return CollectConfig(step_amplitude_V=0.0, target_walk_deg=0.0, target_integral_time_s=Ti)
+
+
+def test_pi_pull_integrates_the_error_within_the_voltage_range():
+    """Held error e: V_n = kp e (1 + n Ts / Ti) (closed form), the integral part capped at
+    V_max (no wind-up)."""
+    Ts, Ti, V_max = 0.1, 2.0, 24.0
+    cfg = _pi_cfg(Ti)
+    kp = cfg.target_gain_V_per_rad
+    pol = ExcitationPolicy(cfg, V_max, np.random.default_rng(0), Ts)
+    target = np.radians([10.0, 40.0, -60.0, -20.0])
+    pol.reset(target)
+    q = target - np.radians([10.0, -20.0, 5.0, 30.0])  # held: the arm does not move
+    e = target - q
+    for n in range(1, 31):
+        V = pol.propose(q, np.zeros(4))
+        np.testing.assert_allclose(V, kp * e * (1.0 + n * Ts / Ti), rtol=1e-12)
+    for _ in range(5000):
+        V = pol.propose(q, np.zeros(4))
+    integral = pol.pull(q) - kp * e
+    np.testing.assert_allclose(np.abs(integral), V_max)  # capped, each joint's sign of e
+    np.testing.assert_array_equal(np.sign(integral), np.sign(e))
+    pol.reset(target)  # a new episode starts without the old integral
+    np.testing.assert_allclose(pol.pull(target), 0.0, atol=1e-15)
+
+
+def test_pi_pull_removes_the_offset_a_load_leaves_to_the_p_pull():
+    """A joint that moves like a velocity source against a load, q+ = q + c Ts (V - d):
+    the proportional pull settles at the error d / kp (closed form), the PI pull at none."""
+    Ts, c, V_max = 0.1, 0.3, 24.0
+    d = np.array([0.0, 10.0, -6.0, 3.0])  # the holding voltage of each joint [V]
+    target = np.radians([0.0, 90.0, -100.0, -30.0])
+    out = {}
+    for Ti in (0.0, 1.0):
+        cfg = _pi_cfg(Ti)
+        pol = ExcitationPolicy(cfg, V_max, np.random.default_rng(0), Ts)
+        pol.reset(target)
+        q = target.copy()
+        for _ in range(600):
+            q = q + c * Ts * (pol.propose(q, np.zeros(4)) - d)
+        out[Ti] = target - q
+    np.testing.assert_allclose(out[0.0], d / CollectConfig().target_gain_V_per_rad, rtol=1e-6)
+    np.testing.assert_allclose(out[1.0], 0.0, atol=1e-6)
+
+
+def test_pi_pull_needs_the_sample_time():
+    with pytest.raises(ValueError, match="Ts"):
+        ExcitationPolicy(_pi_cfg(1.0), 24.0, np.random.default_rng(0))

@@ -181,6 +181,15 @@ class CollectConfig(_Section):
     target_gain_V_per_rad: float = Field(
         3.0, ge=0.0, le=1e4, description="proportional gain towards the walking target [V/rad]"
     )
+    target_integral_time_s: float = Field(
+        0.0,
+        ge=0.0,
+        le=1e4,
+        description=(
+            "integral time of the pull (PI: the arm reaches its target under any load, "
+            "not only where gravity lets it; 0: proportional only) [s]"
+        ),
+    )
     random_payload: bool = Field(False, description="draw a payload per episode")
     payload_max_kg: float = Field(20.0, ge=0.0, le=100.0, description="max random payload [kg]")
     nominal_episodes: int = Field(
