@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -283,7 +284,6 @@ def _fit_lm(
         "train_loss": [float(loss.mean())],
         "val_loss": [float(best_val.mean())],
     }
-    eye = np.eye(P)
     epoch = 0
     stale = 0
     dt = np.float32 if cfg.lm_float32 else np.float64
@@ -296,30 +296,24 @@ def _fit_lm(
         Jt = J.transpose(0, 2, 1)
         JtJ = (Jt @ J).astype(np.float64)
         g = (Jt @ e.astype(dt)[..., None])[..., 0].astype(np.float64)
-        active = mu < _MU_MAX
-        improved = np.zeros(N_JOINTS, dtype=bool)
-        while active.any():
-            A = JtJ + mu[:, None, None] * eye
-            try:
-                step = np.linalg.solve(A, -g[..., None])[..., 0]
-                keep = np.ones(N_JOINTS, dtype=bool)
-                if cfg.lm_geodesic:
-                    acc, small = _geodesic(p, dtr, theta, J, e, A, step, cfg.lm_geodesic_alpha)
-                    step = np.where(small[:, None], acc, step)
-            except np.linalg.LinAlgError:
-                mu = np.where(active, mu * 10.0, mu)
-                continue
-            cand = np.where((active & ~improved & keep)[:, None], theta + step, theta)
-            pc = p.with_flat(cand)
-            lc = _net_loss(pc, dtr)
-            ok = active & ~improved & keep & np.isfinite(lc) & (lc < loss)
-            theta = np.where(ok[:, None], cand, theta)
-            loss = np.where(ok, lc, loss)
-            mu = np.where(ok, np.maximum(mu / 10.0, 1e-20), mu)
-            improved |= ok
-            bad = active & ~improved
-            mu = np.where(bad, mu * 10.0, mu)
-            active = bad & (mu < _MU_MAX)
+        adjust = None
+        if cfg.lm_geodesic:
+
+            def adjust(
+                A: np.ndarray,
+                step: np.ndarray,
+                p: NetParams = p,
+                theta: np.ndarray = theta,
+                J: np.ndarray = J,
+                e: np.ndarray = e,
+            ) -> np.ndarray:
+                acc, small = _geodesic(p, dtr, theta, J, e, A, step, cfg.lm_geodesic_alpha)
+                return np.where(small[:, None], acc, step)
+
+        def loss_of(th: np.ndarray, p: NetParams = p) -> np.ndarray:
+            return _net_loss(p.with_flat(th), dtr)
+
+        theta, mu, loss, improved = _lm_iteration(theta, mu, loss, JtJ, g, loss_of, adjust)
         p = p.with_flat(theta)
         vl = _net_loss(p, dva)
         better = vl < best_val
@@ -343,6 +337,45 @@ def _fit_lm(
         best_val_loss=best_val.tolist(),
     )
     return hist
+
+
+def _lm_iteration(
+    theta: np.ndarray,
+    mu: np.ndarray,
+    loss: np.ndarray,
+    JtJ: np.ndarray,
+    g: np.ndarray,
+    loss_of: Callable[[np.ndarray], np.ndarray],
+    adjust: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One Levenberg-Marquardt iteration of each net (rows of ``theta`` (4, P)): the step
+    ``-(J^T J + mu I)^-1 g`` (``adjust(A, step)`` may correct it), taken where it lowers
+    ``loss_of`` (4,), with ``mu`` divided by 10 there and multiplied by 10 (and the step
+    retried) elsewhere, up to ``_MU_MAX``. Returns theta, mu, loss and which nets improved."""
+    eye = np.eye(theta.shape[1])
+    active = mu < _MU_MAX
+    improved = np.zeros(N_JOINTS, dtype=bool)
+    while active.any():
+        A = JtJ + mu[:, None, None] * eye
+        try:
+            step = np.linalg.solve(A, -g[..., None])[..., 0]
+            if adjust is not None:
+                step = adjust(A, step)
+        except np.linalg.LinAlgError:
+            mu = np.where(active, mu * 10.0, mu)
+            continue
+        sel = active & ~improved
+        cand = np.where(sel[:, None], theta + step, theta)
+        lc = loss_of(cand)
+        ok = sel & np.isfinite(lc) & (lc < loss)
+        theta = np.where(ok[:, None], cand, theta)
+        loss = np.where(ok, lc, loss)
+        mu = np.where(ok, np.maximum(mu / 10.0, 1e-20), mu)
+        improved |= ok
+        bad = active & ~improved
+        mu = np.where(bad, mu * 10.0, mu)
+        active = bad & (mu < _MU_MAX)
+    return theta, mu, loss, improved
 
 
 def _plateau(best_hist: list[float], cfg: TrainConfig) -> bool:
@@ -442,6 +475,15 @@ def fit_context(
     return z
 
 
+def _augmented_init(p: NetParams, k: int, rng: np.random.Generator) -> NetParams:
+    """The nets ``p`` with ``k`` context inputs appended to the first layer, their weights
+    drawn from N(0, 0.3²)."""
+    w0 = np.concatenate(
+        [p.weights[0], rng.normal(0.0, 0.3, (N_JOINTS, p.weights[0].shape[1], k))], axis=2
+    )
+    return replace(p, weights=(w0, *p.weights[1:]), context_weights=None, context=None)
+
+
 def _fit_lm_context(
     p: NetParams,
     dtr: _Data,
@@ -462,10 +504,7 @@ def _fit_lm_context(
     eps_tr, inv_tr = _episode_index(tr_train)
     eps_va, inv_va = _episode_index(tr_val)
     E = eps_tr.size
-    w0 = np.concatenate(
-        [p.weights[0], rng.normal(0.0, 0.3, (N_JOINTS, p.weights[0].shape[1], k))], axis=2
-    )
-    pa = replace(p, weights=(w0, *p.weights[1:]), context_weights=None, context=None)
+    pa = _augmented_init(p, k, rng)
     z = rng.normal(0.0, _Z_INIT, (N_JOINTS, E, k))
     z_va = np.zeros((N_JOINTS, eps_va.size, k))
     theta = pa.flat()
@@ -540,10 +579,33 @@ def _fit_lm_context(
         if _plateau(best_hist, cfg):
             break
     pa = pa.with_flat(best[0])
-    z = best[1]
-    # whiten the episodes' contexts per net: z = m + L w with L L^T = cov(z), m the mean
-    # context of the reference episodes (held-out ones at their fitted context)
     z_va = fit_context(pa, dva.x, dva.t, inv_va, z_va, n_in, steps=8)
+    out, z_w, n_ref = _centre_whiten(p, pa, best[1], z_va, eps_tr, eps_va, reference_episodes)
+    hist.update(
+        epochs=epoch,
+        best_epoch=best_epoch.tolist(),
+        stopped_early=epoch < cfg.max_epochs,
+        best_val_loss=best_val.tolist(),
+    )
+    return out, hist, best_val, z_w, n_ref
+
+
+def _centre_whiten(
+    p: NetParams,
+    pa: NetParams,
+    z: np.ndarray,
+    z_va: np.ndarray,
+    eps_tr: np.ndarray,
+    eps_va: np.ndarray,
+    reference_episodes: np.ndarray | None,
+) -> tuple[NetParams, np.ndarray, int]:
+    """The trained augmented nets ``pa`` (first layer over [x, z]) as a context model: the
+    training episodes' contexts ``z`` (4, E, k) whitened per net, ``z = m + L w`` with
+    ``L L^T = cov(z)`` and ``m`` the mean context of the reference episodes (held-out ones
+    at their fitted context ``z_va``; none: the mean of all). Returns (nets at the
+    reference context, whitened ``w`` (4, E, k), number of reference episodes)."""
+    k = z.shape[2]
+    n_in = pa.weights[0].shape[2] - k
     ref_tr = np.isin(eps_tr, reference_episodes) if reference_episodes is not None else None
     ref_va = np.isin(eps_va, reference_episodes) if reference_episodes is not None else None
     if ref_tr is not None and ref_va is not None and (ref_tr.any() or ref_va.any()):
@@ -568,9 +630,133 @@ def _fit_lm_context(
         context_weights=U_w,
         context=np.zeros((N_JOINTS, k)),
     )
+    return out, z_w, n_ref
+
+
+def fit_shared_context(
+    pa: NetParams,
+    x: np.ndarray,
+    t: np.ndarray,
+    inv: np.ndarray,
+    s: np.ndarray,
+    A: np.ndarray,
+    steps: int = 4,
+    prior: float = 1e-3,
+) -> np.ndarray:
+    """Per-episode contexts ``s`` (E, k) shared by the four nets of an augmented net with
+    fixed weights, net ``i`` at ``z_i = A[i] s`` (``A`` (4, k, k)): ``steps`` damped
+    Gauss-Newton steps on the squared error of all four nets over each episode's rows,
+    each kept only where it lowers that episode's error (else halved, up to 4 times)."""
+    E, k = s.shape
+    n_in = pa.weights[0].shape[2] - k
+    onehot = (inv[None, :] == np.arange(E)[:, None]).astype(np.float64)
+
+    def zof(ss: np.ndarray) -> np.ndarray:
+        return np.einsum("ikl,el->iek", A, ss)
+
+    def sse(ss: np.ndarray) -> np.ndarray:  # (E,)
+        r = ((pa.forward(_with_z(x, zof(ss), inv)) - t) ** 2).sum(axis=(0, 2))
+        return np.bincount(inv, r, minlength=E)
+
+    cur = sse(s)
+    for _ in range(steps):
+        y, _, Jz = _ctx_jac(pa, _with_z(x, zof(s), inv), n_in)
+        Js = np.einsum("inok,ikl->inol", Jz, A)  # d y_i / d s
+        H = onehot @ np.einsum("inok,inol->nkl", Js, Js).reshape(len(inv), k * k)
+        g = onehot @ np.einsum("inok,ino->nk", Js, y - t)
+        step = -np.linalg.solve(H.reshape(E, k, k) + prior * np.eye(k), g[..., None])[..., 0]
+        for _ in range(5):
+            sc = s + step
+            new = sse(sc)
+            ok = new < cur
+            s = np.where(ok[:, None], sc, s)
+            cur = np.where(ok, new, cur)
+            if ok.all():
+                break
+            step = np.where(ok[:, None], 0.0, 0.5 * step)
+    return s
+
+
+def _fit_lm_context_shared(
+    p: NetParams,
+    dtr: _Data,
+    dva: _Data,
+    tr_train: Transitions,
+    tr_val: Transitions,
+    cfg: TrainConfig,
+    prog: _Progress,
+    seed: int,
+    reference_episodes: np.ndarray | None = None,
+) -> tuple[NetParams, dict[str, Any], np.ndarray, np.ndarray, int]:
+    """``[train] context_shared``: each training episode has one context for the four nets.
+    Each epoch is a Levenberg-Marquardt iteration of every net's weights at the current
+    contexts, then a Gauss-Newton step of the contexts over the four nets at the new
+    weights (:func:`fit_shared_context`). The epoch with the lowest validation loss of the
+    four nets together is kept (their weights belong to the same contexts). Returns what
+    :func:`_fit_lm_context` returns (the whitened contexts equal for the four nets)."""
+    k = p.n_context
+    rng = np.random.default_rng(seed)
+    eps_tr, inv_tr = _episode_index(tr_train)
+    eps_va, inv_va = _episode_index(tr_val)
+    pa = _augmented_init(p, k, rng)
+    eye_k = np.broadcast_to(np.eye(k), (N_JOINTS, k, k))
+    s = rng.normal(0.0, _Z_INIT, (eps_tr.size, k))
+    s_va = np.zeros((eps_va.size, k))
+
+    def zof(ss: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(ss, (N_JOINTS, *ss.shape))
+
+    def loss(pp: NetParams, ss: np.ndarray, d: _Data = dtr, inv: np.ndarray = inv_tr) -> np.ndarray:
+        return ((pp.forward(_with_z(d.x, zof(ss), inv)) - d.t) ** 2).mean(axis=(1, 2))
+
+    def val_loss(pp: NetParams, ss: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ss = fit_shared_context(pp, dva.x, dva.t, inv_va, ss, eye_k)
+        return loss(pp, ss, dva, inv_va), ss
+
+    theta = pa.flat()
+    mu = np.full(N_JOINTS, cfg.lm_mu)
+    cur = loss(pa, s)
+    best_val, s_va = val_loss(pa, s_va)
+    best = (theta.copy(), s.copy(), s_va.copy())
+    best_epoch = 0
+    hist: dict[str, Any] = {"train_loss": [float(cur.mean())], "val_loss": [float(best_val.mean())]}
+    best_hist = [float(best_val.mean())]
+    epoch = stale = 0
+    for epoch in range(1, cfg.max_epochs + 1):
+        y, J = pa.jacobian(_with_z(dtr.x, zof(s), inv_tr))
+        n = J.shape[1] * J.shape[2]
+        J = J.reshape(N_JOINTS, n, theta.shape[1])
+        g = np.einsum("inp,in->ip", J, (y - dtr.t).reshape(N_JOINTS, n))
+
+        def loss_of(th: np.ndarray, pa: NetParams = pa, s: np.ndarray = s) -> np.ndarray:
+            return loss(pa.with_flat(th), s)
+
+        JtJ = J.transpose(0, 2, 1) @ J
+        theta, mu, cur, improved = _lm_iteration(theta, mu, cur, JtJ, g, loss_of)
+        pa = pa.with_flat(theta)
+        s = fit_shared_context(pa, dtr.x, dtr.t, inv_tr, s, eye_k, steps=1)
+        cur = loss(pa, s)
+        vl, s_va = val_loss(pa, s_va)
+        better = bool(vl.sum() < best_val.sum())
+        if better:
+            best_val, best, best_epoch = vl, (theta.copy(), s.copy(), s_va.copy()), epoch
+        hist["train_loss"].append(float(cur.mean()))
+        hist["val_loss"].append(float(vl.mean()))
+        prog.update(epoch, float(cur.mean()), float(vl.mean()))
+        stale = 0 if better else stale + 1
+        best_hist.append(float(best_val.mean()))
+        if stale >= cfg.patience or not improved.any() and (mu >= _MU_MAX).all():
+            break
+        if _plateau(best_hist, cfg):
+            break
+    pa = pa.with_flat(best[0])
+    s_va = fit_shared_context(pa, dva.x, dva.t, inv_va, best[2], eye_k, steps=8)
+    out, z_w, n_ref = _centre_whiten(
+        p, pa, zof(best[1]), zof(s_va), eps_tr, eps_va, reference_episodes
+    )
     hist.update(
         epochs=epoch,
-        best_epoch=best_epoch.tolist(),
+        best_epoch=[best_epoch] * N_JOINTS,
         stopped_early=epoch < cfg.max_epochs,
         best_val_loss=best_val.tolist(),
     )
@@ -597,13 +783,14 @@ def _fit_context_restarts(
         if r:
             torch.manual_seed(seed + r)
             p = NeuralModel(model.cfg, model.Ts, p.x_mean, p.x_std, p.y_mean, p.y_std).params()
-        got = _fit_lm_context(
-            p, dtr, dva, tr_train, tr_val, cfg, prog, seed + r, reference_episodes
-        )
+        fit_one = _fit_lm_context_shared if cfg.context_shared else _fit_lm_context
+        got = fit_one(p, dtr, dva, tr_train, tr_val, cfg, prog, seed + r, reference_episodes)
         if best is None:
             best = got
             continue
         keep = got[2] < best[2]  # per net
+        if cfg.context_shared:  # the four nets belong to their training's contexts
+            keep = np.full(N_JOINTS, got[2].sum() < best[2].sum())
         o, n = best[0], got[0]
 
         def pick(a: np.ndarray, b: np.ndarray, keep: np.ndarray = keep) -> np.ndarray:
@@ -769,8 +956,24 @@ def evaluate_context(p: NetParams, tr: Transitions, horizon: int = 5) -> dict[st
     eps, inv = _episode_index(tr)
     d = _data(p, tr)
     z = fit_context(pa, d.x, d.t, inv, np.zeros((N_JOINTS, eps.size, p.n_context)), n_in, steps=8)
+    out: dict[str, Any] = {"n_samples": len(tr), **_at_contexts(p, tr, inv, z, horizon)}
+    out["context_fitted_per_episode"] = z.transpose(1, 0, 2).tolist()
+    if p.context_map is not None:
+        A = p.context_map
+        s = fit_shared_context(pa, d.x, d.t, inv, np.zeros((eps.size, A.shape[2])), A, steps=8)
+        out["at_shared_context"] = _at_contexts(p, tr, inv, np.einsum("ikl,el->iek", A, s), horizon)
+        out["at_shared_context"]["context_fitted_per_episode"] = s.tolist()
+    out["at_mean_context"] = evaluate(p, tr, horizon)
+    return out
+
+
+def _at_contexts(
+    p: NetParams, tr: Transitions, inv: np.ndarray, z: np.ndarray, horizon: int
+) -> dict[str, Any]:
+    """:func:`evaluate`'s metrics with episode ``e`` (rows ``inv == e``) at the context
+    ``z[:, e]`` (z: (4, E, k)), pooled over the episodes."""
     parts = [
-        evaluate(p.with_context(z[:, e]), tr.select(inv == e), horizon) for e in range(eps.size)
+        evaluate(p.with_context(z[:, e]), tr.select(inv == e), horizon) for e in range(z.shape[1])
     ]
 
     def pool(key: str, sub: str) -> list[float]:
@@ -778,13 +981,11 @@ def evaluate_context(p: NetParams, tr: Transitions, horizon: int = 5) -> dict[st
         den = sum(m["n_samples"] for m in parts if key in m)
         return np.sqrt(np.asarray(num) / den).tolist()
 
-    out: dict[str, Any] = {"n_samples": len(tr)}
+    out: dict[str, Any] = {}
     for key in ("one_step_rmse", f"{horizon}_step_rmse"):
         if any(key in m for m in parts):
             out[key] = {sub: pool(key, sub) for sub in ("model", "hold", "velocity")}
     out[f"{horizon}_step_windows"] = int(sum(m.get(f"{horizon}_step_windows", 0) for m in parts))
-    out["context_fitted_per_episode"] = z.transpose(1, 0, 2).tolist()
-    out["at_mean_context"] = evaluate(p, tr, horizon)
     return out
 
 

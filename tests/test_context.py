@@ -15,7 +15,7 @@ from nmpc import NmpcError
 from nmpc.controller.fastpred import NetParams
 from nmpc.controller.learner import OnlineLearner
 from nmpc.controller.model import NeuralModel, load_model, save_model
-from nmpc.controller.train import fit, fit_normalisation
+from nmpc.controller.train import fit, fit_normalisation, fit_shared_context
 from nmpc.data.types import Transitions
 from nmpc.workflows.schema import ModelConfig, OnlineConfig, TrainConfig, builtin_workflow
 
@@ -233,6 +233,66 @@ def test_training_learns_the_family_of_plants(rng: np.random.Generator, tmp_path
     # one plant parameter: the four nets' contexts lie on one axis
     assert hist["context"]["shared_axes_explained"] > 0.97
     np.testing.assert_array_equal(back.biases[0], m.biases[0])
+
+
+def test_shared_context_fit_recovers_the_generating_contexts(rng: np.random.Generator) -> None:
+    """Episodes of a teacher whose four nets sit at z_i = A_i s_e (A known): with the
+    weights fixed, the shared fit finds every s_e from the four nets together."""
+    p, U = _teacher(rng, hidden=6)
+    A = rng.uniform(0.5, 1.5, (4, 1, 1)) * rng.choice([-1.0, 1.0], (4, 1, 1))
+    s_true = np.array([-1.2, -0.4, 0.3, 0.9, 1.4])
+    parts = []
+    for e, se in enumerate(s_true):
+        q, dq, V = _samples(rng, 60)
+        qn, dqn = p.with_context(A[:, :, 0] * se).predict(q, dq, V)
+        parts.append((np.full(60, e), q, dq, V, qn, dqn))
+    ep, q, dq, V, qn, dqn = (np.concatenate(c) for c in zip(*parts, strict=True))
+    x = p.inputs(q, dq, V)
+    t = p.targets(q, dq, qn, dqn)
+    inv = np.unique(ep, return_inverse=True)[1]
+    s = fit_shared_context(_augmented(p, U), x, t, inv, np.zeros((5, 1)), A, steps=20)
+    np.testing.assert_allclose(s[:, 0], s_true, atol=1e-4)
+
+
+def test_shared_training_gives_one_context_per_episode(rng: np.random.Generator) -> None:
+    """``[train] context_shared``: the four nets' whitened contexts of each training
+    episode are equal (one axis explains all), they follow the generating parameter, and
+    a held-out episode at its shared fitted context is predicted far better than at the
+    average plant."""
+    p, _ = _teacher(rng, hidden=6)
+    z_tr = np.linspace(-1.5, 1.5, 8)
+    tr = _family_data(rng, p, z_tr, 150)
+    va = _family_data(rng, p, np.array([-1.0, 1.3]), 150)
+    cfg = ModelConfig(inputs="all_voltages", predict_velocity=True, hidden=(10,), context=1)
+    model = NeuralModel(cfg, 0.1, *fit_normalisation(tr, cfg))
+    hist = fit(
+        model,
+        tr,
+        va,
+        TrainConfig(max_epochs=60, patience=60, restarts=2, context_shared=True),
+        seed=0,
+        reference_episodes=np.array([3]),
+    )
+    z = np.asarray(hist["context"]["z"])[:, :, 0]  # (E, 4)
+    np.testing.assert_allclose(z, np.repeat(z[:, :1], 4, axis=1), atol=1e-12)
+    assert abs(np.corrcoef(z[:, 0], z_tr)[0, 1]) > 0.97
+    assert abs(z[3, 0]) < 1e-9 and abs(z[:, 0].std() - 1) < 1e-6  # whitened at the reference
+    assert hist["context"]["shared_axes_explained"] > 1 - 1e-9
+    assert len(set(hist["best_epoch"])) == 1  # the four nets from one epoch
+    m = model.params()
+    assert m.context_map is not None
+    for e in range(2):
+        rows = va.episode == e
+        q, dq, V, qn, dqn = (a[rows] for a in (va.q, va.dq, va.V, va.q_next, va.dq_next))
+        x, t = m.inputs(q, dq, V), m.targets(q, dq, qn, dqn)
+        aug = _augmented(m, m.context_weights)
+        s = fit_shared_context(
+            aug, x, t, np.zeros(len(q), np.int64), np.zeros((1, 1)), m.context_map
+        )
+        z_e = np.einsum("ikl,l->ik", m.context_map, s[0])
+        err_fit = m.with_context(z_e).predict(q, dq, V)[0] - qn
+        err_avg = m.predict(q, dq, V)[0] - qn
+        assert np.sqrt((err_fit**2).mean()) < 0.3 * np.sqrt((err_avg**2).mean())
 
 
 def test_schema_refuses_inconsistent_context_settings() -> None:

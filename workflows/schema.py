@@ -320,6 +320,12 @@ class TrainConfig(_Section):
         description="(ours) also stop when the best validation loss fell by less than this "
         "fraction over the last 'patience' epochs (0: off) [-]",
     )
+    context_shared: bool = Field(
+        False,
+        description="(ours) a context model's training episodes share one context for the "
+        "four nets, fitted jointly (as the shared online filter uses it); off: one context "
+        "per net and episode, the shared axis found afterwards [-]",
+    )
 
 
 class OnlineConfig(_Section):
