@@ -179,25 +179,30 @@ def _family_data(rng: np.random.Generator, p: NetParams, z_eps: np.ndarray, n: i
     )
 
 
-def test_training_learns_the_family_of_plants(rng: np.random.Generator, tmp_path) -> None:
-    """Episodes of a known one-parameter family: training recovers each episode's parameter
-    (up to an affine map, the reference episode at 0) and, with a held-out episode's context fitted, predicts it far
-    better than the average plant does; the artefact keeps the context weights."""
+def _fit_family(
+    rng: np.random.Generator, z_tr: np.ndarray, z_va: np.ndarray, train: TrainConfig
+) -> tuple[Transitions, Transitions, NeuralModel, dict]:
+    """A teacher family's training and held-out episodes (150 rows each, at contexts
+    ``z_tr`` / ``z_va``) and a context model fitted to them (patience off, episode 3 the
+    reference): (train, held-out, model, history)."""
     p, _ = _teacher(rng, hidden=6)
-    z_tr = np.linspace(-1.5, 1.5, 8)
-    z_va = np.array([-1.0, 1.3])
     tr = _family_data(rng, p, z_tr, 150)
     va = _family_data(rng, p, z_va, 150)
     cfg = ModelConfig(inputs="all_voltages", predict_velocity=True, hidden=(10,), context=1)
     model = NeuralModel(cfg, 0.1, *fit_normalisation(tr, cfg))
-    hist = fit(
-        model,
-        tr,
-        va,
-        TrainConfig(max_epochs=60, patience=60, restarts=5),
-        seed=0,
-        reference_episodes=np.array([3]),
-    )
+    train = train.model_copy(update={"patience": train.max_epochs})
+    hist = fit(model, tr, va, train, seed=0, reference_episodes=np.array([3]))
+    return tr, va, model, hist
+
+
+def test_training_learns_the_family_of_plants(rng: np.random.Generator, tmp_path) -> None:
+    """Episodes of a known one-parameter family: training recovers each episode's parameter
+    (up to an affine map, the reference episode at 0) and, with a held-out episode's context fitted, predicts it far
+    better than the average plant does; the artefact keeps the context weights."""
+    z_tr = np.linspace(-1.5, 1.5, 8)
+    z_va = np.array([-1.0, 1.3])
+    tr, va, model, hist = _fit_family(rng, z_tr, z_va, TrainConfig(max_epochs=60, restarts=5))
+    cfg = model.cfg
     # one training can leave a net in a minimum that ignores its context (2 of 24 nets over
     # six initial seeds here); with three restarts, the best per net on the validation
     # episodes, none of 24 did (five here: the suite must not depend on the thread count)
@@ -259,20 +264,9 @@ def test_shared_training_gives_one_context_per_episode(rng: np.random.Generator)
     episode are equal (one axis explains all), they follow the generating parameter, and
     a held-out episode at its shared fitted context is predicted far better than at the
     average plant."""
-    p, _ = _teacher(rng, hidden=6)
     z_tr = np.linspace(-1.5, 1.5, 8)
-    tr = _family_data(rng, p, z_tr, 150)
-    va = _family_data(rng, p, np.array([-1.0, 1.3]), 150)
-    cfg = ModelConfig(inputs="all_voltages", predict_velocity=True, hidden=(10,), context=1)
-    model = NeuralModel(cfg, 0.1, *fit_normalisation(tr, cfg))
-    hist = fit(
-        model,
-        tr,
-        va,
-        TrainConfig(max_epochs=60, patience=60, restarts=2, context_shared=True),
-        seed=0,
-        reference_episodes=np.array([3]),
-    )
+    cfg = TrainConfig(max_epochs=60, restarts=2, context_shared=True)
+    _, va, model, hist = _fit_family(rng, z_tr, np.array([-1.0, 1.3]), cfg)
     z = np.asarray(hist["context"]["z"])[:, :, 0]  # (E, 4)
     np.testing.assert_allclose(z, np.repeat(z[:, :1], 4, axis=1), atol=1e-12)
     assert abs(np.corrcoef(z[:, 0], z_tr)[0, 1]) > 0.97
