@@ -436,6 +436,13 @@ def _ctx_jac(pa: NetParams, x: np.ndarray, n_in: int) -> tuple[np.ndarray, np.nd
     return y, J, np.einsum("inoh,ihk->inok", Jb1, pa.weights[0][:, :, n_in:])
 
 
+def _ctx_sens(pa: NetParams, x: np.ndarray, n_in: int) -> tuple[np.ndarray, np.ndarray]:
+    """Outputs (4, N, O) of an augmented net whose first layer takes [x, z] and their
+    Jacobian w.r.t. the context inputs (4, N, O, k), by one backward pass to the first
+    layer (:meth:`NetParams.context_jacobian`; the weight Jacobian is not formed)."""
+    return replace(pa, context_weights=pa.weights[0][:, :, n_in:]).context_jacobian(x)
+
+
 def fit_context(
     pa: NetParams,
     x: np.ndarray,
@@ -457,7 +464,7 @@ def fit_context(
 
     cur = sse(z)
     for _ in range(steps):
-        y, _, Jz = _ctx_jac(pa, _with_z(x, z, inv), n_in)
+        y, Jz = _ctx_sens(pa, _with_z(x, z, inv), n_in)
         # per-episode sums: one indicator product (E, N) instead of a scatter
         onehot = (inv[None, :] == np.arange(E)[:, None]).astype(np.float64)
         A = np.einsum("en,inkl->iekl", onehot, np.einsum("inok,inol->inkl", Jz, Jz))
@@ -660,7 +667,7 @@ def fit_shared_context(
 
     cur = sse(s)
     for _ in range(steps):
-        y, _, Jz = _ctx_jac(pa, _with_z(x, zof(s), inv), n_in)
+        y, Jz = _ctx_sens(pa, _with_z(x, zof(s), inv), n_in)
         Js = np.einsum("inok,ikl->inol", Jz, A)  # d y_i / d s
         H = onehot @ np.einsum("inok,inol->nkl", Js, Js).reshape(len(inv), k * k)
         g = onehot @ np.einsum("inok,ino->nk", Js, y - t)
