@@ -270,6 +270,55 @@ def fit(
     return hist
 
 
+class _Epochs:
+    """History and stopping rule of the Levenberg-Marquardt trainers: per epoch the mean
+    training and validation losses (and the progress bar); stop after ``patience`` epochs
+    without a better validation loss, when no net can take a step any more (every damping
+    at ``_MU_MAX``), or on a ``plateau``."""
+
+    def __init__(
+        self, cfg: TrainConfig, prog: _Progress, train_loss: np.ndarray, val_loss: np.ndarray
+    ) -> None:
+        self.cfg, self.prog = cfg, prog
+        self.hist: dict[str, Any] = {
+            "train_loss": [float(train_loss.mean())],
+            "val_loss": [float(val_loss.mean())],
+        }
+        self.best_hist = [float(val_loss.mean())]
+        self.stale = 0
+
+    def end(
+        self,
+        epoch: int,
+        train_loss: np.ndarray,
+        val_loss: np.ndarray,
+        best_val: np.ndarray,
+        better: bool,
+        improved: np.ndarray,
+        mu: np.ndarray,
+    ) -> bool:
+        """Record the epoch; whether training stops."""
+        tl, vl = float(train_loss.mean()), float(val_loss.mean())
+        self.hist["train_loss"].append(tl)
+        self.hist["val_loss"].append(vl)
+        self.prog.update(epoch, tl, vl)
+        self.stale = 0 if better else self.stale + 1
+        self.best_hist.append(float(best_val.mean()))
+        stuck = not improved.any() and bool((mu >= _MU_MAX).all())
+        return self.stale >= self.cfg.patience or stuck or _plateau(self.best_hist, self.cfg)
+
+    def finish(self, epoch: int, best_epoch: list[int], best_val: np.ndarray) -> dict[str, Any]:
+        """The history with the run's summary (``epochs``, ``best_epoch`` per net,
+        ``stopped_early``, ``best_val_loss`` per net)."""
+        self.hist.update(
+            epochs=epoch,
+            best_epoch=best_epoch,
+            stopped_early=epoch < self.cfg.max_epochs,
+            best_val_loss=best_val.tolist(),
+        )
+        return self.hist
+
+
 def _fit_lm(
     model: NeuralModel, p: NetParams, dtr: _Data, dva: _Data, cfg: TrainConfig, prog: _Progress
 ) -> dict[str, Any]:
@@ -280,14 +329,9 @@ def _fit_lm(
     best_val = _net_loss(p, dva)
     best_theta = theta.copy()
     best_epoch = np.zeros(N_JOINTS, dtype=int)
-    hist: dict[str, Any] = {
-        "train_loss": [float(loss.mean())],
-        "val_loss": [float(best_val.mean())],
-    }
+    log = _Epochs(cfg, prog, loss, best_val)
     epoch = 0
-    stale = 0
     dt = np.float32 if cfg.lm_float32 else np.float64
-    best_hist = [float(best_val.mean())]
     for epoch in range(1, cfg.max_epochs + 1):
         y, J = p.jacobian(dtr.x)
         n = J.shape[1] * J.shape[2]
@@ -320,23 +364,10 @@ def _fit_lm(
         best_val = np.where(better, vl, best_val)
         best_theta = np.where(better[:, None], theta, best_theta)
         best_epoch = np.where(better, epoch, best_epoch)
-        hist["train_loss"].append(float(loss.mean()))
-        hist["val_loss"].append(float(vl.mean()))
-        prog.update(epoch, float(loss.mean()), float(vl.mean()))
-        stale = 0 if better.any() else stale + 1
-        best_hist.append(float(best_val.mean()))
-        if stale >= cfg.patience or not improved.any() and (mu >= _MU_MAX).all():
-            break
-        if _plateau(best_hist, cfg):
+        if log.end(epoch, loss, vl, best_val, bool(better.any()), improved, mu):
             break
     model.load_params(p.with_flat(best_theta))
-    hist.update(
-        epochs=epoch,
-        best_epoch=best_epoch.tolist(),
-        stopped_early=epoch < cfg.max_epochs,
-        best_val_loss=best_val.tolist(),
-    )
-    return hist
+    return log.finish(epoch, best_epoch.tolist(), best_val)
 
 
 def _lm_iteration(
@@ -529,11 +560,9 @@ def _fit_lm_context(
     best_val, z_va = val_loss(pa, z_va)
     best = (theta.copy(), z.copy())
     best_epoch = np.zeros(N_JOINTS, dtype=int)
-    hist: dict[str, Any] = {"train_loss": [float(cur.mean())], "val_loss": [float(best_val.mean())]}
-    best_hist = [float(best_val.mean())]
-    eye = np.eye(P + E * k)
+    log = _Epochs(cfg, prog, cur, best_val)
     rows = None
-    epoch = stale = 0
+    epoch = 0
     for epoch in range(1, cfg.max_epochs + 1):
         y, J, Jz_s = _ctx_jac(pa, _with_z(dtr.x, z, inv_tr), n_in)
         N, O = y.shape[1], y.shape[2]
@@ -546,27 +575,13 @@ def _fit_lm_context(
         JtJ = Jf.transpose(0, 2, 1) @ Jf
         g = np.einsum("inp,in->ip", Jf, e)
         del Jf, Jz
-        active = mu < _MU_MAX
-        improved = np.zeros(N_JOINTS, dtype=bool)
-        while active.any():
-            try:
-                step = np.linalg.solve(JtJ + mu[:, None, None] * eye, -g[..., None])[..., 0]
-            except np.linalg.LinAlgError:
-                mu = np.where(active, mu * 10.0, mu)
-                continue
-            sel = (active & ~improved)[:, None]
-            cand = np.where(sel, theta + step[:, :P], theta)
-            zc = np.where(sel[:, :, None], z + step[:, P:].reshape(N_JOINTS, E, k), z)
-            lc = loss(pa.with_flat(cand), zc)
-            ok = active & ~improved & np.isfinite(lc) & (lc < cur)
-            theta = np.where(ok[:, None], cand, theta)
-            z = np.where(ok[:, None, None], zc, z)
-            cur = np.where(ok, lc, cur)
-            mu = np.where(ok, np.maximum(mu / 10.0, 1e-20), mu)
-            improved |= ok
-            bad = active & ~improved
-            mu = np.where(bad, mu * 10.0, mu)
-            active = bad & (mu < _MU_MAX)
+
+        def loss_of(tz: np.ndarray, pa: NetParams = pa) -> np.ndarray:  # [weights, contexts]
+            return loss(pa.with_flat(tz[:, :P]), tz[:, P:].reshape(N_JOINTS, E, k))
+
+        tz = np.concatenate([theta, z.reshape(N_JOINTS, E * k)], axis=1)
+        tz, mu, cur, improved = _lm_iteration(tz, mu, cur, JtJ, g, loss_of)
+        theta, z = tz[:, :P], tz[:, P:].reshape(N_JOINTS, E, k)
         pa = pa.with_flat(theta)
         vl, z_va = val_loss(pa, z_va)
         better = vl < best_val
@@ -576,25 +591,12 @@ def _fit_lm_context(
             np.where(better[:, None, None], z, best[1]),
         )
         best_epoch = np.where(better, epoch, best_epoch)
-        hist["train_loss"].append(float(cur.mean()))
-        hist["val_loss"].append(float(vl.mean()))
-        prog.update(epoch, float(cur.mean()), float(vl.mean()))
-        stale = 0 if better.any() else stale + 1
-        best_hist.append(float(best_val.mean()))
-        if stale >= cfg.patience or not improved.any() and (mu >= _MU_MAX).all():
-            break
-        if _plateau(best_hist, cfg):
+        if log.end(epoch, cur, vl, best_val, bool(better.any()), improved, mu):
             break
     pa = pa.with_flat(best[0])
     z_va = fit_context(pa, dva.x, dva.t, inv_va, z_va, n_in, steps=8)
     out, z_w, n_ref = _centre_whiten(p, pa, best[1], z_va, eps_tr, eps_va, reference_episodes)
-    hist.update(
-        epochs=epoch,
-        best_epoch=best_epoch.tolist(),
-        stopped_early=epoch < cfg.max_epochs,
-        best_val_loss=best_val.tolist(),
-    )
-    return out, hist, best_val, z_w, n_ref
+    return out, log.finish(epoch, best_epoch.tolist(), best_val), best_val, z_w, n_ref
 
 
 def _centre_whiten(
@@ -726,9 +728,8 @@ def _fit_lm_context_shared(
     best_val, s_va = val_loss(pa, s_va)
     best = (theta.copy(), s.copy(), s_va.copy())
     best_epoch = 0
-    hist: dict[str, Any] = {"train_loss": [float(cur.mean())], "val_loss": [float(best_val.mean())]}
-    best_hist = [float(best_val.mean())]
-    epoch = stale = 0
+    log = _Epochs(cfg, prog, cur, best_val)
+    epoch = 0
     for epoch in range(1, cfg.max_epochs + 1):
         y, J = pa.jacobian(_with_z(dtr.x, zof(s), inv_tr))
         n = J.shape[1] * J.shape[2]
@@ -747,27 +748,14 @@ def _fit_lm_context_shared(
         better = bool(vl.sum() < best_val.sum())
         if better:
             best_val, best, best_epoch = vl, (theta.copy(), s.copy(), s_va.copy()), epoch
-        hist["train_loss"].append(float(cur.mean()))
-        hist["val_loss"].append(float(vl.mean()))
-        prog.update(epoch, float(cur.mean()), float(vl.mean()))
-        stale = 0 if better else stale + 1
-        best_hist.append(float(best_val.mean()))
-        if stale >= cfg.patience or not improved.any() and (mu >= _MU_MAX).all():
-            break
-        if _plateau(best_hist, cfg):
+        if log.end(epoch, cur, vl, best_val, better, improved, mu):
             break
     pa = pa.with_flat(best[0])
     s_va = fit_shared_context(pa, dva.x, dva.t, inv_va, best[2], eye_k, steps=8)
     out, z_w, n_ref = _centre_whiten(
         p, pa, zof(best[1]), zof(s_va), eps_tr, eps_va, reference_episodes
     )
-    hist.update(
-        epochs=epoch,
-        best_epoch=[best_epoch] * N_JOINTS,
-        stopped_early=epoch < cfg.max_epochs,
-        best_val_loss=best_val.tolist(),
-    )
-    return out, hist, best_val, z_w, n_ref
+    return out, log.finish(epoch, [best_epoch] * N_JOINTS, best_val), best_val, z_w, n_ref
 
 
 def _fit_context_restarts(
