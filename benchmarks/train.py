@@ -10,6 +10,12 @@ same data once per ``lm`` variant, in one process, one after the other: the work
 ``[train]`` as it is, then with ``lm_float32``, ``lm_geodesic``, both, and both with
 ``plateau``; it prints each one's wall time and held-out one-step RMSE as ratios to the
 first row (one BLAS thread for every row).
+
+``--gram`` times one Gauss-Newton system of the workflow's nets on the dataset's training
+rows (at the initial weights; a context model with its training episodes' contexts):
+:func:`nmpc.controller.gauss_newton.gn_system` against the formed Jacobian and its
+products (the same sums), interleaved, one BLAS thread; prints the median of each, their
+ratio and the largest relative difference.
 """
 
 from __future__ import annotations
@@ -22,9 +28,21 @@ from typing import Any
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
-from nmpc.controller.model import read_model_meta
-from nmpc.controller.train import train
+from nmpc.controller.fastpred import NetParams
+from nmpc.controller.gauss_newton import GNSystem, _explicit, gn_system
+from nmpc.controller.model import NeuralModel, read_model_meta
+from nmpc.controller.train import (
+    _augmented_init,
+    _data,
+    _episode_index,
+    _with_z,
+    fit_normalisation,
+    load_transitions,
+    split_by_episode,
+    train,
+)
 from nmpc.data.collect import collect
 from nmpc.workflows.schema import Workflow, builtin_workflow, load_workflow
 
@@ -54,12 +72,61 @@ def _print_rmse(meta: dict[str, Any]) -> None:
             print(f"  {key:14s} {name:8s} [deg] " + " ".join(f"{x:8.3f}" for x in np.degrees(v)))
 
 
+def _gram(wf: Workflow, ds: Path, repeats: int = 7) -> None:
+    tr, _, _ = load_transitions(ds)
+    m_train, _ = split_by_episode(tr, wf.train.val_fraction, wf.seed)
+    tr_train = tr.select(m_train)
+    torch.manual_seed(wf.seed)
+    p: NetParams = NeuralModel(wf.model, wf.Ts, *fit_normalisation(tr_train, wf.model)).params()
+    d = _data(p, tr_train)
+    x, args = d.x, {}
+    if wf.model.context:
+        k, rng = wf.model.context, np.random.default_rng(wf.seed)
+        eps, inv = _episode_index(tr_train)
+        p = _augmented_init(p, k, rng)
+        x = _with_z(d.x, rng.normal(0.0, 0.1, (4, eps.size, k)), inv)
+        args = {"episode": inv, "n_episodes": eps.size, "n_in": d.x.shape[2]}
+    ways = {
+        "structured (gn_system)": lambda: gn_system(p, x, d.t, **args),
+        "formed Jacobian": lambda: _explicit(
+            p, x, d.t, args.get("episode"), args.get("n_episodes", 0), args.get("n_in")
+        ),
+    }
+    times: dict[str, list[float]] = {name: [] for name in ways}
+    got: dict[str, GNSystem] = {}
+    with threadpool_limits(limits=1, user_api="blas"):
+        for _ in range(repeats):
+            for name, f in ways.items():
+                t0 = time.perf_counter()
+                got[name] = f()
+                times[name].append(time.perf_counter() - t0)
+    a, b = got.values()
+    diff = max(
+        float(np.abs(getattr(a, f) - getattr(b, f)).max() / np.abs(getattr(b, f)).max())
+        for f in ("JtJ", "g", "Jtz", "Jzz", "gz")
+        if getattr(b, f) is not None
+    )
+    rows, P = x.shape[1], p.n_params
+    print(
+        f"{wf.name}: {rows} training rows x {p.n_out} outputs, {P} weights per net"
+        + (f", {args['n_episodes']} episode contexts" if args else "")
+    )
+    med = {name: float(np.median(v)) for name, v in times.items()}
+    for name, v in med.items():
+        print(f"  {name:24s} {v * 1e3:9.1f} ms (median of {repeats})")
+    print(
+        f"  ratio structured / formed: {med['structured (gn_system)'] / med['formed Jacobian']:.2f}"
+        f"; largest relative difference {diff:.1e}"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--optimizer", default="lm", choices=["lm", "adam", "lbfgs"])
     ap.add_argument("--workflow", default=None, help="workflow file or built-in name")
     ap.add_argument("--dataset", type=Path, default=None, help="an existing dataset")
     ap.add_argument("--variants", action="store_true", help="compare the lm variants")
+    ap.add_argument("--gram", action="store_true", help="time one Gauss-Newton system")
     args = ap.parse_args()
     wf = builtin_workflow("paper")
     if args.workflow:
@@ -73,6 +140,9 @@ def main() -> None:
     wf = wf.model_copy(update={"train": wf.train.model_copy(update={"optimizer": args.optimizer})})
     with tempfile.TemporaryDirectory() as tmp:
         ds = args.dataset if args.dataset else collect(wf, Path(tmp) / "d.parquet", quiet=True)
+        if args.gram:
+            _gram(wf, Path(ds))
+            return
         if not args.variants:
             wall, meta = _run(wf, Path(ds), Path(tmp) / "m")
             h = meta["history"]

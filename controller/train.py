@@ -12,10 +12,12 @@ write the model artefact.
 Optimisers (``[train] optimizer``):
 
 * ``lm`` — Levenberg-Marquardt on each net separately (the nets are
-  independent): exact per-sample parameter Jacobian from
-  :meth:`nmpc.controller.fastpred.NetParams.jacobian`, damped Gauss-Newton step
-  ``(J^T J + mu I) d = -J^T e``, ``mu`` divided by 10 after an accepted step and
-  multiplied by 10 after a rejected one (MATLAB ``trainlm``'s schedule).
+  independent): damped Gauss-Newton step ``(J^T J + mu I) d = -J^T e`` with the exact
+  per-sample parameter Jacobian ``J``, ``mu`` divided by 10 after an accepted step and
+  multiplied by 10 after a rejected one (MATLAB ``trainlm``'s schedule). ``J^T J`` and
+  ``J^T e`` come from :func:`nmpc.controller.gauss_newton.gn_system`, which sums them
+  from the rows' product structure without forming ``J`` (one hidden layer; deeper nets
+  form ``J`` by :meth:`nmpc.controller.fastpred.NetParams.jacobian`).
   Options (ours, off by default): ``lm_float32`` forms ``J^T J`` and ``J^T e`` in
   single precision (the solve and the weights stay double); ``lm_geodesic`` adds
   the geodesic acceleration ``a = -(J^T J + mu I)^-1 J^T r_vv`` (Transtrum &
@@ -54,6 +56,7 @@ import torch
 
 from nmpc import NmpcError, __version__
 from nmpc.controller.fastpred import N_JOINTS, NetParams
+from nmpc.controller.gauss_newton import gn_system
 from nmpc.controller.model import NeuralModel, save_model
 from nmpc.data.artefact import check_output
 from nmpc.data.content import content_sha256
@@ -333,14 +336,18 @@ def _fit_lm(
     epoch = 0
     dt = np.float32 if cfg.lm_float32 else np.float64
     for epoch in range(1, cfg.max_epochs + 1):
-        y, J = p.jacobian(dtr.x)
-        n = J.shape[1] * J.shape[2]
-        J = J.reshape(N_JOINTS, n, P).astype(dt, copy=False)
-        e = (y - dtr.t).reshape(N_JOINTS, n)
-        Jt = J.transpose(0, 2, 1)
-        JtJ = (Jt @ J).astype(np.float64)
-        g = (Jt @ e.astype(dt)[..., None])[..., 0].astype(np.float64)
         adjust = None
+        if cfg.lm_float32 or cfg.lm_geodesic:  # the formed Jacobian
+            y, J = p.jacobian(dtr.x)
+            n = J.shape[1] * J.shape[2]
+            J = J.reshape(N_JOINTS, n, P).astype(dt, copy=False)
+            e = (y - dtr.t).reshape(N_JOINTS, n)
+            Jt = J.transpose(0, 2, 1)
+            JtJ = (Jt @ J).astype(np.float64)
+            g = (Jt @ e.astype(dt)[..., None])[..., 0].astype(np.float64)
+        else:
+            gs = gn_system(p, dtr.x, dtr.t)
+            JtJ, g = gs.JtJ, gs.g
         if cfg.lm_geodesic:
 
             def adjust(
@@ -457,16 +464,6 @@ def _with_z(x: np.ndarray, z: np.ndarray, inv: np.ndarray) -> np.ndarray:
     return np.concatenate([x, z[:, inv, :]], axis=2)
 
 
-def _ctx_jac(pa: NetParams, x: np.ndarray, n_in: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Outputs (4, N, O), Jacobian w.r.t. :meth:`NetParams.flat` (4, N, O, P) and w.r.t. the
-    context inputs (4, N, O, k) of an augmented net whose first layer takes [x, z]."""
-    y, J = pa.jacobian(x)
-    h1 = pa.weights[0].shape[1]
-    n_aug = pa.weights[0].shape[2]
-    Jb1 = J[..., h1 * n_aug : h1 * n_aug + h1]
-    return y, J, np.einsum("inoh,ihk->inok", Jb1, pa.weights[0][:, :, n_in:])
-
-
 def _ctx_sens(pa: NetParams, x: np.ndarray, n_in: int) -> tuple[np.ndarray, np.ndarray]:
     """Outputs (4, N, O) of an augmented net whose first layer takes [x, z] and their
     Jacobian w.r.t. the context inputs (4, N, O, k), by one backward pass to the first
@@ -561,20 +558,18 @@ def _fit_lm_context(
     best = (theta.copy(), z.copy())
     best_epoch = np.zeros(N_JOINTS, dtype=int)
     log = _Epochs(cfg, prog, cur, best_val)
-    rows = None
     epoch = 0
     for epoch in range(1, cfg.max_epochs + 1):
-        y, J, Jz_s = _ctx_jac(pa, _with_z(dtr.x, z, inv_tr), n_in)
-        N, O = y.shape[1], y.shape[2]
-        if rows is None:
-            rows = np.arange(N)
-        Jz = np.zeros((N_JOINTS, N, O, E, k))
-        Jz[:, rows, :, inv_tr, :] = Jz_s.transpose(1, 0, 2, 3)
-        Jf = np.concatenate([J.reshape(N_JOINTS, N * O, P), Jz.reshape(N_JOINTS, N * O, E * k)], 2)
-        e = (y - dtr.t).reshape(N_JOINTS, N * O)
-        JtJ = Jf.transpose(0, 2, 1) @ Jf
-        g = np.einsum("inp,in->ip", Jf, e)
-        del Jf, Jz
+        gs = gn_system(pa, _with_z(dtr.x, z, inv_tr), dtr.t, inv_tr, E, n_in)
+        assert gs.Jtz is not None and gs.Jzz is not None and gs.gz is not None
+        JtJ = np.zeros((N_JOINTS, P + E * k, P + E * k))
+        JtJ[:, :P, :P] = gs.JtJ
+        JtJ[:, :P, P:] = gs.Jtz.reshape(N_JOINTS, P, E * k)
+        JtJ[:, P:, :P] = JtJ[:, :P, P:].transpose(0, 2, 1)
+        for e_ in range(E):
+            sl = slice(P + e_ * k, P + (e_ + 1) * k)
+            JtJ[:, sl, sl] = gs.Jzz[:, e_]
+        g = np.concatenate([gs.g, gs.gz.reshape(N_JOINTS, E * k)], axis=1)
 
         def loss_of(tz: np.ndarray, pa: NetParams = pa) -> np.ndarray:  # [weights, contexts]
             return loss(pa.with_flat(tz[:, :P]), tz[:, P:].reshape(N_JOINTS, E, k))
@@ -731,16 +726,12 @@ def _fit_lm_context_shared(
     log = _Epochs(cfg, prog, cur, best_val)
     epoch = 0
     for epoch in range(1, cfg.max_epochs + 1):
-        y, J = pa.jacobian(_with_z(dtr.x, zof(s), inv_tr))
-        n = J.shape[1] * J.shape[2]
-        J = J.reshape(N_JOINTS, n, theta.shape[1])
-        g = np.einsum("inp,in->ip", J, (y - dtr.t).reshape(N_JOINTS, n))
+        gs = gn_system(pa, _with_z(dtr.x, zof(s), inv_tr), dtr.t)
 
         def loss_of(th: np.ndarray, pa: NetParams = pa, s: np.ndarray = s) -> np.ndarray:
             return loss(pa.with_flat(th), s)
 
-        JtJ = J.transpose(0, 2, 1) @ J
-        theta, mu, cur, improved = _lm_iteration(theta, mu, cur, JtJ, g, loss_of)
+        theta, mu, cur, improved = _lm_iteration(theta, mu, cur, gs.JtJ, gs.g, loss_of)
         pa = pa.with_flat(theta)
         s = fit_shared_context(pa, dtr.x, dtr.t, inv_tr, s, eye_k, steps=1)
         cur = loss(pa, s)
