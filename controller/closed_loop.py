@@ -83,6 +83,23 @@ class ClosedLoopController:
         return time.perf_counter() - t0
 
 
+class _LateSync:
+    """The ``oracle_late`` controller's sync: the plant's state at each control step, with
+    the plant parameters of the step before. A change of the plant (a scenario event) reaches
+    its model one control period after it reaches the plant, as it reaches a learner at the
+    earliest (the first transition with the change is measured one period later): the
+    lowest error any controller that learns from measurements can have."""
+
+    def __init__(self, oracle: Any, plant: Any) -> None:
+        self.oracle, self.plant = oracle, plant
+        self.known: dict[str, float] = plant.get_params()
+
+    def __call__(self) -> None:
+        now = self.plant.get_params()
+        self.oracle.sync(self.plant, self.known if now != self.known else None)
+        self.known = now
+
+
 def check_task(wf: Workflow, q0: np.ndarray) -> None:
     """Refuse, before any run, a task that cannot be done: the geometric checks of
     :func:`nmpc.controller.geometry.check_task` (reach, path through an obstacle, start
@@ -173,7 +190,7 @@ def make_controller(
         from nmpc.controller.qpik import QpIkController
 
         return ClosedLoopController(QpIkController(wf, setup.path, q_posture=setup.q0)), None
-    if kind.name == "oracle":
+    if kind.name in ("oracle", "oracle_late"):
         from nmpc.controller.predictors import OraclePredictor
 
         oracle = OraclePredictor(
@@ -184,7 +201,10 @@ def make_controller(
             V_max=wf.controller.V_max,
         )
         nmpc = NMPC(cfg, setup.path, setup.obstacles, oracle, wf.Ts, arm=setup.arm)
-        ctrl = ClosedLoopController(nmpc, plant_sync=lambda: oracle.sync(plant))
+        sync = (
+            _LateSync(oracle, plant) if kind.name == "oracle_late" else lambda: oracle.sync(plant)
+        )
+        ctrl = ClosedLoopController(nmpc, plant_sync=sync)
         return _with_posture_plan(ctrl, wf, setup.q0, duration_s), None
     model, model_dir = setup.model, setup.model_dir
     if model is None or model_dir is None:

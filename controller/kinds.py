@@ -9,6 +9,7 @@ kind      needs model  learns  knows plant  what it is
 neuro     yes          yes     no           the paper's method: NMPC on the MLPs, online learning
 frozen    yes          no      no           the same NMPC on the pretrained MLPs, no learning
 oracle    no           no      yes          the same NMPC on the true plant (FMU rollouts)
+oracle_late no         no      yes          the oracle, told of a parameter change one period late
 jacobian  no           no      motors+kin.  classical pseudo-inverse with null-space avoidance
 qpik      no           no      motors+kin.  QP differential IK with velocity-damper collision constraints
 dompc     yes          no      no           the frozen NMPC's problem in do-mpc, solved by IPOPT
@@ -78,6 +79,14 @@ KINDS: dict[str, ControllerKind] = {
         ControllerKind("neuro", True, True, False, True, "NMPC on the MLPs with online learning"),
         ControllerKind("frozen", True, False, False, True, "NMPC on the pretrained MLPs"),
         ControllerKind("oracle", False, False, True, True, "NMPC on the true plant (FMU)"),
+        ControllerKind(
+            "oracle_late",
+            False,
+            False,
+            True,
+            True,
+            "the oracle, told of a plant change one control period late",
+        ),
         ControllerKind(
             "jacobian", False, False, True, False, "pseudo-inverse with null-space avoidance"
         ),

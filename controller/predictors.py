@@ -136,14 +136,19 @@ class OraclePredictor:
         self._state: Any = None
         self.rollouts = 0  # plant steps taken [-], for benchmarks
 
-    def sync(self, source: Any) -> None:
-        """Take the current state of ``source`` (a ``Plant`` or serialized state bytes)."""
+    def sync(self, source: Any, params: dict[str, float] | None = None) -> None:
+        """Take the current state of ``source`` (a ``Plant`` or serialized state bytes);
+        with ``params``, those parameter values instead of the source's."""
         data = (
             source
             if isinstance(source, (bytes, bytearray))
             else source.serialize_state(source.get_state())
         )
         self._state = self.plant.deserialize_state(bytes(data))
+        if params:
+            self.plant.set_state(self._state)
+            self.plant.set_params(params)
+            self._state = self.plant.get_state()
 
     def _start(self, q0: np.ndarray, dq0: np.ndarray) -> Any:
         if self._state is None:

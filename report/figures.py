@@ -56,6 +56,7 @@ _CONTROLLER_COLORS = {
     "neuro": "#1f77b4",
     "frozen": "#ff7f0e",
     "oracle": "#2ca02c",
+    "oracle_late": "#17becf",
     "jacobian": "#9467bd",
     "qpik": "#8c564b",
     "dompc": "#e377c2",

@@ -43,6 +43,7 @@ CONTROLLER_TEXT = {
     "neuro": "the paper's method: NMPC on the pretrained per-joint MLPs, trained online during the run",
     "frozen": "the same NMPC on the pretrained MLPs without online learning",
     "oracle": "the same NMPC predicting with the true plant (FMU rollouts): what the formulation itself reaches",
+    "oracle_late": "the oracle, told of a plant change one control period after it happens: the best a controller that learns the change from measurements can do",
     "jacobian": "classical pseudo-inverse tracking with null-space obstacle avoidance (knows the motor constants; not an NMPC)",
     "qpik": "QP differential inverse kinematics with hard velocity-damper collision constraints (knows the motor constants; not an NMPC)",
     "dompc": "the frozen NMPC's problem (same nets, cost, constraints and horizons) formulated in do-mpc and solved by its IPOPT; no online learning",

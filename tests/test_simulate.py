@@ -202,3 +202,24 @@ def test_start_posture_in_collision_is_refused(tmp_path):
     bad = parse_workflow(data)
     with pytest.raises(NmpcError, match="start posture .* collides"):
         check_task(bad, q0)
+
+
+def test_the_late_oracle_learns_a_change_one_period_after_the_plant(wf, tmp_path):
+    """``oracle_late``: up to the change (t = 1 s) it is the oracle; at the change it acts as
+    the oracle on the unchanged plant (same state, old parameters), so it differs from the
+    oracle, which knows the payload at once; its prediction made then misses the payload's
+    fall, and from the next period on it predicts the real plant again."""
+    late = read_run(simulate(wf, None, "payload", "oracle_late", tmp_path / "l.mcap"))
+    oracle = read_run(simulate(wf, None, "payload", "oracle", tmp_path / "o.mcap"))
+    blind = read_run(simulate(wf, None, "nominal", "oracle", tmp_path / "n.mcap"))
+    t = late.control.t
+    k0 = int(np.flatnonzero(t >= 1.0)[0])
+    np.testing.assert_array_equal(late.control.V[:k0], oracle.control.V[:k0])
+    np.testing.assert_allclose(late.control.V[k0], blind.control.V[k0], rtol=0, atol=1e-9)
+    assert np.abs(late.control.V[k0] - oracle.control.V[k0]).max() > 0.5  # V
+    me = late.model_error
+    err = np.degrees(np.abs(me.predicted_q - me.measured_q).max(axis=1))
+    at = {round(float(x), 6): e for x, e in zip(me.t, err, strict=True)}
+    assert at[1.5] > 1.0  # deg: the prediction made at the change, with the old plant
+    assert max(at[2.0], at[2.5]) < 1e-3  # deg: the real plant again
+    assert at[1.0] < 1e-3
