@@ -14,15 +14,13 @@ first row (one BLAS thread for every row).
 ``--gram`` times one Gauss-Newton system of the workflow's nets on the dataset's training
 rows (at the initial weights; a context model with its training episodes' contexts):
 :func:`nmpc.controller.gauss_newton.gn_system` against the formed Jacobian and its
-products (the same sums), interleaved, one BLAS thread, and the structured one with a
-thread per net (up to the CPU count); prints the median of each, the ratios and the largest
-relative difference.
+products (the same sums), interleaved, one BLAS thread; prints the median of each, their
+ratio and the largest relative difference.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import tempfile
 import time
 from pathlib import Path
@@ -88,10 +86,8 @@ def _gram(wf: Workflow, ds: Path, repeats: int = 7) -> None:
         p = _augmented_init(p, k, rng)
         x = _with_z(d.x, rng.normal(0.0, 0.1, (4, eps.size, k)), inv)
         args = {"episode": inv, "n_episodes": eps.size, "n_in": d.x.shape[2]}
-    nt = min(4, os.cpu_count() or 1)
     ways = {
-        "structured (gn_system)": lambda: gn_system(p, x, d.t, **args, threads=1),
-        f"structured, {nt} threads": lambda: gn_system(p, x, d.t, **args, threads=nt),
+        "structured (gn_system)": lambda: gn_system(p, x, d.t, **args),
         "formed Jacobian": lambda: _explicit(
             p, x, d.t, args.get("episode"), args.get("n_episodes", 0), args.get("n_in")
         ),
@@ -104,7 +100,7 @@ def _gram(wf: Workflow, ds: Path, repeats: int = 7) -> None:
                 t0 = time.perf_counter()
                 got[name] = f()
                 times[name].append(time.perf_counter() - t0)
-    a, _, b = got.values()
+    a, b = got.values()
     diff = max(
         float(np.abs(getattr(a, f) - getattr(b, f)).max() / np.abs(getattr(b, f)).max())
         for f in ("JtJ", "g", "Jtz", "Jzz", "gz")
@@ -120,7 +116,6 @@ def _gram(wf: Workflow, ds: Path, repeats: int = 7) -> None:
         print(f"  {name:24s} {v * 1e3:9.1f} ms (median of {repeats})")
     print(
         f"  ratio structured / formed: {med['structured (gn_system)'] / med['formed Jacobian']:.2f}"
-        f", with {nt} threads {med[f'structured, {nt} threads'] / med['formed Jacobian']:.2f}"
         f"; largest relative difference {diff:.1e}"
     )
 

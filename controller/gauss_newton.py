@@ -32,12 +32,9 @@ tables give the cross terms with the contexts, summed per episode through a one-
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
-from threadpoolctl import threadpool_info, threadpool_limits
 
 from nmpc.controller.fastpred import NetParams
 
@@ -105,7 +102,6 @@ def gn_system(
     episode: np.ndarray | None = None,
     n_episodes: int = 0,
     n_in: int | None = None,
-    threads: int | None = None,
 ) -> GNSystem:
     """The Gauss-Newton system of the nets ``p`` on normalised inputs ``x`` (4, N, n) and
     targets ``t`` (4, N, O), residuals ``e = y - t``.
@@ -113,68 +109,12 @@ def gn_system(
     ``episode`` (N,) (values in ``[0, n_episodes)``) and ``n_in``: also the context blocks,
     for contexts that are the inputs ``x[..., n_in:]``, one per episode. Rows grouped by
     episode are summed run by run (fastest); any order gives the same sums.
-
-    ``threads``: nets computed side by side (None: as many threads as BLAS may use, at
-    most one per net), each with single-threaded BLAS; the result does not depend on it.
     """
     ctx = episode is not None
     if ctx and n_in is None:
         raise ValueError("n_in is needed with episode")
     if len(p.weights) != 2:
         return _explicit(p, x, t, episode, n_episodes, n_in)
-    nt = _n_threads(x.shape[0]) if threads is None else max(1, min(threads, x.shape[0]))
-    # the nets are independent: a group of nets per thread (numpy and BLAS release the GIL),
-    # BLAS single-threaded in every case, so that each net's sums are the same operations
-    # whatever the number of threads or cores
-    if nt == 1:
-        with threadpool_limits(limits=1, user_api="blas"):
-            return _structured(p, x, t, episode, n_episodes, n_in)
-    cuts = np.linspace(0, x.shape[0], nt + 1).round().astype(int)
-    groups = [(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
-    with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(nt) as pool:
-        parts = list(
-            pool.map(
-                lambda ab: _structured(
-                    _nets(p, *ab), x[ab[0] : ab[1]], t[ab[0] : ab[1]], episode, n_episodes, n_in
-                ),
-                groups,
-            )
-        )
-
-    def cat(name: str) -> Any:
-        got = [getattr(q, name) for q in parts]
-        return None if got[0] is None else np.concatenate(got, axis=0)
-
-    return GNSystem(cat("JtJ"), cat("g"), cat("y"), cat("Jtz"), cat("Jzz"), cat("gz"))
-
-
-def _n_threads(nj: int) -> int:
-    """Threads for :func:`gn_system`: as many as BLAS may use now (``threadpoolctl``: the
-    environment's and any caller's limit), at most one per net."""
-    blas = [i["num_threads"] for i in threadpool_info() if i.get("user_api") == "blas"]
-    return max(1, min(nj, min(blas) if blas else 1))
-
-
-def _nets(p: NetParams, a: int, b: int) -> NetParams:
-    """The nets ``a:b`` of ``p`` (the arrays the forward pass reads)."""
-    return replace(
-        p,
-        weights=tuple(w[a:b] for w in p.weights),
-        biases=tuple(v[a:b] for v in p.biases),
-        linear=None if p.linear is None else p.linear[a:b],
-    )
-
-
-def _structured(
-    p: NetParams,
-    x: np.ndarray,
-    t: np.ndarray,
-    episode: np.ndarray | None,
-    n_episodes: int,
-    n_in: int | None,
-) -> GNSystem:
-    """:func:`gn_system` of one-hidden-layer nets in one thread."""
-    ctx = episode is not None
     W1, W2 = p.weights
     nj, N, n = x.shape
     H, O = W1.shape[1], W2.shape[1]

@@ -91,23 +91,3 @@ def test_rows_in_episode_runs_give_the_sums_of_any_order(rng: np.random.Generato
         np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="n_in"):
         gn.gn_system(p, x, t, ep, 5)
-
-
-@pytest.mark.parametrize("threads", [2, 3, 4])
-def test_threads_give_the_same_system_bit_for_bit(threads: int, rng: np.random.Generator) -> None:
-    """The nets side by side in threads: the same numbers as one thread, to the bit (each
-    net's sums are the same operations), with and without the context blocks."""
-    m = _random_model(CONFIGS[6], 9)
-    p = m.params()
-    N = 500
-    q, dq, V = rng.normal(size=(N, 4)), rng.normal(size=(N, 4)), rng.uniform(-24, 24, (N, 4))
-    x, t = p.inputs(q, dq, V), rng.normal(size=(4, N, p.n_out))
-    ep = np.sort(rng.integers(0, 6, N))
-    for args in ((), (ep, 6, x.shape[2] - 1)):
-        a = gn.gn_system(p, x, t, *args, threads=1)
-        b = gn.gn_system(p, x, t, *args, threads=threads)
-        for f in ("JtJ", "g", "y", "Jtz", "Jzz", "gz"):
-            va, vb = getattr(a, f), getattr(b, f)
-            assert (va is None) == (vb is None)
-            if va is not None:
-                np.testing.assert_array_equal(va, vb)
