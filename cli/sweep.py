@@ -21,13 +21,24 @@ def _summary(df, title: str):
     cols = [k for k in groups[0] if k not in _METRIC_KEYS] if groups else []
     for c in cols:
         table.add_column(c)
-    for label, _k in _METRIC_LABELS:
+    # the ratio columns only where the sweep has their reference
+    shown = [
+        (lb, k)
+        for lb, k in _METRIC_LABELS
+        if not k.startswith("vs_") or any(g.get(k) is not None for g in groups)
+    ]
+    for label, _k in shown:
         table.add_column(label, justify="right")
     for g in groups[:30]:
         cells = [str(g[c]) for c in cols]
-        for _label, k in _METRIC_LABELS:
+        for _label, k in shown:
             v = g[k]
-            cells.append("n/a" if v is None else (f"{v * 1e3:.1f}" if k.endswith("_m") else str(v)))
+            if v is None:
+                cells.append("n/a")
+            elif k.startswith("vs_"):
+                cells.append(f"{v:.2f}")
+            else:
+                cells.append(f"{v * 1e3:.1f}" if k.endswith("_m") else str(v))
         table.add_row(*cells)
     return table
 
@@ -41,6 +52,8 @@ _METRIC_LABELS = [
     ("min clear [mm]", "min_clearance_m"),
     ("collisions", "collisions"),
     ("violations", "violations"),
+    ("× oracle", "vs_oracle"),
+    ("× oracle_late", "vs_oracle_late"),
 ]
 _METRIC_KEYS = {k for _l, k in _METRIC_LABELS}
 

@@ -302,3 +302,45 @@ def test_pool_workers_exit_when_the_driver_is_killed(tmp_path) -> None:
         except (ProcessLookupError, FileNotFoundError):
             alive = False
     assert not alive, "the worker outlived its driver"
+
+
+def test_summary_ratios_pair_each_job_with_its_reference_on_the_same_axes() -> None:
+    """``vs_oracle`` / ``vs_oracle_late``: each job's RMS over that of the reference job with
+    the same other axes, median per group; none where the reference did not run or failed."""
+    import pandas as pd
+
+    from nmpc.workflows.sweep import summarize
+
+    rows = []
+    rms = {
+        ("a", "oracle"): 2.0,
+        ("a", "oracle_late"): 3.0,
+        ("a", "neuro"): 6.0,
+        ("b", "oracle"): 4.0,
+        ("b", "neuro"): 5.0,
+        ("c", "neuro"): 1.0,  # no reference ran
+        ("d", "oracle"): 1.0,  # the reference failed
+        ("d", "neuro"): 2.0,
+    }
+    for (scen, ctrl), v in rms.items():
+        rows.append(
+            {
+                "axis.scenario": scen,
+                "axis.controller": ctrl,
+                "status": "error" if (scen, ctrl) == ("d", "oracle") else "ok",
+                "rms_tracking_error_m": v,
+                "max_tracking_error_m": v,
+                "min_clearance_m": 0.04,
+                "collision_count": 0,
+                "violation_count": 0,
+            }
+        )
+    got = {(g["scenario"], g["controller"]): g for g in summarize(pd.DataFrame(rows))}
+    assert got[("a", "neuro")]["vs_oracle"] == pytest.approx(3.0)
+    assert got[("a", "neuro")]["vs_oracle_late"] == pytest.approx(2.0)
+    assert got[("a", "oracle_late")]["vs_oracle"] == pytest.approx(1.5)
+    assert got[("a", "oracle")]["vs_oracle"] is None  # not against itself
+    assert got[("b", "neuro")]["vs_oracle"] == pytest.approx(1.25)
+    assert got[("b", "neuro")]["vs_oracle_late"] is None
+    assert got[("c", "neuro")]["vs_oracle"] is None
+    assert got[("d", "neuro")]["vs_oracle"] is None

@@ -931,10 +931,35 @@ def run_sweep(
     return res
 
 
+#: reference controllers of :func:`summarize`'s ratios: key -> controller kind
+RATIO_REFERENCES = {"vs_oracle": "oracle", "vs_oracle_late": "oracle_late"}
+
+
+def _ratios_to(df: Any, reference: str) -> Any:
+    """Per row, its RMS tracking error over that of the ``reference`` controller's job with
+    the same value on every other axis (NaN where there is none, or where the row is the
+    reference itself)."""
+    import pandas as pd
+
+    if "axis.controller" not in df.columns:
+        return pd.Series(math.nan, index=df.index)
+    others = [c for c in df.columns if c.startswith("axis.") and c != "axis.controller"]
+    key = df[others].astype(str).agg("|".join, axis=1) if others else pd.Series("", df.index)
+    ok = (df["status"] == "ok") & (df["axis.controller"] == reference)
+    ref = df.loc[ok, "rms_tracking_error_m"].groupby(key[ok]).first()
+    ratio = df["rms_tracking_error_m"] / key.map(ref).astype(float)
+    return ratio.where((df["axis.controller"] != reference) & (df["status"] == "ok"))
+
+
 def summarize(df: Any) -> list[dict[str, Any]]:
     """Rows grouped by every axis column with more than one value: count, failures and the
-    main metrics (median/max RMS error, max error, min clearance, collisions, violations)."""
+    main metrics (median/max RMS error, max error, min clearance, collisions, violations).
+    Where the sweep ran the ``oracle`` (or ``oracle_late``, the floor of a learner) beside
+    other controllers, ``vs_oracle`` (``vs_oracle_late``): the median over the group's jobs
+    of each job's RMS over that of the reference's job with the same other axes (None where
+    there is none)."""
     axes = [c for c in df.columns if c.startswith("axis.") and df[c].nunique(dropna=False) > 1]
+    ratios = {k: _ratios_to(df, ref) for k, ref in RATIO_REFERENCES.items()}
     groups = df.groupby(axes, dropna=False) if axes else [((), df)]
     out = []
     for key, g in groups:
@@ -951,6 +976,7 @@ def summarize(df: Any) -> list[dict[str, Any]]:
                 "min_clearance_m": _num(ok["min_clearance_m"].min()),
                 "collisions": int(ok["collision_count"].fillna(0).sum()),
                 "violations": int(ok["violation_count"].fillna(0).sum()),
+                **{k: _num(r.loc[g.index].median()) for k, r in ratios.items()},
             }
         )
     return out
