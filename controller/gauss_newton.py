@@ -69,13 +69,14 @@ def _flat_order(H: int, n: int, O: int) -> np.ndarray:
     return np.concatenate([first, second])
 
 
-def _pairs(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Upper-triangle index pairs of an n x n matrix and the (n, n) map to their number."""
+def _pairs(n: int) -> tuple[int, np.ndarray]:
+    """Number of the upper-triangle index pairs (i <= j, row by row) of an n x n matrix and
+    the symmetric (n, n) map to each pair's number."""
     i, j = np.triu_indices(n)
     where = np.empty((n, n), dtype=np.intp)
     where[i, j] = np.arange(i.size)
     where[j, i] = np.arange(i.size)
-    return i, j, where
+    return i.size, where
 
 
 def _pair_table(a: np.ndarray, out: np.ndarray) -> None:
@@ -119,9 +120,9 @@ def gn_system(
     nj, N, n = x.shape
     H, O = W1.shape[1], W2.shape[1]
     m = n + 1
-    ih, jh, wh = _pairs(H)
-    ix, jx, wx = _pairs(m)
-    T = np.zeros((nj, ih.size, ix.size))
+    nh, wh = _pairs(H)
+    nx, wx = _pairs(m)
+    T = np.zeros((nj, nh, nx))
     K = np.zeros((nj, H * m, H + 1))
     Hh = np.zeros((nj, H + 1, H + 1))
     g1 = np.zeros((nj, H, m))
@@ -143,8 +144,8 @@ def gn_system(
     htT = np.empty((nj, H + 1, C0))
     htT[:, H] = 1.0
     sT = np.empty((nj, H, C0))
-    S2 = np.empty((nj, ih.size, C0))
-    X2 = np.empty((nj, ix.size, C0))
+    S2 = np.empty((nj, nh, C0))
+    X2 = np.empty((nj, nx, C0))
     Z = np.empty((nj, H, m, C0))
     for lo in range(0, N, C0):
         xc = x[:, lo : lo + C0]
@@ -180,9 +181,9 @@ def gn_system(
                 jf = jr.reshape(nj, k, O * (b - a))
                 Jzz[:, ep] += jf @ jf.transpose(0, 2, 1)
                 gz[:, ep] += (jr * eT[:, None, :, a:b]).sum(axis=(2, 3))
-    C = W2.transpose(0, 2, 1) @ W2  # (4, H, H)
+    C = W2T @ W2  # (4, H, H)
     G11 = C[:, :, None, :, None] * T[:, wh[:, None, :, None], wx[None, :, None, :]]
-    G12 = W2.transpose(0, 2, 1)[:, :, None, :, None] * K.reshape(nj, H, m, 1, H + 1)
+    G12 = W2T[:, :, None, :, None] * K.reshape(nj, H, m, 1, H + 1)
     nA, nB = H * m, O * (H + 1)
     G = np.empty((nj, nA + nB, nA + nB))
     G[:, :nA, :nA] = G11.reshape(nj, nA, nA)
