@@ -158,22 +158,17 @@ class NmpcCost:
                 val[1][6:10] = self._q_lim[0]
                 val[1][10:14] = self._q_lim[1]
 
-    def fused(self, predictor: Predictor, Nc: int):
-        """A compiled ``evaluate(q0, dq0, ref, u, jac) -> (CostEval, q, dq)`` for ``predictor``,
-        or None (not a one-hidden-layer :class:`~nmpc.controller.fastpred.FastPredictor`, or
-        numba unavailable).
-
-        It equals ``predictor.rollout(_jac)`` on the inputs ``V(k+j) = u[min(j, Nc-1)]``
-        followed by :meth:`evaluate` with the Jacobians mapped to ``u`` (4 Nc,), to rounding.
-        The predictor's current weights are read at every call. ``q0``, ``dq0`` (4,) [rad,
-        rad/s], ``ref`` (Np, 3) [m]; the returned arrays are new at every call.
-        """
+    def kernel_setup(self, predictor: Predictor):
+        """``(kernels, cst, geo)`` of the compiled evaluation for ``predictor`` (the module
+        :mod:`nmpc.controller._kernels` and the packed constants it reads; see there), or
+        None (not a one-hidden-layer :class:`~nmpc.controller.fastpred.FastPredictor`, or
+        numba unavailable). The constants are this cost's own arrays: the safety tube's
+        margins reach them in place."""
         if not isinstance(predictor, fastpred.FastPredictor) or predictor.kernel_params is None:
             return None
         k = fastpred._kernels()
         if k is None:
             return None
-        Nc = int(Nc)
         Ts = float(predictor.Ts)
         consts = self._fused_ws.get(("consts", Ts))
         if consts is None:
@@ -201,7 +196,24 @@ class NmpcCost:
                 cst,
                 np.ascontiguousarray(geo, dtype=np.float64),
             )
-        cst, geo = consts
+        return (k, *consts)
+
+    def fused(self, predictor: Predictor, Nc: int):
+        """A compiled ``evaluate(q0, dq0, ref, u, jac) -> (CostEval, q, dq)`` for ``predictor``,
+        or None (not a one-hidden-layer :class:`~nmpc.controller.fastpred.FastPredictor`, or
+        numba unavailable).
+
+        It equals ``predictor.rollout(_jac)`` on the inputs ``V(k+j) = u[min(j, Nc-1)]``
+        followed by :meth:`evaluate` with the Jacobians mapped to ``u`` (4 Nc,), to rounding.
+        The predictor's current weights are read at every call. ``q0``, ``dq0`` (4,) [rad,
+        rad/s], ``ref`` (Np, 3) [m]; the returned arrays are new at every call.
+        """
+        setup = self.kernel_setup(predictor)
+        if setup is None:
+            return None
+        k, cst, geo = setup
+        assert isinstance(predictor, fastpred.FastPredictor)  # kernel_setup checked it
+        Nc = int(Nc)
         M = len(self.obstacles)
         cache = self._fused_ws
         ng_of = self.n_constraints

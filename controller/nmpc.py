@@ -32,7 +32,13 @@ from nmpc.controller.geometry import Arm, Spheres, link_points
 from nmpc.controller.kinds import ControlStep
 from nmpc.controller.path import Reference
 from nmpc.controller.predictors import Predictor
-from nmpc.controller.solver import SolveResult, solve_rti, solve_slsqp, solve_sqp
+from nmpc.controller.solver import (
+    SolveResult,
+    compiled_sqp,
+    solve_rti,
+    solve_slsqp,
+    solve_sqp,
+)
 
 if TYPE_CHECKING:
     from nmpc.workflows.schema import ControllerConfig, Obstacle
@@ -119,6 +125,8 @@ class NMPC:
         self._hold = np.minimum(np.arange(self.Np), self.Nc - 1)
         self.predictor = predictor
         self.use_kernels = True
+        self._csqp: tuple[Predictor, Callable | None] | None = None
+        self._solved: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.posture: Callable[[np.ndarray], np.ndarray] | None = None
         """The planned posture ``q_plan(t)`` (..., 4) [rad] of the cost's posture term, or None."""
         self._warm_kernels()
@@ -128,7 +136,11 @@ class NMPC:
         """Load (or, the first time, compile) the compiled path now, not in the first step."""
         fused = self.cost.fused(self._predictor, self.Nc)
         if fused is not None:
-            fused(np.zeros(4), np.zeros(4), np.zeros((self.Np, 3)), np.zeros(4 * self.Nc), True)
+            z4, ref, u = np.zeros(4), np.zeros((self.Np, 3)), np.zeros(4 * self.Nc)
+            fused(z4, z4, ref, u, True)
+            solve = self._compiled_solver() if self.cfg.solver in ("sqp", "rti") else None
+            if solve is not None:
+                solve(z4, z4, ref, u, self.lb, self.ub, max_iter=1)
 
     @property
     def predictor(self) -> Predictor:
@@ -235,6 +247,25 @@ class NMPC:
         references ``ref`` (Np, 3) and the planned postures ``q_ref`` (Np, 4) or None; ``u0``
         is the shifted warm start. This project's SQP, one real-time iteration of it, or SLSQP;
         a subclass may solve the same problem another way (:mod:`nmpc.controller.dompc`)."""
+        if self.cfg.solver in ("sqp", "rti") and self.use_kernels:
+            solve = self._compiled_solver()
+            if solve is not None:  # the same SQP compiled in one call (same results to rounding)
+                rti = self.cfg.solver == "rti"
+                res, qp, dqp = solve(
+                    q,
+                    dq,
+                    ref,
+                    u0,
+                    self.lb,
+                    self.ub,
+                    q_ref,
+                    max_iter=int(self.cfg.max_iter),
+                    tol=float(self.cfg.tol),
+                    rti=rti,
+                    hess_floor=float(self.cfg.rti_hessian_floor) if rti else 1e-8,
+                )
+                self._solved = (res.u, qp, dqp)
+                return res
         if self.cfg.solver == "rti":
             return solve_rti(
                 evaluate,
@@ -248,6 +279,15 @@ class NMPC:
         return solver(
             evaluate, u0, self.lb, self.ub, max_iter=int(self.cfg.max_iter), tol=float(self.cfg.tol)
         )
+
+    def _compiled_solver(self):
+        """:func:`~nmpc.controller.solver.compiled_sqp` for the current predictor (kept while
+        the predictor object is the same), or None."""
+        pred = self._predictor
+        cached = self._csqp
+        if cached is None or cached[0] is not pred:
+            cached = self._csqp = (pred, compiled_sqp(self.cost, pred, self.Nc))
+        return cached[1]
 
     # -- the step --------------------------------------------------------------
     def step(self, t: float, q: np.ndarray, dq: np.ndarray) -> StepResult:
@@ -336,7 +376,10 @@ class NMPC:
             )
         assert res is not None
         u = res.u
-        if last.get("u") is None or not np.array_equal(last["u"], u):
+        solved, self._solved = self._solved, None
+        if solved is not None and np.array_equal(solved[0], u):  # the compiled solver's
+            last["u"], last["q"], last["dq"] = solved
+        elif last.get("u") is None or not np.array_equal(last["u"], u):
             evaluate(u, False)
         qp, dqp = last["q"], last["dq"]
         self._u_prev = u.copy()

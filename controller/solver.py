@@ -45,9 +45,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize
 
-from nmpc.controller.cost import CostEval
+from nmpc.controller import fastpred
+from nmpc.controller.cost import CostEval, NmpcCost
+from nmpc.controller.predictors import Predictor
 
-__all__ = ["SolveResult", "solve_qp", "solve_rti", "solve_sqp", "solve_slsqp"]
+__all__ = ["SolveResult", "compiled_sqp", "solve_qp", "solve_rti", "solve_sqp", "solve_slsqp"]
 
 Evaluate = Callable[[np.ndarray, bool], CostEval]
 
@@ -494,3 +496,127 @@ def solve_slsqp(
         bool(res.success),
         float(np.max(-ev.g, initial=0.0)),
     )
+
+
+# -- compiled ----------------------------------------------------------------------
+_STATUS = ("converged", "max_iter", "line_search", "qp_failed", "non_finite")
+
+
+def compiled_sqp(cost: NmpcCost, predictor: Predictor, Nc: int):
+    """:func:`solve_sqp` (and, with ``rti = True``, :func:`solve_rti`) compiled in one call
+    around the fused evaluation of ``cost`` for ``predictor``
+    (:mod:`nmpc.controller._solver_kernels`), or None where the fused evaluation is not
+    available (:meth:`NmpcCost.kernel_setup <nmpc.controller.cost.NmpcCost.kernel_setup>`).
+
+    Returns ``solve(q0, dq0, ref, u0, lb, ub, q_ref=None, *, max_iter=50, tol=1e-8,
+    elastic_weight=1e3, kkt_tol=None, rti=False, hess_floor=1e-8) -> (SolveResult, q, dq)``:
+    the same problem as ``solve_sqp(evaluate, u0, lb, ub, ...)`` on the fused evaluation of
+    the measurement ``q0``, ``dq0`` and references ``ref`` (Np, 3) (``q_ref`` (Np, 4): the
+    planned postures), with the predicted ``q``, ``dq`` (Np, 4) at the returned ``u``. The
+    predictor's current weights and the cost's current margins are read at every call."""
+    setup = cost.kernel_setup(predictor)
+    if setup is None or fastpred._kernels() is None:
+        return None
+    from nmpc.controller import _solver_kernels as sk
+
+    k, cst, geo = setup
+    assert isinstance(predictor, fastpred.FastPredictor)  # kernel_setup checked it
+    Nc = int(Nc)
+    nu = 4 * Nc
+    M = len(cost.obstacles)
+    bufs: dict[tuple[int, int, int], tuple] = {}
+    contig = np.ascontiguousarray
+
+    def solve(
+        q0: np.ndarray,
+        dq0: np.ndarray,
+        ref: np.ndarray,
+        u0: np.ndarray,
+        lb: np.ndarray,
+        ub: np.ndarray,
+        q_ref: np.ndarray | None = None,
+        *,
+        max_iter: int = 50,
+        tol: float = 1e-8,
+        elastic_weight: float = 1e3,
+        kkt_tol: float | None = None,
+        rti: bool = False,
+        hess_floor: float = 1e-8,
+    ) -> tuple[SolveResult, np.ndarray, np.ndarray]:
+        if q_ref is not None and cst[11] > 0.0:  # the kernel reads the plan from ref[:, 3:7]
+            ref = np.concatenate([ref, q_ref], axis=1)
+        kp = predictor.kernel_params
+        assert kp is not None  # set_params keeps the kernels' shape
+        waT, wa, wo, bo, A, B, mode, _, wl = kp
+        Np = ref.shape[0]
+        key = (Np, wa.shape[0], wo.shape[0])
+        buf = bufs.get(key)
+        if buf is None:
+            ng = cost.n_constraints(Np)
+            buf = bufs[key] = (
+                np.empty((3, Np, 4)),
+                np.empty((3, Np, 4)),
+                np.empty((3, ng)),
+                np.empty((3, Np)),
+                np.empty((3, Np)),
+                np.empty((3, nu)),
+                np.empty((3, nu, nu)),
+                np.empty((3, ng, nu)),
+                np.empty(3),
+                np.zeros(3, dtype=np.bool_),
+                np.empty(k.work_size(Np, Nc, M, wa.shape[0], wo.shape[0])),
+                np.empty(nu),
+            )
+        Qb, DQb, Gb, DPb, DOb, GRb, Hb, Jb, fb, hj, work, u_out = buf
+        P = (
+            contig(q0, dtype=np.float64),
+            contig(dq0, dtype=np.float64),
+            contig(ref, dtype=np.float64),
+            waT,
+            wa,
+            wo,
+            bo,
+            wl,
+            A,
+            B,
+            mode,
+            Nc,
+            cst,
+            geo,
+            work,
+        )
+        i, st, it, conv = sk.sqp(
+            P,
+            contig(u0, dtype=np.float64),
+            contig(lb, dtype=np.float64),
+            contig(ub, dtype=np.float64),
+            1 if rti else int(max_iter),
+            float(tol),
+            float(elastic_weight),
+            -1.0 if kkt_tol is None else float(kkt_tol),
+            not rti,
+            float(hess_floor),
+            Qb,
+            DQb,
+            Gb,
+            DPb,
+            DOb,
+            GRb,
+            Hb,
+            Jb,
+            fb,
+            hj,
+            u_out,
+        )
+        g = Gb[i].copy()
+        ev = CostEval(f=float(fb[i]), g=g, D_P=DPb[i].copy(), D_O=DOb[i].copy())
+        if hj[i]:
+            ev.grad, ev.hess, ev.jac_g = GRb[i].copy(), Hb[i].copy(), Jb[i].copy()
+        status = _STATUS[st]
+        if rti and status == "max_iter":
+            status = "rti"
+        viol = np.inf if status == "non_finite" else _viol_max(g)
+        res = SolveResult(u_out.copy(), ev.f, ev, status, int(it), bool(conv), viol)
+        return res, Qb[i].copy(), DQb[i].copy()
+
+    return solve
