@@ -346,7 +346,9 @@ def run(
             ref = path.reference(t + wf.Ts * np.arange(1, Np + 1))
             evaluate = ours.evaluator(q0, dq0, ref)
             u0 = ns.warm_start(u_prev, Nc, lb, ub)
-            res, times = ns.solve_ours(ours, evaluate, u0, lb, ub, repeat, max_iter, tol, k_tol)
+            res, times = ns.solve_ours(
+                ours, (q0, dq0, ref), u0, lb, ub, repeat, max_iter, tol, k_tol
+            )
             u_prev = res.u
             rec["ours"].add(
                 evaluate(res.u, True), res.u, lb, ub, times, res.iterations, res.converged,

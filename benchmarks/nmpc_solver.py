@@ -54,7 +54,7 @@ from nmpc.controller.cost import NmpcCost
 from nmpc.controller.fastpred import FastPredictor, NetParams
 from nmpc.controller.geometry import Arm, Spheres, end_effector_jac, inverse_kinematics
 from nmpc.controller.path import PolylinePath
-from nmpc.controller.solver import solve_sqp
+from nmpc.controller.solver import compiled_sqp, solve_sqp
 from nmpc.controller.transcription import CostTerms, ca_distances, ca_points, ca_step
 from nmpc.workflows.schema import Workflow, load_workflow
 
@@ -159,6 +159,19 @@ class Ours:
             return self.cost.evaluate(qp, dqp, ref)
 
         return evaluate
+
+    def solve(self, q0, dq0, ref, u0, lb, ub, max_iter: int, tol: float, kkt_tol: float | None):
+        """This project's SQP as the NMPC runs it: compiled in one call
+        (:func:`~nmpc.controller.solver.compiled_sqp`) where the kernels are available,
+        else :func:`~nmpc.controller.solver.solve_sqp` on :meth:`evaluator`."""
+        if not hasattr(self, "_compiled"):
+            self._compiled = compiled_sqp(self.cost, self.pred, self.Nc)
+        if self._compiled is not None:
+            return self._compiled(
+                q0, dq0, ref, u0, lb, ub, max_iter=max_iter, tol=tol, kkt_tol=kkt_tol
+            )[0]
+        evaluate = self.evaluator(q0, dq0, ref)
+        return solve_sqp(evaluate, u0, lb, ub, max_iter=max_iter, tol=tol, kkt_tol=kkt_tol)
 
 
 # -- symbolic transcription (nmpc.controller.transcription; shared with acados) --------
@@ -463,12 +476,13 @@ def warm_start(u_prev: np.ndarray, Nc: int, lb: np.ndarray, ub: np.ndarray) -> n
     return np.clip(np.concatenate([U[1:], U[-1:]]).ravel(), lb, ub)
 
 
-def solve_ours(ours: Ours, evaluate, u0, lb, ub, repeat, max_iter, tol, kkt_tol):
-    """``(result, times)`` of ``repeat`` timed solves of this project's SQP (None: it raised)."""
+def solve_ours(ours: Ours, state, u0, lb, ub, repeat, max_iter, tol, kkt_tol):
+    """``(result, times)`` of ``repeat`` timed solves of this project's SQP at ``state``
+    ``(q0, dq0, ref)``."""
     times, res = [], None
     for _ in range(repeat):
         t0 = time.perf_counter()
-        res = solve_sqp(evaluate, u0, lb, ub, max_iter=max_iter, tol=tol, kkt_tol=kkt_tol)
+        res = ours.solve(*state, u0, lb, ub, max_iter, tol, kkt_tol)
         times.append(time.perf_counter() - t0)
     return res, times
 
@@ -476,8 +490,8 @@ def solve_ours(ours: Ours, evaluate, u0, lb, ub, repeat, max_iter, tol, kkt_tol)
 def warm_up_ours(ours: Ours, wf: Workflow, path: PolylinePath, state, Np, Nc, lb, ub) -> None:
     """One untimed solve (loads the compiled kernels for this shape)."""
     t, q0, dq0 = state
-    evaluate = ours.evaluator(q0, dq0, path.reference(t + wf.Ts * np.arange(1, Np + 1)))
-    solve_sqp(evaluate, np.zeros(4 * Nc), lb, ub, max_iter=5)
+    ref = path.reference(t + wf.Ts * np.arange(1, Np + 1))
+    ours.solve(q0, dq0, ref, np.zeros(4 * Nc), lb, ub, 5, 1e-8, None)
 
 
 # -- the run ------------------------------------------------------------------------
@@ -535,7 +549,9 @@ def run(
             u0 = warm_start(u_prev, Nc, lb, ub)
             pvec = np.concatenate([q0, dq0, ref.ravel()])
             try:
-                res, times = solve_ours(ours, evaluate, u0, lb, ub, repeat, max_iter, tol, k_tol)
+                res, times = solve_ours(
+                    ours, (q0, dq0, ref), u0, lb, ub, repeat, max_iter, tol, k_tol
+                )
             except Exception as err:
                 rec["ours"].errors.append(f"Np={Np} Nc={Nc} t={t:.2f}: {type(err).__name__}: {err}")
                 continue
