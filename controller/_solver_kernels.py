@@ -412,8 +412,9 @@ def sqp(
     """The dedicated SQP from ``u0`` (clipped to ``lb``, ``ub``); ``kkt_tol < 0`` means the
     default stopping test. Buffers: three evaluation slots (``Qb`` (3, Np, 4) …, ``fb``
     (3,) costs, ``hj`` (3,) bool: derivatives present). Writes the solution to ``u_out``;
-    returns ``(slot, status, iterations, converged)``: the slot holds the evaluation at
-    the solution."""
+    returns ``(slot, status, iterations, converged, max_violation)``: the slot holds the
+    evaluation at the solution; ``max_violation`` is the largest ``-g`` there (at least 0;
+    infinite after a non-finite evaluation)."""
     n = u0.size
     u = np.empty(n)
     _clip_step(u0, 0.0, u0, lb, ub, u)
@@ -421,7 +422,7 @@ def sqp(
     ok0 = _eval(u, True, P, cur, Qb, DQb, Gb, DPb, DOb, GRb, Hb, Jb, fb, hj)
     if not (ok0 and _eval_finite_jac(cur, Gb, GRb, Hb, Jb, fb)):
         u_out[:] = u
-        return cur, NON_FINITE, 0, False
+        return cur, NON_FINITE, 0, False, np.inf
     ng = Gb.shape[1]
     m = ng + 2 * n
     A = np.zeros((m, n))
@@ -563,7 +564,7 @@ def sqp(
             _eval(un, True, P, new, Qb, DQb, Gb, DPb, DOb, GRb, Hb, Jb, fb, hj)
         if not _eval_finite_jac(new, Gb, GRb, Hb, Jb, fb):
             u_out[:] = un
-            return new, NON_FINITE, it, False
+            return new, NON_FINITE, it, False, np.inf
         # structured SR1 update of the correction: B s = y on the Lagrangian's gradient
         grad_n, hess_n, J_n = GRb[new], Hb[new], Jb[new]
         for a in range(n):
@@ -591,4 +592,8 @@ def sqp(
         u[:] = un
         cur, new = new, cur
     u_out[:] = u
-    return cur, status, it, converged
+    vmax = 0.0
+    gc = Gb[cur]
+    for r in range(ng):
+        vmax = max(vmax, -gc[r])
+    return cur, status, it, converged, vmax

@@ -434,7 +434,8 @@ class FastPredictor:
         as before (the output-layer rules of the online learner change only the last layer),
         only its bias column is refolded when just the first-layer biases are new (the
         context filter's step), and the output layer's fold is reused when its arrays are the
-        same objects."""
+        same objects (only its bias is refolded when just the output biases are new: the
+        learner's bias rule)."""
         nj = N_JOINTS
         if p.x_mean.shape != (nj, p.n_in) or p.weights[0].shape[2] != p.n_in:
             raise NmpcError(
@@ -484,7 +485,21 @@ class FastPredictor:
             for w, b in zip(p.weights[1:-1], p.biases[1:-1], strict=True)
         ]
         no = p.n_out
-        if not same_out:  # else only the first layer moved (the context filter)
+        only_bias_out = (
+            not same_out
+            and same_w1
+            and prev is not None
+            and p.biases[0] is prev.biases[0]
+            and len(p.weights) == 2
+            and p.weights[-1] is prev.weights[-1]
+            and p.linear is prev.linear
+            and p.y_mean is prev.y_mean
+            and p.y_std is prev.y_std
+        )
+        if only_bias_out:  # only the output biases moved (the learner's bias rule)
+            bo = p.biases[-1] * p.y_std + p.y_mean
+            self._bo = np.ascontiguousarray(bo.T.reshape(-1))
+        elif not same_out:  # else only the first layer moved (the context filter)
             self._wo_c = None
             self._wl = self._fold_out(p, d_scale)
         wl = self._wl

@@ -358,6 +358,8 @@ class OnlineLearner:
         method = cfg.change_method if boost else cfg.method
         cols = self._columns(cfg.change_layers if boost else cfg.layers)
         lr = cfg.change_learning_rate if boost else cfg.learning_rate
+        if method == "lm" and cols is self._cols_bias and (self._replay is None or boost):
+            return self._bias_lm_update(p_old, r + tw, tw, lr, loss0, change, t0)
         x, t = xw, tw
         if self._replay is not None and not boost:
             idx = self._rng.integers(0, self._replay[0].shape[1], size=cfg.replay)
@@ -411,6 +413,57 @@ class OnlineLearner:
         self.n_updates += 1
         return self._finish(accepted, p, loss0, loss1, change, t0)
 
+    def _bias_lm_update(
+        self,
+        p_old: NetParams,
+        y0: np.ndarray,
+        t: np.ndarray,
+        lr: float,
+        loss0: np.ndarray,
+        change: bool,
+        t0: float,
+    ) -> dict[str, Any]:
+        """The ``lm`` rule on the output biases, on the window alone, without forward
+        passes: the biases enter the (normalised) outputs additively with unit Jacobian, so
+        the predictions ``y0`` (4, N, n_out) at ``p_old`` move by the step itself. The same
+        damped Gauss-Newton steps, divergence guard and result as the general loop of
+        :meth:`update` (to rounding); only the output biases are new objects, so the
+        predictor refolds only its output layer."""
+        cfg = self.cfg
+        N, no = y0.shape[1], y0.shape[2]
+        n = N * no
+        b0 = p_old.biases[-1]
+        shift = np.zeros_like(b0)  # (4, n_out): the accumulated step
+        for _ in range(cfg.steps_per_update):
+            g = (y0 - t).sum(axis=1) + N * shift
+            shift = shift - lr * g / (N + cfg.damping * n)
+
+        def loss(sh: np.ndarray) -> np.ndarray:
+            e = y0 - t + sh[:, None, :]
+            return np.einsum("inj,inj->i", e, e) / n
+
+        loss1 = loss(shift)
+        if cfg.guard:
+            limit = loss0 * (1.0 + cfg.guard_tolerance)
+            bad = ~np.isfinite(loss1) | (loss1 > limit)
+            for _ in range(2):
+                if not bad.any():
+                    break
+                shift = np.where(bad[:, None], 0.5 * shift, shift)
+                loss1 = loss(shift)
+                bad = ~np.isfinite(loss1) | (loss1 > limit)
+            if bad.any():
+                shift = np.where(bad[:, None], 0.0, shift)
+                loss1 = np.where(bad, loss0, loss1)
+            accepted = bool((~bad).any())
+        else:
+            if not np.isfinite(shift).all():  # never emit NaN, even unguarded
+                shift, loss1 = np.zeros_like(b0), loss0
+            accepted = bool(np.isfinite(loss1).all())
+        p = replace(p_old, biases=(*p_old.biases[:-1], b0 + shift))
+        self.n_updates += 1
+        return self._finish(accepted, p, loss0, loss1, change, t0)
+
     def _finish(
         self,
         accepted: bool,
@@ -429,8 +482,8 @@ class OnlineLearner:
             self.n_rejected += 1
         return {
             "accepted": accepted,
-            "loss_before": float(loss0.mean()),
-            "loss_after": float(loss1.mean()),
+            "loss_before": float(loss0.sum()) / loss0.size,
+            "loss_after": float(loss1.sum()) / loss1.size,
             "change": change,
             "time_s": time.perf_counter() - t0,
         }

@@ -585,7 +585,7 @@ def compiled_sqp(cost: NmpcCost, predictor: Predictor, Nc: int):
             geo,
             work,
         )
-        i, st, it, conv = sk.sqp(
+        i, st, it, conv, viol = sk.sqp(
             P,
             contig(u0, dtype=np.float64),
             contig(lb, dtype=np.float64),
@@ -615,8 +615,7 @@ def compiled_sqp(cost: NmpcCost, predictor: Predictor, Nc: int):
         status = _STATUS[st]
         if rti and status == "max_iter":
             status = "rti"
-        viol = np.inf if status == "non_finite" else _viol_max(g)
-        res = SolveResult(u_out.copy(), ev.f, ev, status, int(it), bool(conv), viol)
+        res = SolveResult(u_out.copy(), ev.f, ev, status, int(it), bool(conv), float(viol))
         return res, Qb[i].copy(), DQb[i].copy()
 
     return solve

@@ -155,16 +155,27 @@ def test_bias_layer_only_changes_output_bias(pretrained, stream20: Transitions) 
     assert np.sqrt((err[10:] ** 2).mean()) < np.sqrt((err[:1] ** 2).mean())
 
 
-def test_bias_step_equals_the_general_gauss_newton_step(pretrained, stream20: Transitions) -> None:
+@pytest.mark.parametrize(
+    ("lr", "steps", "guard"),
+    # 2.2 x 1: the step overshoots, the guard's first halving accepts it; 2.6 x 2: the
+    # guard rejects every update
+    [(0.7, 2, False), (2.2, 1, True), (2.6, 2, True)],
+)
+def test_bias_step_equals_the_general_gauss_newton_step(
+    pretrained, stream20: Transitions, lr: float, steps: int, guard: bool
+) -> None:
+    """The bias rule's closed form (no forward passes; only the output bias refolded in
+    the predictor) against the general Gauss-Newton loop on the same columns."""
     cfg = OnlineConfig(
         method="lm",
         layers="bias",
         window=3,
-        learning_rate=0.7,
-        steps_per_update=2,
+        learning_rate=lr,
+        steps_per_update=steps,
         damping=1e-3,
         change_factor=0.0,
-        guard=False,
+        guard=guard,
+        guard_tolerance=0.0,
     )
     fast, general = OnlineLearner(pretrained, cfg), OnlineLearner(pretrained, cfg)
     general._cols_bias = general._cols_bias.copy()  # not the same object: takes the general path
@@ -176,9 +187,17 @@ def test_bias_step_equals_the_general_gauss_newton_step(pretrained, stream20: Tr
             stream20.q_next[i],
             stream20.dq_next[i],
         )
-        fast.update(*args)
-        general.update(*args)
+        ra, rb = fast.update(*args), general.update(*args)
+        assert ra["accepted"] == rb["accepted"]
+        assert ra["loss_after"] == pytest.approx(rb["loss_after"], rel=1e-10, abs=1e-15)
+    assert fast.n_rejected == general.n_rejected == (6 if lr == 2.6 else 0)
     np.testing.assert_allclose(fast.params.flat(), general.params.flat(), rtol=1e-12, atol=1e-14)
+    # the predictor (output bias refolded alone) predicts as one folded from scratch
+    for i in range(6, 9):
+        qa, dqa = fast.predictor.step(stream20.q[i], stream20.dq[i], stream20.V[i])
+        qb, dqb = general.predictor.step(stream20.q[i], stream20.dq[i], stream20.V[i])
+        np.testing.assert_allclose(qa, qb, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(dqa, dqb, rtol=0, atol=1e-10)
 
 
 @pytest.mark.parametrize("layout", ["paper", "all_voltages"])
