@@ -29,6 +29,10 @@ where ``evaluate(u, jac)`` returns a :class:`~nmpc.controller.cost.CostEval`
   With single shooting the linearisation depends on the measured state, so the whole
   iteration runs after the measurement (no separate preparation phase).
 * :func:`solve_slsqp` — the reference: scipy's SLSQP on the same functions.
+* :func:`compiled_sqp` — :func:`solve_sqp` and :func:`solve_rti` compiled in one call
+  around the fused evaluation (:mod:`nmpc.controller._solver_kernels`; same decisions to
+  rounding), what the NMPC runs for ``solver = "sqp"`` / ``"rti"`` when the compiled
+  evaluation is available.
 
 Convergence of :func:`solve_sqp`: feasible (violation <= 1e-9) and the QP model's
 decrease ``-(grad·p + ½ pᵀBp)`` <= ``tol * (1 + |f|)`` or ``max|p| <= tol * (1 + max|u|)``;
