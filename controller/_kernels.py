@@ -675,7 +675,7 @@ def recursive_update(x, t, W1, b1, U, W2, b2, lin, z, Pz, Pr, cst, flags, ok):
 
 
 @njit(cache=True)
-def shared_context_update(x, t, W1, b1, U, A, W2, b2, lin, z, s, P, cst):
+def shared_context_update(x, t, W1, b1, U, A, W2, b2, lin, z, s, s_lin, P, cst):
     """The ``context`` step with one context ``s`` (ks,) shared by the four nets
     (``z_i = A[i] s``): one extended-Kalman step observed through all ``4 no`` outputs at
     once (``iterations`` Gauss-Newton relinearisations of that one-sample MAP problem: an
@@ -683,7 +683,9 @@ def shared_context_update(x, t, W1, b1, U, A, W2, b2, lin, z, s, P, cst):
 
     ``x``, ``t``, ``W1``, ``b1`` (the context folded in), ``U``, ``W2``, ``b2``, ``lin`` as in
     :func:`recursive_update`; ``A`` (4, k, ks) the context map, ``z`` (4, k) the nets'
-    contexts, ``P`` (ks, ks) the covariance of ``s``. ``cst``: ``[R, Q, bound, p0, iterations]``.
+    contexts, ``s_lin`` (ks,) where the first relinearisation is taken (``s`` itself for the
+    plain EKF; the context search's grid point after a change), ``P`` (ks, ks) the
+    covariance of ``s``. ``cst``: ``[R, Q, bound, p0, iterations]``.
     Returns whether the step was taken; if not, the weights and ``s`` stay and ``P``
     restarts at ``p0 * I``. The arithmetic is that of the learner's numpy stage
     (``ekf_step``, the trace cap at ``p0 ks``, symmetrised, ``s`` clipped to the bound).
@@ -699,7 +701,7 @@ def shared_context_update(x, t, W1, b1, U, A, W2, b2, lin, z, s, P, cst):
     c = np.empty(nh)
     dz = np.zeros(k)
     e = np.empty(M)
-    s_it = s.copy()
+    s_it = s_lin.copy()
     sn = s.copy()
     Pn = P.copy()
     for _ in range(n_it):  # Gauss-Newton relinearisations at s_it (1: the plain EKF)

@@ -228,6 +228,16 @@ class OnlineLearner:
         self._cols_bias = np.arange(P - p.biases[-1].shape[1], P)
         self._Ps: dict[str, np.ndarray] = {}  # covariance of each recursive rule
         self._s = np.zeros(p.n_context)  # the shared context ([online] context_shared)
+        self._s_lin: np.ndarray | None = None  # first linearisation point (context search)
+        self._search_left = 0  # updates that still search (after a detected change)
+        self._s_change = self._s.copy()  # the context before the change
+        if cfg.context_search > 0 and cfg.method == "context":
+            A = p.context_map
+            if not cfg.context_shared or A is None or A.shape[2] != 1:
+                raise NmpcError(
+                    "[online] context_search needs a shared one-dimensional context "
+                    "(context_shared = true, [model] context = 1)"
+                )
         if cfg.method == "context" and not p.n_context:
             raise NmpcError(
                 "[online] method = 'context' needs a context model ([model] context > 0); "
@@ -257,6 +267,7 @@ class OnlineLearner:
         self._n = self._pos = 0
         self.n_updates = self.n_rejected = self.n_changes = 0
         self._boost = 0
+        self._search_left = 0
         self._reset_cov()
 
     def _reset_cov(self, nets: np.ndarray | None = None, stage: str | None = None) -> None:
@@ -351,7 +362,16 @@ class OnlineLearner:
                         biases=(*p.biases[:-1], p0.biases[-1]),
                         linear=p0.linear,
                     )
-            return self._recursive_update(change, loss0, t0)
+            if change and cfg.context_search > 0:
+                self._search_left = cfg.context_search_updates
+                self._s_change = self._s.copy()
+            if self._search_left > 0:
+                self._search_left -= 1
+                self._s_lin = self._context_search()
+            try:
+                return self._recursive_update(change, loss0, t0)
+            finally:
+                self._s_lin = None
         boost = self._boost > 0
         if boost:
             self._boost -= 1
@@ -558,8 +578,9 @@ class OnlineLearner:
         Pr = self._Ps.get("rls", self._no_cov)
         shared_ok = True
         if A is not None:  # the shared context first, then (flags) the rls residual
+            s_lin = self._s if self._s_lin is None else self._s_lin
             shared_ok = kern.shared_context_update(
-                x, t, W1, b1, U, A, W2, b2, lin, z, self._s, Pz[0], cst_shared
+                x, t, W1, b1, U, A, W2, b2, lin, z, self._s, s_lin, Pz[0], cst_shared
             )
         kern.recursive_update(x, t, W1, b1, U, W2, b2, lin, z, Pz, Pr, cst, flags, ok)
         if A is not None:
@@ -592,6 +613,32 @@ class OnlineLearner:
         accepted = bool(ok_any.any())
         return self._finish(accepted, p, loss0, loss1 if accepted else loss0, change, t0)
 
+    def _context_search(self) -> np.ndarray:
+        """In the ``context_search_updates`` updates from a detected change on: the grid
+        point of ``context_search`` values of the shared (one-dimensional) context over
+        ``±context_bound`` with the least MAP cost of the samples since the change (the
+        window restarts there), ``Σ |t - y(s)|² / R + (s - s_c)² / P0``, from the context
+        ``s_c`` before the change and the filter's initial covariance ``P0``. The context
+        step then linearises there first: the extended-Kalman step from the filter's prior,
+        relinearised at a point the nets' whole family was searched for, so a posture where
+        the local slope of the outputs in ``s`` is small does not hold the estimate near
+        ``s_c``."""
+        cfg = self.cfg
+        p = self._p
+        A = p.context_map
+        assert A is not None
+        x, t = self._window()
+        s0 = float(self._s_change[0])
+        P = self._stage_p0("context")
+        grid = np.linspace(-cfg.context_bound, cfg.context_bound, cfg.context_search)
+        cost = np.empty(grid.size)
+        for g, sg in enumerate(grid):
+            e = t - p.with_context(A[:, :, 0] * sg).forward(x)
+            cost[g] = float(np.sum(e * e)) / cfg.measurement_noise + (sg - s0) ** 2 / P
+        if not np.isfinite(cost).any():
+            return self._s.copy()
+        return np.array([grid[int(np.nanargmin(cost))]])
+
     def _context_step(
         self, p: NetParams, z0: np.ndarray, P0: np.ndarray, x: np.ndarray, t: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -621,7 +668,7 @@ class OnlineLearner:
         assert A is not None
         P_old = self._Ps["context"]
         s0 = self._s
-        s_it = s0
+        s_it = s0 if self._s_lin is None else self._s_lin
         for _ in range(cfg.context_iterations):  # Gauss-Newton relinearisations (1: the EKF)
             # p is the nets at s0: refold the biases only to relinearise elsewhere
             p_it = p if s_it is s0 else p.with_context(np.einsum("ikl,l->ik", A, s_it))

@@ -377,6 +377,68 @@ def test_iterated_shared_step_is_the_one_sample_map_estimate(
     assert abs(lr1._s[0] - ref.x) > 1e-3  # one linearisation stops short on this net
 
 
+@pytest.mark.parametrize("kernel", [True, False])
+def test_context_search_starts_the_step_after_a_change_at_the_global_map(
+    rng: np.random.Generator, kernel: bool
+) -> None:
+    """``context_search``: at a detected change the shared context's first step starts from
+    the best grid point, so its relinearisations end at the global minimiser of that
+    sample's MAP cost (a dense brute-force grid, refined by a bounded scalar search: an
+    independent oracle), compiled and in numpy; with one linearisation it lands much
+    closer to it than the plain step from s0."""
+    from scipy.optimize import minimize_scalar
+
+    p, _ = _teacher(rng)
+    M = np.array([1.5, -0.7, 1.1, -1.3]).reshape(4, 1, 1)
+    p = replace(p, context_map=M)
+    R, P0, bound = 1e-2, 1.0, 4.0
+    base = {
+        "method": "context",
+        "context_shared": True,
+        "covariance_init": P0,
+        "measurement_noise": R,
+        "process_noise": 0.0,
+        "context_iterations": 30,
+        "context_bound": bound,
+        "window": 20,
+        "change_factor": 10.0,
+        "change_min_deg": 0.0,
+    }
+    q, dq, V = _samples(rng, 31)
+    s_true = [0.0] * 30 + [-3.3]
+    found = {}
+    for search, iterations in ((41, 30), (41, 1), (0, 1)):
+        cfg = OnlineConfig(**base | {"context_iterations": iterations}, context_search=search)
+        lr = OnlineLearner(p, cfg)
+        lr._use_kernel = kernel
+        for k in range(31):
+            truth = p.with_context(M[:, :, 0] * s_true[k])
+            qn, dqn = truth.predict(q[k], dq[k], V[k])
+            s_before = float(lr._s[0])
+            r = lr.update(q[k], dq[k], V[k], qn[0], dqn[0])
+        assert r["change"]  # the jump was detected at the last sample
+        found[search, iterations] = float(lr._s[0])
+    x = p.inputs(q[30], dq[30], V[30])
+    qn, dqn = p.with_context(M[:, :, 0] * s_true[30]).predict(q[30], dq[30], V[30])
+    t = p.targets(q[30], dq[30], qn, dqn)[:, 0]
+
+    def objective(sv: float) -> float:
+        y = p.with_context(M[:, :, 0] * sv).forward(x)[:, 0]
+        return float(((t - y) ** 2).sum() / R + (sv - s_before) ** 2 / P0)
+
+    dense = np.linspace(-bound, bound, 4001)
+    best = dense[int(np.argmin([objective(v) for v in dense]))]
+    ref = minimize_scalar(
+        objective, bounds=(best - 0.01, best + 0.01), method="bounded", options={"xatol": 1e-10}
+    )
+    assert abs(found[41, 30] - ref.x) < 1e-6, (found, ref.x)
+    # one linearisation (the workflows' setting): from the grid point it lands close to the
+    # MAP, from s0 it stops short
+    assert abs(found[41, 1] - ref.x) < 0.1 * abs(found[0, 1] - ref.x), (found, ref.x)
+    with pytest.raises(NmpcError, match="context_search needs a shared"):
+        OnlineLearner(replace(p, context_map=None), OnlineConfig(**base, context_search=9))
+
+
 def _offset_stream(
     lr: OnlineLearner,
     p: NetParams,

@@ -369,6 +369,21 @@ class OnlineConfig(_Section):
         le=50,
         description="relinearisations of each 'context' step (iterated EKF; 1: plain EKF) [-]",
     )
+    context_search: int = Field(
+        0,
+        ge=0,
+        le=10_000,
+        description="(ours) 'context' with a shared one-dimensional context: after a detected "
+        "change, the context step linearises first at the best of this many grid points over "
+        "±context_bound (MAP cost of the samples since the change); 0: off [-]",
+    )
+    context_search_updates: int = Field(
+        1,
+        ge=1,
+        le=1000,
+        description="(ours) with context_search: the updates from a detected change on that "
+        "search, each over the samples since the change [-]",
+    )
     context_bound: float = Field(
         4.0,
         gt=0.0,
