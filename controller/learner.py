@@ -253,6 +253,22 @@ class OnlineLearner:
         self._kernel_args: tuple | None = None
         self._kernel_shared: tuple = (None, None)
         self._no_cov = np.zeros((N_JOINTS, 1, 1))
+        self._warm_kernel()
+
+    def _warm_kernel(self) -> None:
+        """Load (or, the first time, compile) the compiled step now, not in the first
+        update (a loaded kernel's first call takes ~40 ms): one step on a zero sample,
+        with the covariances and the shared context restored afterwards."""
+        if not self._use_kernel:
+            return
+        Ps = {k: v.copy() for k, v in self._Ps.items()}
+        s = self._s.copy()
+        try:  # the window's (still zero) first sample: the same array layout as an update's
+            self._kernel_update(self._x[:, 0], self._t[:, 0])
+        finally:
+            for k, v in Ps.items():
+                self._Ps[k][...] = v
+            self._s[...] = s
 
     @property
     def params(self) -> NetParams:

@@ -513,6 +513,11 @@ def test_shared_filter_finds_the_new_plant_from_all_nets(rng: np.random.Generato
     np.testing.assert_allclose(lr.params.context, M[:, :, 0] * lr._s[0], atol=1e-12)
     lr.reset()
     assert lr._s[0] == 0.0 and lr._P.shape == (1, 1, 1)
+    # building a learner warms its compiled step on a copy of its state: nothing moved
+    fresh = OnlineLearner(p, lr.cfg)
+    assert fresh._use_kernel and fresh._s[0] == 0.0 and fresh.n_updates == 0
+    np.testing.assert_array_equal(fresh._P, lr.cfg.covariance_init * np.ones((1, 1, 1)))
+    np.testing.assert_array_equal(fresh.params.biases[0], p.biases[0])
 
 
 def test_bias_residual_removes_an_offset_and_leaves_the_voltage_response(
