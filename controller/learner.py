@@ -67,6 +67,13 @@ Step rules (``[online] method``):
   latest ``s_j``, converging to the one-sample MAP estimate). A plant change then
   costs one small filter step per sample: the nets already know the family of
   plants they were trained across and only have to find where in it they are.
+  ``context_search = G`` (ours; a shared one-dimensional context): in the
+  ``context_search_updates`` updates from a detected change on, the first
+  relinearisation point ``s_1`` is not the prior mean but the best of ``G`` grid
+  points over ``±context_bound`` of the MAP cost of the samples since the change,
+  ``Σ |t - y(M s)|² / R + (s - s_c)² / P_0`` (``s_c`` the context before the change):
+  where the outputs' slope in ``s`` is small at ``s_c`` the plain step barely moves,
+  while the family's whole range is searched here.
   ``context_residual`` follows the context step with a residual step on the output
   layer, reset to the offline one on a detected change: the ``rls`` step above
   (``context_residual_terms = "all"``), or (``"bias"``) recursive least squares on
