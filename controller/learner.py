@@ -636,7 +636,7 @@ class OnlineLearner:
         accepted = bool(ok_any.any())
         return self._finish(accepted, p, loss0, loss1 if accepted else loss0, change, t0)
 
-    def _context_search(self) -> np.ndarray:
+    def _context_search(self) -> np.ndarray | None:
         """In the ``context_search_updates`` updates from a detected change on: the grid
         point of ``context_search`` values of the shared (one-dimensional) context over
         ``±context_bound`` with the least MAP cost of the samples since the change (the
@@ -645,7 +645,11 @@ class OnlineLearner:
         step then linearises there first: the extended-Kalman step from the filter's prior,
         relinearised at a point the nets' whole family was searched for, so a posture where
         the local slope of the outputs in ``s`` is small does not hold the estimate near
-        ``s_c``."""
+        ``s_c``. With ``context_search_threshold`` > 0 the search is used only where the
+        plain step (one extended-Kalman step at the prior mean) would end inconsistent with
+        the samples: its cost more than the threshold (chi-square units: 9 is three
+        standard deviations of one parameter) above the grid's best; else None (the plain
+        step)."""
         cfg = self.cfg
         p = self._p
         A = p.context_map
@@ -659,8 +663,29 @@ class OnlineLearner:
             e = t - p.with_context(A[:, :, 0] * sg).forward(x)
             cost[g] = float(np.sum(e * e)) / cfg.measurement_noise + (sg - s0) ** 2 / P
         if not np.isfinite(cost).any():
-            return self._s.copy()
-        return np.array([grid[int(np.nanargmin(cost))]])
+            return None
+        best = int(np.nanargmin(cost))
+        if cfg.context_search_threshold > 0.0:
+            # keep the plain step where its result is consistent with the samples: its
+            # cost within the threshold (chi-square units) of the grid's best
+            s_plain = self._plain_context_step(p, A)
+            e = t - p.with_context(A[:, :, 0] * s_plain).forward(x)
+            c_plain = float(np.sum(e * e)) / cfg.measurement_noise + (s_plain - s0) ** 2 / P
+            if not (c_plain - cost[best] > cfg.context_search_threshold):
+                return None
+        return np.array([grid[best]])
+
+    def _plain_context_step(self, p: NetParams, A: np.ndarray) -> float:
+        """Where one plain extended-Kalman step of the shared one-dimensional context on
+        the newest sample, linearised at the prior mean, would put it (clipped)."""
+        cfg = self.cfg
+        i = self._pos_newest
+        y, H = p.context_jacobian(self._x[:, i : i + 1])
+        h = np.einsum("iok,ik->io", H[:, 0], A[:, :, 0]).reshape(-1)  # d y / d s
+        e = (self._t[:, i] - y[:, 0]).reshape(-1)
+        P = float(self._Ps["context"][0, 0, 0])
+        s_new = float(self._s[0]) + P * float(h @ e) / (cfg.measurement_noise + P * float(h @ h))
+        return float(np.clip(s_new, -cfg.context_bound, cfg.context_bound))
 
     def _context_step(
         self, p: NetParams, z0: np.ndarray, P0: np.ndarray, x: np.ndarray, t: np.ndarray

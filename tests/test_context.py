@@ -385,7 +385,8 @@ def test_context_search_starts_the_step_after_a_change_at_the_global_map(
     the best grid point, so its relinearisations end at the global minimiser of that
     sample's MAP cost (a dense brute-force grid, refined by a bounded scalar search: an
     independent oracle), compiled and in numpy; with one linearisation it lands much
-    closer to it than the plain step from s0."""
+    closer to it than the plain step from s0; ``context_search_threshold`` keeps the plain
+    step where its result is consistent with the sample."""
     from scipy.optimize import minimize_scalar
 
     p, _ = _teacher(rng)
@@ -407,8 +408,13 @@ def test_context_search_starts_the_step_after_a_change_at_the_global_map(
     q, dq, V = _samples(rng, 31)
     s_true = [0.0] * 30 + [-3.3]
     found = {}
-    for search, iterations in ((41, 30), (41, 1), (0, 1)):
-        cfg = OnlineConfig(**base | {"context_iterations": iterations}, context_search=search)
+    runs = ((41, 30, 0.0), (41, 1, 0.0), (0, 1, 0.0), (41, 1, 9.0), (41, 1, 1e12))
+    for search, iterations, threshold in runs:
+        cfg = OnlineConfig(
+            **base | {"context_iterations": iterations},
+            context_search=search,
+            context_search_threshold=threshold,
+        )
         lr = OnlineLearner(p, cfg)
         lr._use_kernel = kernel
         for k in range(31):
@@ -417,7 +423,7 @@ def test_context_search_starts_the_step_after_a_change_at_the_global_map(
             s_before = float(lr._s[0])
             r = lr.update(q[k], dq[k], V[k], qn[0], dqn[0])
         assert r["change"]  # the jump was detected at the last sample
-        found[search, iterations] = float(lr._s[0])
+        found[search, iterations, threshold] = float(lr._s[0])
     x = p.inputs(q[30], dq[30], V[30])
     qn, dqn = p.with_context(M[:, :, 0] * s_true[30]).predict(q[30], dq[30], V[30])
     t = p.targets(q[30], dq[30], qn, dqn)[:, 0]
@@ -431,10 +437,17 @@ def test_context_search_starts_the_step_after_a_change_at_the_global_map(
     ref = minimize_scalar(
         objective, bounds=(best - 0.01, best + 0.01), method="bounded", options={"xatol": 1e-10}
     )
-    assert abs(found[41, 30] - ref.x) < 1e-6, (found, ref.x)
+    assert abs(found[41, 30, 0.0] - ref.x) < 1e-6, (found, ref.x)
     # one linearisation (the workflows' setting): from the grid point it lands close to the
     # MAP, from s0 it stops short
-    assert abs(found[41, 1] - ref.x) < 0.1 * abs(found[0, 1] - ref.x), (found, ref.x)
+    plain, searched = found[0, 1, 0.0], found[41, 1, 0.0]
+    assert abs(searched - ref.x) < 0.1 * abs(plain - ref.x), (found, ref.x)
+    # the threshold: the plain step's result costs far more than the grid's best here, so
+    # at 9 the search is used; with an unreachable threshold the plain step is kept
+    e = t - p.with_context(M[:, :, 0] * plain).forward(x)[:, 0]
+    c_plain = float((e**2).sum() / R + (plain - s_before) ** 2 / P0)
+    assert c_plain - objective(ref.x) > 9.0
+    assert found[41, 1, 9.0] == searched and found[41, 1, 1e12] == plain
     with pytest.raises(NmpcError, match="context_search needs a shared"):
         OnlineLearner(replace(p, context_map=None), OnlineConfig(**base, context_search=9))
 

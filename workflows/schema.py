@@ -384,6 +384,13 @@ class OnlineConfig(_Section):
         description="(ours) with context_search: the updates from a detected change on that "
         "search, each over the samples since the change [-]",
     )
+    context_search_threshold: float = Field(
+        9.0,
+        ge=0.0,
+        description="(ours) with context_search: search only where the plain context step "
+        "would end more than this above the grid's best MAP cost (chi-square units; 9: three "
+        "standard deviations of one parameter; 0: always search) [-]",
+    )
     context_bound: float = Field(
         4.0,
         gt=0.0,
