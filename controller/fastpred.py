@@ -468,16 +468,16 @@ class FastPredictor:
             wa[:, :12] = _fold_u(w1, p.layout, d_scale).reshape(nj * h, 12)
             wa[:, 12] = b1.reshape(-1)
             waT = np.ascontiguousarray(wa.T)
-        same_out = (
+        same_out_weights = (  # the output layer but its biases
             same_w1
             and prev is not None
             and len(p.weights) == 2
             and p.weights[-1] is prev.weights[-1]
-            and p.biases[-1] is prev.biases[-1]
             and p.linear is prev.linear
             and p.y_mean is prev.y_mean
             and p.y_std is prev.y_std
         )
+        same_out = same_out_weights and prev is not None and p.biases[-1] is prev.biases[-1]
         self._p = p
         self._wa, self._waT = wa, waT
         self._hidden = [
@@ -485,21 +485,12 @@ class FastPredictor:
             for w, b in zip(p.weights[1:-1], p.biases[1:-1], strict=True)
         ]
         no = p.n_out
-        only_bias_out = (
-            not same_out
-            and same_w1
-            and prev is not None
-            and p.biases[0] is prev.biases[0]
-            and len(p.weights) == 2
-            and p.weights[-1] is prev.weights[-1]
-            and p.linear is prev.linear
-            and p.y_mean is prev.y_mean
-            and p.y_std is prev.y_std
-        )
-        if only_bias_out:  # only the output biases moved (the learner's bias rule)
+        if same_out:
+            pass  # only the first layer moved (the context filter)
+        elif same_out_weights:  # only the output biases moved (the learner's bias rule)
             bo = p.biases[-1] * p.y_std + p.y_mean
             self._bo = np.ascontiguousarray(bo.T.reshape(-1))
-        elif not same_out:  # else only the first layer moved (the context filter)
+        else:
             self._wo_c = None
             self._wl = self._fold_out(p, d_scale)
         wl = self._wl

@@ -519,7 +519,7 @@ def compiled_sqp(cost: NmpcCost, predictor: Predictor, Nc: int):
     planned postures), with the predicted ``q``, ``dq`` (Np, 4) at the returned ``u``. The
     predictor's current weights and the cost's current margins are read at every call."""
     setup = cost.kernel_setup(predictor)
-    if setup is None or fastpred._kernels() is None:
+    if setup is None:  # not a one-hidden-layer FastPredictor, or numba unavailable
         return None
     from nmpc.controller import _solver_kernels as sk
 
