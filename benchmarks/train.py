@@ -50,13 +50,16 @@ torch.set_num_threads(1)
 
 VARIANTS: list[tuple[str, dict[str, Any]]] = [
     ("as configured", {}),
-    ("lm_float32", {"lm_float32": True}),
-    ("lm_geodesic", {"lm_geodesic": True}),
-    ("float32 + geodesic", {"lm_float32": True, "lm_geodesic": True}),
+    ("trainlm", {"lm_damping": "trainlm", "lm_float32": False, "plateau": 0.0}),
+    ("delayed", {"lm_damping": "delayed", "lm_float32": False, "plateau": 0.0}),
+    ("lm_float32", {"lm_damping": "trainlm", "lm_float32": True, "plateau": 0.0}),
+    ("delayed + float32", {"lm_damping": "delayed", "lm_float32": True, "plateau": 0.0}),
     (
-        "float32 + geodesic + plateau 1e-2",
-        {"lm_float32": True, "lm_geodesic": True, "plateau": 1e-2},
+        "delayed + float32 + plateau 1e-2",
+        {"lm_damping": "delayed", "lm_float32": True, "plateau": 1e-2},
     ),
+    ("lm_float32 + plateau 1e-2", {"lm_damping": "trainlm", "lm_float32": True, "plateau": 1e-2}),
+    ("lm_geodesic", {"lm_damping": "trainlm", "lm_geodesic": True, "plateau": 0.0}),
 ]
 
 
@@ -126,6 +129,12 @@ def main() -> None:
     ap.add_argument("--workflow", default=None, help="workflow file or built-in name")
     ap.add_argument("--dataset", type=Path, default=None, help="an existing dataset")
     ap.add_argument("--variants", action="store_true", help="compare the lm variants")
+    ap.add_argument(
+        "--only",
+        action="append",
+        default=None,
+        help="with --variants: only this variant (repeatable; the first row is the baseline)",
+    )
     ap.add_argument("--gram", action="store_true", help="time one Gauss-Newton system")
     args = ap.parse_args()
     wf = builtin_workflow("paper")
@@ -154,18 +163,24 @@ def main() -> None:
             return
         print(f"{wf.name}, {Path(ds).name}; ratios to the first row")
         print(
-            f"{'variant':36s} {'wall [s]':>9s} {'ratio':>6s} {'epochs':>6s}  one-step RMSE / first row, per joint"
+            f"{'variant':36s} {'wall [s]':>9s} {'ratio':>6s} {'epochs':>6s}  one-step, then 5-step RMSE / first row, per joint"
         )
-        base: tuple[float, np.ndarray] | None = None
-        for i, (name, upd) in enumerate(VARIANTS):
+        base: tuple[float, np.ndarray, np.ndarray] | None = None
+        chosen = [v for v in VARIANTS if args.only is None or v[0] in args.only]
+        if not chosen:
+            raise SystemExit(f"no such variant; known: {', '.join(v[0] for v in VARIANTS)}")
+        for i, (name, upd) in enumerate(chosen):
             w = wf.model_copy(update={"train": wf.train.model_copy(update=upd)})
             wall, meta = _run(w, Path(ds), Path(tmp) / f"m{i}")
             rmse = np.asarray(meta["metrics"]["one_step_rmse"]["model"])
+            r5 = np.asarray(meta["metrics"]["5_step_rmse"]["model"])
             if base is None:
-                base = (wall, rmse)
+                base = (wall, rmse, r5)
             rel = " ".join(f"{x:5.3f}" for x in rmse / base[1])
+            rel5 = " ".join(f"{x:5.3f}" for x in r5 / base[2])
             print(
-                f"{name:36s} {wall:9.1f} {wall / base[0]:6.2f} {meta['history']['epochs']:6d}  {rel}"
+                f"{name:36s} {wall:9.1f} {wall / base[0]:6.2f} {meta['history']['epochs']:6d}  "
+                f"{rel}   {rel5}"
             )
 
 

@@ -67,6 +67,38 @@ def _kernels() -> ModuleType | None:
 
 
 N_JOINTS = 4
+
+
+def mlp_forward(
+    weights: tuple[np.ndarray, ...] | list[np.ndarray],
+    biases: tuple[np.ndarray, ...] | list[np.ndarray],
+    linear: np.ndarray | None,
+    x: np.ndarray,
+    single_tanh: bool = False,
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Stacked tanh MLPs: layer weights (k, out_l, in_l), biases (k, out_l), an optional
+    linear map of the inputs (k, n_out, n_in) added to the outputs, inputs ``x`` (k, N,
+    n_in). Returns the outputs (k, N, n_out) and the inputs of every layer [x, tanh(...),
+    ...]. ``single_tanh``: tanh in single precision (numpy's is vectorised there, about 3x
+    faster; relative error about 1e-7), the rest in double."""
+    acts = [x]
+    a = x
+    last = len(weights) - 1
+    for li, (w, b) in enumerate(zip(weights, biases, strict=True)):
+        a = a @ w.transpose(0, 2, 1)
+        a += b[:, None, :]
+        if li < last:
+            if single_tanh:
+                a32 = a.astype(np.float32)
+                a[...] = np.tanh(a32, out=a32)
+            else:
+                np.tanh(a, out=a)
+            acts.append(a)
+    if linear is not None:
+        a = a + x @ linear.transpose(0, 2, 1)
+    return a, acts
+
+
 _STATE = ("q1", "q2", "q3", "q4", "dq1", "dq2", "dq3", "dq4")
 INPUT_LAYOUTS: dict[str, tuple[str, ...]] = {
     "paper": ("V_i", *_STATE),
@@ -292,17 +324,31 @@ class NetParams:
 
     def _forward_acts(self, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
         """Outputs (4, N, n_out) and the inputs of every layer [x, tanh(...), ...]."""
-        acts = [x]
-        a = x
-        last = len(self.weights) - 1
-        for li, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            a = a @ w.transpose(0, 2, 1) + b[:, None, :]
-            if li < last:
-                a = np.tanh(a)
-                acts.append(a)
-        if self.linear is not None:
-            a = a + x @ self.linear.transpose(0, 2, 1)
-        return a, acts
+        return mlp_forward(self.weights, self.biases, self.linear, x)
+
+    def forward_flat(
+        self,
+        theta: np.ndarray,
+        x: np.ndarray,
+        nets: np.ndarray | None = None,
+        single_tanh: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Outputs (k, N, n_out) and last hidden activations (k, N, width) of the nets
+        ``nets`` (k indices; None: all four) with the parameters ``theta`` (k, P) (the order
+        of :meth:`flat`) on their normalised inputs ``x`` (k, N, n_in), without building
+        a copy of the four nets (the Levenberg-Marquardt trials of a few nets);
+        ``single_tanh`` as in :func:`mlp_forward`."""
+        idx = np.arange(N_JOINTS) if nets is None else np.asarray(nets)
+        ws, bs, o = [], [], 0
+        for w, b in zip(self.weights, self.biases, strict=True):
+            n = w.shape[1] * w.shape[2]
+            ws.append(theta[:, o : o + n].reshape(idx.size, *w.shape[1:]))
+            o += n
+            bs.append(theta[:, o : o + b.shape[1]])
+            o += b.shape[1]
+        lin = None if self.linear is None else self.linear[idx]
+        y, acts = mlp_forward(ws, bs, lin, x, single_tanh)
+        return y, acts[-1]
 
     def features(self, x: np.ndarray) -> np.ndarray:
         """Inputs (4, N, width) of the linear output layer (the last hidden activations)."""

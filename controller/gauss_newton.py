@@ -103,9 +103,18 @@ def gn_system(
     episode: np.ndarray | None = None,
     n_episodes: int = 0,
     n_in: int | None = None,
+    forward: tuple[np.ndarray, np.ndarray] | None = None,
+    gram_dtype: type = np.float64,
 ) -> GNSystem:
     """The Gauss-Newton system of the nets ``p`` on normalised inputs ``x`` (4, N, n) and
     targets ``t`` (4, N, O), residuals ``e = y - t``.
+
+    ``forward``: the outputs ``y`` (4, N, O) and hidden activations (4, N, H) of ``p`` on
+    ``x`` where the caller has them already (a Levenberg-Marquardt trainer's accepted
+    trial), so that they are not computed again (one-hidden-layer nets).
+
+    ``gram_dtype``: the precision of the products of the ``J^T J`` tables (``np.float32``
+    halves their cost; the chunks are summed and ``J^T e`` is formed in double precision).
 
     ``episode`` (N,) (values in ``[0, n_episodes)``) and ``n_in``: also the context blocks,
     for contexts that are the inputs ``x[..., n_in:]``, one per episode. Rows grouped by
@@ -144,26 +153,39 @@ def gn_system(
     htT = np.empty((nj, H + 1, C0))
     htT[:, H] = 1.0
     sT = np.empty((nj, H, C0))
-    S2 = np.empty((nj, nh, C0))
-    X2 = np.empty((nj, nx, C0))
-    Z = np.empty((nj, H, m, C0))
+    S2: np.ndarray = np.empty((nj, nh, C0), dtype=gram_dtype)
+    X2: np.ndarray = np.empty((nj, nx, C0), dtype=gram_dtype)
+    Z = np.empty((nj, H, m, C0), dtype=gram_dtype)
+    lo_prec = np.dtype(gram_dtype) != np.float64
+    xtL = np.empty((nj, m, C0), dtype=gram_dtype) if lo_prec else xtT
+    htL = np.empty((nj, H + 1, C0), dtype=gram_dtype) if lo_prec else htT
+    sL = np.empty((nj, H, C0), dtype=gram_dtype) if lo_prec else sT
     for lo in range(0, N, C0):
         xc = x[:, lo : lo + C0]
         c = xc.shape[1]
-        y, acts = p._forward_acts(xc)
+        if forward is None:
+            y, acts = p._forward_acts(xc)
+            hc = acts[1]
+        else:
+            y, hc = forward[0][:, lo : lo + C0], forward[1][:, lo : lo + C0]
         ys.append(y)
         eT = (y - t[:, lo : lo + C0]).transpose(0, 2, 1)  # (4, O, c)
         xt, ht, s = xtT[..., :c], htT[..., :c], sT[..., :c]
         xt[:, :n] = xc.transpose(0, 2, 1)
-        ht[:, :H] = acts[1].transpose(0, 2, 1)
+        ht[:, :H] = hc.transpose(0, 2, 1)
         np.multiply(ht[:, :H], ht[:, :H], out=s)
         np.subtract(1.0, s, out=s)
-        _pair_table(s, S2[..., :c])
-        _pair_table(xt, X2[..., :c])
+        if lo_prec:
+            xl, hl, sl_ = xtL[..., :c], htL[..., :c], sL[..., :c]
+            xl[...], hl[...], sl_[...] = xt, ht, s
+        else:
+            xl, hl, sl_ = xt, ht, s
+        _pair_table(sl_, S2[..., :c])
+        _pair_table(xl, X2[..., :c])
         T += S2[..., :c] @ X2[..., :c].transpose(0, 2, 1)
-        np.multiply(s[:, :, None, :], xt[:, None, :, :], out=Z[..., :c])
-        K += Z[..., :c].reshape(nj, H * m, c) @ ht.transpose(0, 2, 1)
-        Hh += ht @ ht.transpose(0, 2, 1)
+        np.multiply(sl_[:, :, None, :], xl[:, None, :, :], out=Z[..., :c])
+        K += Z[..., :c].reshape(nj, H * m, c) @ hl.transpose(0, 2, 1)
+        Hh += hl @ hl.transpose(0, 2, 1)
         g1 += (s * (W2T @ eT)) @ xt.transpose(0, 2, 1)
         g2 += eT @ ht.transpose(0, 2, 1)
         if ctx:
@@ -199,7 +221,7 @@ def gn_system(
     JtJ[:, order[:, None], order[None, :]] = G
     g = np.empty_like(gc)
     g[:, order] = gc
-    out = GNSystem(JtJ, g, np.concatenate(ys, axis=1))
+    out = GNSystem(JtJ, g, np.concatenate(ys, axis=1) if forward is None else forward[0])
     if ctx:
         tz = np.concatenate(
             [Jtz1.reshape(nj, E, nA, k), Jtz2.reshape(nj, E, nB, k)], axis=2

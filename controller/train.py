@@ -18,8 +18,14 @@ Optimisers (``[train] optimizer``):
   ``J^T e`` come from :func:`nmpc.controller.gauss_newton.gn_system`, which sums them
   from the rows' product structure without forming ``J`` (one hidden layer; deeper nets
   form ``J`` by :meth:`nmpc.controller.fastpred.NetParams.jacobian`).
-  Options (ours, off by default): ``lm_float32`` forms ``J^T J`` and ``J^T e`` in
-  single precision (the solve and the weights stay double); ``lm_geodesic`` adds
+  Each trial step evaluates only the nets still trying, and the accepted trial's
+  outputs and hidden activations are the next system's (no second forward pass).
+  Options (ours): ``lm_float32`` computes the pair tables and products of ``J^T J`` and
+  the trial steps' tanh in single precision (numpy's single-precision tanh is vectorised;
+  ``J^T e``, the solve, the validation loss and the weights stay double);
+  ``lm_damping = "delayed"`` divides ``mu`` by 3 after an accepted step and multiplies
+  it by 2 after a rejected one (Transtrum & Sethna's "delayed gratification",
+  arXiv:1201.5885), fewer epochs to the same mean loss but not per net; ``lm_geodesic`` adds
   the geodesic acceleration ``a = -(J^T J + mu I)^-1 J^T r_vv`` (Transtrum &
   Sethna 2012), ``r_vv`` the residuals' second derivative along ``d`` by one extra
   forward pass, and takes ``d + a/2`` where ``2|a|/|d| <= lm_geodesic_alpha``
@@ -328,7 +334,13 @@ def _fit_lm(
     theta = p.flat()
     P = theta.shape[1]
     mu = np.full(N_JOINTS, cfg.lm_mu)
-    loss = _net_loss(p, dtr)
+    # the outputs and hidden activations at the current weights (from the accepted trial,
+    # for the next Gauss-Newton system; one hidden layer) and those of the last trials
+    gram, single = _lm_precision(cfg)
+    y_cur, h_cur = p.forward_flat(theta, dtr.x, None, single)
+    y_try, h_try = y_cur.copy(), h_cur.copy()
+    loss = ((y_cur - dtr.t) ** 2).mean(axis=(1, 2))
+    reuse = len(p.weights) == 2
     best_val = _net_loss(p, dva)
     best_theta = theta.copy()
     best_epoch = np.zeros(N_JOINTS, dtype=int)
@@ -337,7 +349,7 @@ def _fit_lm(
     dt = np.float32 if cfg.lm_float32 else np.float64
     for epoch in range(1, cfg.max_epochs + 1):
         adjust = None
-        if cfg.lm_float32 or cfg.lm_geodesic:  # the formed Jacobian
+        if cfg.lm_geodesic or not reuse:  # the formed Jacobian
             y, J = p.jacobian(dtr.x)
             n = J.shape[1] * J.shape[2]
             J = J.reshape(N_JOINTS, n, P).astype(dt, copy=False)
@@ -346,7 +358,7 @@ def _fit_lm(
             JtJ = (Jt @ J).astype(np.float64)
             g = (Jt @ e.astype(dt)[..., None])[..., 0].astype(np.float64)
         else:
-            gs = gn_system(p, dtr.x, dtr.t)
+            gs = gn_system(p, dtr.x, dtr.t, forward=(y_cur, h_cur), gram_dtype=gram)
             JtJ, g = gs.JtJ, gs.g
         if cfg.lm_geodesic:
 
@@ -361,10 +373,15 @@ def _fit_lm(
                 acc, small = _geodesic(p, dtr, theta, J, e, A, step, cfg.lm_geodesic_alpha)
                 return np.where(small[:, None], acc, step)
 
-        def loss_of(th: np.ndarray, p: NetParams = p) -> np.ndarray:
-            return _net_loss(p.with_flat(th), dtr)
+        def loss_of(th: np.ndarray, nets: np.ndarray, p: NetParams = p) -> np.ndarray:
+            x = dtr.x if nets.size == N_JOINTS else dtr.x[nets]
+            y_try[nets], h_try[nets] = p.forward_flat(th, x, nets, single)
+            return ((y_try[nets] - dtr.t[nets]) ** 2).mean(axis=(1, 2))
 
-        theta, mu, loss, improved = _lm_iteration(theta, mu, loss, JtJ, g, loss_of, adjust)
+        theta, mu, loss, improved = _lm_iteration(
+            theta, mu, loss, JtJ, g, loss_of, adjust, _lm_factors(cfg)
+        )
+        y_cur[improved], h_cur[improved] = y_try[improved], h_try[improved]
         p = p.with_flat(theta)
         vl = _net_loss(p, dva)
         better = vl < best_val
@@ -383,14 +400,19 @@ def _lm_iteration(
     loss: np.ndarray,
     JtJ: np.ndarray,
     g: np.ndarray,
-    loss_of: Callable[[np.ndarray], np.ndarray],
+    loss_of: Callable[[np.ndarray, np.ndarray], np.ndarray],
     adjust: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    factors: tuple[float, float] = (10.0, 10.0),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One Levenberg-Marquardt iteration of each net (rows of ``theta`` (4, P)): the step
     ``-(J^T J + mu I)^-1 g`` (``adjust(A, step)`` may correct it), taken where it lowers
-    ``loss_of`` (4,), with ``mu`` divided by 10 there and multiplied by 10 (and the step
-    retried) elsewhere, up to ``_MU_MAX``. Returns theta, mu, loss and which nets improved."""
+    the loss, with ``mu`` divided by ``factors[0]`` there and multiplied by ``factors[1]``
+    (and the step retried) elsewhere, up to ``_MU_MAX``. ``loss_of(theta_k, nets)``: the losses (k,) of the nets
+    ``nets`` (k indices) at their rows ``theta_k`` (k, P); only the nets still trying are
+    evaluated. Returns theta, mu, loss and which nets improved (the last trial of each
+    improved net is its accepted one)."""
     eye = np.eye(theta.shape[1])
+    down, up = factors
     active = mu < _MU_MAX
     improved = np.zeros(N_JOINTS, dtype=bool)
     while active.any():
@@ -403,17 +425,31 @@ def _lm_iteration(
             mu = np.where(active, mu * 10.0, mu)
             continue
         sel = active & ~improved
+        nets = np.flatnonzero(sel)
         cand = np.where(sel[:, None], theta + step, theta)
-        lc = loss_of(cand)
+        lc = np.full(N_JOINTS, np.inf)
+        lc[nets] = loss_of(cand[nets], nets)
         ok = sel & np.isfinite(lc) & (lc < loss)
         theta = np.where(ok[:, None], cand, theta)
         loss = np.where(ok, lc, loss)
-        mu = np.where(ok, np.maximum(mu / 10.0, 1e-20), mu)
+        mu = np.where(ok, np.maximum(mu / down, 1e-20), mu)
         improved |= ok
         bad = active & ~improved
-        mu = np.where(bad, mu * 10.0, mu)
+        mu = np.where(bad, mu * up, mu)
         active = bad & (mu < _MU_MAX)
     return theta, mu, loss, improved
+
+
+def _lm_factors(cfg: TrainConfig) -> tuple[float, float]:
+    """``[train] lm_damping``: the damping's (divisor after an accepted step, factor after a
+    rejected one)."""
+    return (3.0, 2.0) if cfg.lm_damping == "delayed" else (10.0, 10.0)
+
+
+def _lm_precision(cfg: TrainConfig) -> tuple[type, bool]:
+    """``[train] lm_float32``: the dtype of the ``J^T J`` tables and whether the trial
+    steps' tanh is single precision."""
+    return (np.float32, True) if cfg.lm_float32 else (np.float64, False)
 
 
 def _plateau(best_hist: list[float], cfg: TrainConfig) -> bool:
@@ -553,14 +589,27 @@ def _fit_lm_context(
         zz = fit_context(pp, dva.x, dva.t, inv_va, zz, n_in)
         return ((pp.forward(_with_z(dva.x, zz, inv_va)) - dva.t) ** 2).mean(axis=(1, 2)), zz
 
-    cur = loss(pa, z)
+    gram, single = _lm_precision(cfg)
+    # outputs and hidden activations at the current weights and contexts (as in _fit_lm)
+    y_cur, h_cur = pa.forward_flat(theta, _with_z(dtr.x, z, inv_tr), None, single)
+    y_try, h_try = y_cur.copy(), h_cur.copy()
+    cur = ((y_cur - dtr.t) ** 2).mean(axis=(1, 2))
     best_val, z_va = val_loss(pa, z_va)
     best = (theta.copy(), z.copy())
     best_epoch = np.zeros(N_JOINTS, dtype=int)
     log = _Epochs(cfg, prog, cur, best_val)
     epoch = 0
     for epoch in range(1, cfg.max_epochs + 1):
-        gs = gn_system(pa, _with_z(dtr.x, z, inv_tr), dtr.t, inv_tr, E, n_in)
+        gs = gn_system(
+            pa,
+            _with_z(dtr.x, z, inv_tr),
+            dtr.t,
+            inv_tr,
+            E,
+            n_in,
+            forward=(y_cur, h_cur),
+            gram_dtype=gram,
+        )
         assert gs.Jtz is not None and gs.Jzz is not None and gs.gz is not None
         JtJ = np.zeros((N_JOINTS, P + E * k, P + E * k))
         JtJ[:, :P, :P] = gs.JtJ
@@ -571,11 +620,18 @@ def _fit_lm_context(
             JtJ[:, sl, sl] = gs.Jzz[:, e_]
         g = np.concatenate([gs.g, gs.gz.reshape(N_JOINTS, E * k)], axis=1)
 
-        def loss_of(tz: np.ndarray, pa: NetParams = pa) -> np.ndarray:  # [weights, contexts]
-            return loss(pa.with_flat(tz[:, :P]), tz[:, P:].reshape(N_JOINTS, E, k))
+        def loss_of(  # [weights, contexts]
+            tz: np.ndarray, nets: np.ndarray, pa: NetParams = pa
+        ) -> np.ndarray:
+            x = _with_z(dtr.x[nets], tz[:, P:].reshape(nets.size, E, k), inv_tr)
+            y_try[nets], h_try[nets] = pa.forward_flat(tz[:, :P], x, nets, single)
+            return ((y_try[nets] - dtr.t[nets]) ** 2).mean(axis=(1, 2))
 
         tz = np.concatenate([theta, z.reshape(N_JOINTS, E * k)], axis=1)
-        tz, mu, cur, improved = _lm_iteration(tz, mu, cur, JtJ, g, loss_of)
+        tz, mu, cur, improved = _lm_iteration(
+            tz, mu, cur, JtJ, g, loss_of, factors=_lm_factors(cfg)
+        )
+        y_cur[improved], h_cur[improved] = y_try[improved], h_try[improved]
         theta, z = tz[:, :P], tz[:, P:].reshape(N_JOINTS, E, k)
         pa = pa.with_flat(theta)
         vl, z_va = val_loss(pa, z_va)
@@ -717,24 +773,36 @@ def _fit_lm_context_shared(
         ss = fit_shared_context(pp, dva.x, dva.t, inv_va, ss, eye_k)
         return loss(pp, ss, dva, inv_va), ss
 
+    gram, single = _lm_precision(cfg)
+
+    def train_loss(pp: NetParams, ss: np.ndarray) -> np.ndarray:
+        y, _ = pp.forward_flat(pp.flat(), _with_z(dtr.x, zof(ss), inv_tr), None, single)
+        return ((y - dtr.t) ** 2).mean(axis=(1, 2))
+
     theta = pa.flat()
     mu = np.full(N_JOINTS, cfg.lm_mu)
-    cur = loss(pa, s)
+    cur = train_loss(pa, s)
     best_val, s_va = val_loss(pa, s_va)
     best = (theta.copy(), s.copy(), s_va.copy())
     best_epoch = 0
     log = _Epochs(cfg, prog, cur, best_val)
     epoch = 0
     for epoch in range(1, cfg.max_epochs + 1):
-        gs = gn_system(pa, _with_z(dtr.x, zof(s), inv_tr), dtr.t)
+        gs = gn_system(pa, _with_z(dtr.x, zof(s), inv_tr), dtr.t, gram_dtype=gram)
 
-        def loss_of(th: np.ndarray, pa: NetParams = pa, s: np.ndarray = s) -> np.ndarray:
-            return loss(pa.with_flat(th), s)
+        def loss_of(
+            th: np.ndarray, nets: np.ndarray, pa: NetParams = pa, s: np.ndarray = s
+        ) -> np.ndarray:
+            x = _with_z(dtr.x[nets], zof(s)[nets], inv_tr)
+            y, _ = pa.forward_flat(th, x, nets, single)
+            return ((y - dtr.t[nets]) ** 2).mean(axis=(1, 2))
 
-        theta, mu, cur, improved = _lm_iteration(theta, mu, cur, gs.JtJ, gs.g, loss_of)
+        theta, mu, cur, improved = _lm_iteration(
+            theta, mu, cur, gs.JtJ, gs.g, loss_of, factors=_lm_factors(cfg)
+        )
         pa = pa.with_flat(theta)
         s = fit_shared_context(pa, dtr.x, dtr.t, inv_tr, s, eye_k, steps=1)
-        cur = loss(pa, s)
+        cur = train_loss(pa, s)
         vl, s_va = val_loss(pa, s_va)
         better = bool(vl.sum() < best_val.sum())
         if better:

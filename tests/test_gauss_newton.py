@@ -91,3 +91,51 @@ def test_rows_in_episode_runs_give_the_sums_of_any_order(rng: np.random.Generato
         np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="n_in"):
         gn.gn_system(p, x, t, ep, 5)
+
+
+@pytest.mark.parametrize("ci", [0, 2, 6])
+def test_a_given_forward_and_single_precision_tables_give_the_same_system(
+    ci: int, rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``forward`` (the trainer's accepted trial) gives the system computed from scratch,
+    to rounding, contexts included; ``gram_dtype = float32`` changes ``J^T J`` only by
+    single-precision rounding of its sums (1e-5 of its largest entry) and leaves ``J^T e``
+    and the context blocks as they are."""
+    monkeypatch.setattr(gn, "_CHUNK", 64)
+    p = _random_model(CONFIGS[ci], 80 + ci).params()
+    N = 150
+    q, dq, V = rng.normal(size=(N, 4)), rng.normal(size=(N, 4)), rng.uniform(-24, 24, (N, 4))
+    x, t = p.inputs(q, dq, V), rng.normal(size=(4, N, p.n_out))
+    ep, n_in = rng.integers(0, 5, N), x.shape[2] - 1
+    fw = p.forward_flat(p.flat(), x)
+    ref = gn.gn_system(p, x, t, ep, 5, n_in)
+    given = gn.gn_system(p, x, t, ep, 5, n_in, forward=fw)
+    single = gn.gn_system(p, x, t, ep, 5, n_in, forward=fw, gram_dtype=np.float32)
+    for f in ("JtJ", "g", "Jtz", "Jzz", "gz"):
+        np.testing.assert_allclose(getattr(given, f), getattr(ref, f), rtol=1e-12, atol=1e-12)
+        if f != "JtJ":
+            np.testing.assert_allclose(getattr(single, f), getattr(ref, f), rtol=1e-12, atol=1e-12)
+    scale = np.abs(ref.JtJ).max()
+    err = np.abs(single.JtJ - ref.JtJ).max()
+    assert 0.0 < err < 1e-5 * scale, err / scale
+
+
+@pytest.mark.parametrize("ci", [0, 4, 6])
+def test_forward_flat_of_some_nets_is_their_forward(ci: int, rng: np.random.Generator) -> None:
+    """:meth:`NetParams.forward_flat` of a subset of the nets at other parameters gives
+    the outputs and last hidden activations of :meth:`with_flat` ... ``forward`` for those
+    nets; ``single_tanh`` stays within single-precision rounding of it."""
+    p = _random_model(CONFIGS[ci], 90 + ci).params()
+    N = 40
+    q, dq, V = rng.normal(size=(N, 4)), rng.normal(size=(N, 4)), rng.uniform(-24, 24, (N, 4))
+    x = p.inputs(q, dq, V)
+    theta = p.flat() + 0.1 * rng.normal(size=p.flat().shape)
+    other = p.with_flat(theta)
+    y_all, acts = other._forward_acts(x)
+    for nets in (np.array([0, 1, 2, 3]), np.array([2]), np.array([3, 1])):
+        y, h = p.forward_flat(theta[nets], x[nets], nets)
+        np.testing.assert_allclose(y, y_all[nets], rtol=0, atol=1e-13)
+        np.testing.assert_allclose(h, acts[-1][nets], rtol=0, atol=1e-15)
+        y1, h1 = p.forward_flat(theta[nets], x[nets], nets, single_tanh=True)
+        assert 0.0 < np.abs(h1 - h).max() < 1e-6
+        np.testing.assert_allclose(y1, y, rtol=0, atol=1e-5 * (1.0 + np.abs(y).max()))

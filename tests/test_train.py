@@ -16,6 +16,7 @@ from typer.testing import CliRunner
 from nmpc.cli.main import app
 from nmpc.controller.model import load_model, read_model_meta
 from nmpc.controller.train import train
+from nmpc.workflows.schema import TrainConfig
 
 torch.set_num_threads(1)
 runner = CliRunner()
@@ -203,10 +204,15 @@ def test_geodesic_acceleration_is_the_second_directional_derivative() -> None:
 
 
 @pytest.mark.parametrize(
-    "upd", [{"lm_float32": True}, {"lm_geodesic": True}, {"lm_float32": True, "lm_geodesic": True}]
+    "upd",
+    [
+        {"lm_float32": True},
+        {"lm_geodesic": True},
+        {"lm_float32": True, "lm_geodesic": True},
+    ],
 )
 def test_lm_variants_reach_the_default_accuracy(
-    upd: dict[str, bool], trained: Path, dataset: Path, tmp_path: Path
+    upd: dict[str, bool | str], trained: Path, dataset: Path, tmp_path: Path
 ) -> None:
     """Single precision and the geodesic acceleration train to the held-out accuracy of
     the double-precision LM (within 10 %, the issue's tolerance) in the same epochs, and
@@ -219,6 +225,46 @@ def test_lm_variants_reach_the_default_accuracy(
     r, r0 = (np.asarray(m["metrics"]["one_step_rmse"]["model"]) for m in (a, ref))
     assert np.all(r <= 1.1 * r0), (r, r0)
     assert a["train_config"]["lm_float32"] == upd.get("lm_float32", False)
+
+
+def test_lm_iteration_damping_schedules_and_trials_of_the_nets_still_trying() -> None:
+    """``_lm_iteration`` on four quadratics ``|A_i theta - b_i|^2`` (J^T J and J^T e exact):
+    a net whose first step lowers the loss is tried once and its damping divided by the
+    schedule's divisor; a net whose steps fail until the damping is large enough has its
+    damping multiplied by the factor on each failure; only the nets still trying are
+    evaluated."""
+    from nmpc.controller import train as T
+
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(4, 12, 3))
+    b = rng.normal(size=(4, 12))
+    theta = np.zeros((4, 3))
+    calls: list[list[int]] = []
+
+    def loss_of(th: np.ndarray, nets: np.ndarray) -> np.ndarray:
+        calls.append(nets.tolist())
+        r = np.einsum("kij,kj->ki", A[nets], th) - b[nets]
+        # net 3's loss is wrong (larger) for any step longer than 0.05: damping must grow
+        big = (np.linalg.norm(th, axis=1) > 0.05) & (nets == 3)
+        return (r**2).sum(axis=1) + np.where(big, 1e6, 0.0)
+
+    loss0 = (b**2).sum(axis=1)
+    JtJ = 2.0 * np.einsum("kij,kil->kjl", A, A)
+    g = -2.0 * np.einsum("kij,ki->kj", A, b)
+    for factors in ((10.0, 10.0), (3.0, 2.0)):
+        calls.clear()
+        mu0 = np.full(4, 1e-3)
+        th, mu, loss, improved = T._lm_iteration(
+            theta, mu0, loss0, JtJ, g, loss_of, factors=factors
+        )
+        assert improved.all() and np.all(loss < loss0)
+        np.testing.assert_allclose(mu[:3], 1e-3 / factors[0])
+        fails = len(calls) - 1  # net 3's failed trials
+        assert fails >= 1
+        np.testing.assert_allclose(mu[3], 1e-3 * factors[1] ** fails / factors[0])
+        assert calls[0] == [0, 1, 2, 3] and all(c == [3] for c in calls[1:])
+    assert T._lm_factors(TrainConfig(lm_damping="delayed")) == (3.0, 2.0)
+    assert T._lm_factors(TrainConfig()) == (10.0, 10.0)
 
 
 def test_plateau_stops_training_early(dataset: Path, tmp_path: Path) -> None:

@@ -296,10 +296,18 @@ class TrainConfig(_Section):
     lm_mu: float = Field(
         1e-3, gt=0.0, le=1e10, description="initial Levenberg-Marquardt damping [-]"
     )
+    lm_damping: Literal["trainlm", "delayed"] = Field(
+        "trainlm",
+        description="(ours) the 'lm' damping schedule: 'trainlm' divides mu by 10 after an "
+        "accepted step and multiplies it by 10 after a rejected one (MATLAB trainlm); "
+        "'delayed' divides by 3 and multiplies by 2 (Transtrum & Sethna's delayed "
+        "gratification) [-]",
+    )
     lm_float32: bool = Field(
         False,
-        description="(ours) 'lm' forms the Jacobian's Gauss-Newton matrix J^T J and gradient "
-        "in single precision (the solve and the weights stay double) [-]",
+        description="(ours) 'lm' computes the tables of the Gauss-Newton matrix J^T J and the "
+        "trial steps' tanh in single precision (J^T e, the solve, the validation and the "
+        "weights stay double) [-]",
     )
     lm_geodesic: bool = Field(
         False,
