@@ -20,7 +20,7 @@ Optimisers (``[train] optimizer``):
   form ``J`` by :meth:`nmpc.controller.fastpred.NetParams.jacobian`).
   Each trial step evaluates only the nets still trying, and the accepted trial's
   outputs and hidden activations are the next system's (no second forward pass).
-  Options (ours): ``lm_float32`` computes the pair tables and products of ``J^T J`` and
+  Options (ours): ``lm_float32`` (on by default) computes the pair tables and products of ``J^T J`` and
   the trial steps' tanh in single precision (numpy's single-precision tanh is vectorised;
   ``J^T e``, the solve, the validation loss and the weights stay double);
   ``lm_damping = "delayed"`` divides ``mu`` by 3 after an accepted step and multiplies

@@ -206,17 +206,17 @@ def test_geodesic_acceleration_is_the_second_directional_derivative() -> None:
 @pytest.mark.parametrize(
     "upd",
     [
-        {"lm_float32": True},
+        {"lm_float32": False},
         {"lm_geodesic": True},
-        {"lm_float32": True, "lm_geodesic": True},
+        {"lm_float32": False, "lm_geodesic": True},
     ],
 )
 def test_lm_variants_reach_the_default_accuracy(
     upd: dict[str, bool | str], trained: Path, dataset: Path, tmp_path: Path
 ) -> None:
-    """Single precision and the geodesic acceleration train to the held-out accuracy of
-    the double-precision LM (within 10 %, the issue's tolerance) in the same epochs, and
-    stay deterministic."""
+    """Double precision throughout and the geodesic acceleration train to the held-out
+    accuracy of the default LM (single-precision tables; within 10 %, the issue's
+    tolerance) in the same epochs, and stay deterministic."""
     ref = read_model_meta(trained)
     wf = _lm_variant(**upd)
     a = read_model_meta(train(dataset, wf, tmp_path / "a", seed=3, quiet=True))
@@ -224,7 +224,7 @@ def test_lm_variants_reach_the_default_accuracy(
     assert a["metrics"] == b["metrics"]
     r, r0 = (np.asarray(m["metrics"]["one_step_rmse"]["model"]) for m in (a, ref))
     assert np.all(r <= 1.1 * r0), (r, r0)
-    assert a["train_config"]["lm_float32"] == upd.get("lm_float32", False)
+    assert a["train_config"]["lm_float32"] == upd.get("lm_float32", True)
 
 
 def test_lm_iteration_damping_schedules_and_trials_of_the_nets_still_trying() -> None:

@@ -304,7 +304,7 @@ class TrainConfig(_Section):
         "gratification) [-]",
     )
     lm_float32: bool = Field(
-        False,
+        True,
         description="(ours) 'lm' computes the tables of the Gauss-Newton matrix J^T J and the "
         "trial steps' tanh in single precision (J^T e, the solve, the validation and the "
         "weights stay double) [-]",
