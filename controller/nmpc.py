@@ -159,6 +159,8 @@ class NMPC:
         """Forget the warm start and the counters (``q``, ``dq`` accepted for the common interface)."""
         self._u_prev = np.zeros(4 * self.Nc)
         self._u_good: np.ndarray | None = None
+        self._f_prev = math.inf
+        self.restarts = 0
         self.steps = 0
         self.fallbacks = 0
         self._q_next_pred: np.ndarray | None = None
@@ -280,6 +282,32 @@ class NMPC:
             evaluate, u0, self.lb, self.ub, max_iter=int(self.cfg.max_iter), tol=float(self.cfg.tol)
         )
 
+    def _restart(
+        self,
+        evaluate: Callable[[np.ndarray, bool], CostEval],
+        res: SolveResult,
+        q: np.ndarray,
+        dq: np.ndarray,
+        ref: np.ndarray,
+        q_ref: np.ndarray | None,
+    ) -> SolveResult:
+        """``[controller] restart_cost_ratio``: the step's problem solved again from the
+        velocity-damping input held over the control horizon; the better of the two optima
+        (feasible before infeasible, then the lower cost)."""
+        first = (res, self._solved)
+        u1 = np.clip(np.tile(self._damping(dq), self.Nc), self.lb, self.ub)
+        alt = self._solve(evaluate, u1, q, dq, ref, q_ref)
+        self.restarts += 1
+
+        def key(r: SolveResult) -> tuple[bool, float]:
+            f = r.f if math.isfinite(r.f) else math.inf
+            return (not r.max_violation <= 1e-6, f)
+
+        if key(alt) < key(res):
+            return alt
+        res, self._solved = first
+        return res
+
     def _compiled_solver(self):
         """:func:`~nmpc.controller.solver.compiled_sqp` for the current predictor (kept while
         the predictor object is the same), or None."""
@@ -335,6 +363,10 @@ class NMPC:
         reason = ""
         try:
             res = self._solve(evaluate, u0, q, dq, ref, q_ref)
+            ratio = float(self.cfg.restart_cost_ratio)
+            fp = self._f_prev
+            if ratio > 0.0 and self.cfg.solver != "rti" and res.f > fp + (ratio - 1.0) * abs(fp):
+                res = self._restart(evaluate, res, q, dq, ref, q_ref)
             if not (np.all(np.isfinite(res.u)) and math.isfinite(res.f)):
                 reason = "non_finite"
             elif res.status in ("qp_failed", "non_finite"):
@@ -376,6 +408,7 @@ class NMPC:
             )
         assert res is not None
         u = res.u
+        self._f_prev = float(res.f)
         solved, self._solved = self._solved, None
         if solved is not None and np.array_equal(solved[0], u):  # the compiled solver's
             last["u"], last["q"], last["dq"] = solved

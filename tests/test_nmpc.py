@@ -170,3 +170,53 @@ def test_voltage_box_bounds_each_joint_inside_V_max() -> None:
         peak[vb is not None] = np.max(Vs, axis=0)
     assert np.all(peak[True] <= box + 1e-9)
     assert np.any(peak[False] > box * 1.5)
+
+
+@pytest.mark.parametrize("solver", ["sqp", "slsqp"])
+def test_restart_after_a_cost_jump_keeps_the_better_feasible_optimum(
+    solver: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``restart_cost_ratio``: where the warm-started optimum's cost rose by more than
+    (ratio - 1) times the magnitude of the previous step's, the step is solved again from the velocity-damping input and
+    the lower-cost feasible optimum is taken (an infeasible one never wins); below the
+    ratio, and with the option off, one solve only. The solver is scripted by its start."""
+    from nmpc.controller.cost import CostEval
+    from nmpc.controller.solver import SolveResult
+
+    Ts = 0.1
+    path = PolylinePath([(0.5, -0.3, 0.5), (0.5, 0.3, 0.5)], closed=False, lap_time_s=7.5)
+    q = inverse_kinematics([0.5, -0.3, 0.5], np.radians([-30, 60, -60, -60]))
+    dq = np.array([0.3, -0.2, 0.1, 0.0])
+    for ratio, script, want_f, want_calls in [
+        (2.0, {"warm": (5.0, 0.0), "damp": (3.0, 0.0)}, 3.0, 2),  # jump: the better one
+        (2.0, {"warm": (5.0, 0.0), "damp": (8.0, 0.0)}, 5.0, 2),  # jump: the warm one stays
+        (2.0, {"warm": (5.0, 0.0), "damp": (1.0, 0.5)}, 5.0, 2),  # infeasible never wins
+        (10.0, {"warm": (5.0, 0.0), "damp": (1.0, 0.0)}, 5.0, 1),  # no jump
+        (0.0, {"warm": (5.0, 0.0), "damp": (1.0, 0.0)}, 5.0, 1),  # off
+    ]:
+        ctrl = NMPC(
+            ControllerConfig(Np=5, Nc=1, solver=solver, restart_cost_ratio=ratio),
+            path,
+            NO_OBS,
+            LinearToyPredictor(Ts),
+            Ts,
+        )
+        ctrl.step(0.0, q, np.zeros(4))  # a first, real solve: its cost is the reference
+        f0 = ctrl._f_prev
+        assert np.isfinite(f0) and f0 != 0.0
+        damp = ctrl._damping(dq)
+        calls: list[str] = []
+
+        def scripted(evaluate, u0, q_, dq_, ref, q_ref, damp=damp, script=script, f0=f0):
+            which = "damp" if np.allclose(u0, damp) else "warm"
+            calls.append(which)
+            scale, viol = script[which]
+            ev = evaluate(u0, False)
+            ev = CostEval(f=f0 + (scale - 1.0) * abs(f0), g=ev.g, D_P=ev.D_P, D_O=ev.D_O)
+            return SolveResult(u0.copy(), ev.f, ev, "converged", 1, True, viol)
+
+        monkeypatch.setattr(ctrl, "_solve", scripted)
+        res = ctrl.step(Ts, q, dq)
+        assert len(calls) == want_calls and calls[0] == "warm"
+        assert res.cost == pytest.approx(f0 + (want_f - 1.0) * abs(f0))
+        assert ctrl.restarts == want_calls - 1

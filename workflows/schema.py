@@ -552,6 +552,16 @@ class ControllerConfig(_Section):
     )
     max_iter: int = Field(50, ge=1, le=10_000)
     tol: float = Field(1e-8, gt=0.0, le=1.0)
+    restart_cost_ratio: float = Field(
+        0.0,
+        ge=0.0,
+        le=1e6,
+        description="(ours) where the warm-started optimum's cost rose by more than "
+        "(this - 1) times the magnitude of the previous step's (this multiple of it, for "
+        "positive costs), solve again from the velocity-damping input and keep the "
+        "better feasible optimum (a jump of the cost marks a changed problem whose warm "
+        "start may sit in a worse basin; 0: off; sqp and slsqp) [-]",
+    )
 
     @model_validator(mode="after")
     def _ranges(self) -> ControllerConfig:
