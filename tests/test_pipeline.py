@@ -218,10 +218,20 @@ def test_checks_scoped_to_scenarios_and_the_learning_gain() -> None:
     runs["payload/neuro"] = _metrics(0.90)
     (g,) = [r for r in evaluate_checks(wf, runs) if r.name == "min_learning_gain"]
     assert not g.passed and "FAILED: min_learning_gain [payload/neuro]" in g.describe()
-    # the frozen run was not simulated
+    # the frozen run is missing (it crashed, say): the gate fails
     del runs["payload/frozen"]
     (g,) = [r for r in evaluate_checks(wf, runs) if r.name == "min_learning_gain"]
     assert not g.passed and g.value is None
+    # a workflow that does not simulate the frozen nets (or the scenario) at all, e.g. one
+    # extending smoke: the inherited gate is not evaluated
+    for upd in ({"controllers": ("neuro", "oracle")}, {"scenarios": ("nominal",)}):
+        sim = wf.simulate.model_copy(update=upd)
+        wf_sub = wf.model_copy(update={"simulate": sim})
+        assert not [r for r in evaluate_checks(wf_sub, runs) if r.name == "min_learning_gain"]
+    # the paper workflow (the default pipeline) gates the same way
+    paper = builtin_workflow("paper")
+    assert paper.checks.scenarios == ("nominal",)
+    assert paper.checks.min_learning_gain == {"payload": 1.5}
     # without checks.scenarios every run is gated
     wf_all = wf.model_copy(update={"checks": wf.checks.model_copy(update={"scenarios": None})})
     runs["payload/frozen"] = _metrics(0.95, collisions=1)

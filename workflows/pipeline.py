@@ -173,7 +173,9 @@ def evaluate_checks(wf: Workflow, run_metrics: dict[str, dict[str, Any]]) -> lis
     """Evaluate ``[checks]`` on every run's metrics (``"scenario/controller" ->
     compute_metrics``): the limits on the runs of ``checks.scenarios`` (all when None), and
     ``min_learning_gain``: per named scenario, the frozen run's RMS tracking error over the
-    neuro run's (a missing run fails the check)."""
+    neuro run's (a missing run fails the check; a gate whose runs the workflow does not
+    simulate at all, e.g. inherited by a workflow without the frozen controller, is not
+    evaluated)."""
     checks = wf.checks
     gated = None if checks.scenarios is None else set(checks.scenarios)
     results: list[CheckResult] = []
@@ -190,7 +192,10 @@ def evaluate_checks(wf: Workflow, run_metrics: dict[str, dict[str, Any]]) -> lis
             else:
                 passed = value >= limit if lower else value <= limit
             results.append(CheckResult(name, run, value, limit, bool(passed)))
+    sim = wf.simulate
     for scen, gain in checks.min_learning_gain.items():
+        if scen not in sim.scenarios or not {"neuro", "frozen"} <= set(sim.controllers):
+            continue
         neuro, frozen = run_metrics.get(f"{scen}/neuro"), run_metrics.get(f"{scen}/frozen")
         value = None
         if neuro is not None and frozen is not None:
