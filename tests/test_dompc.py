@@ -142,6 +142,7 @@ def test_closed_loop_on_the_plant(model_dir, tmp_path):
     data = builtin_workflow("paper").to_dict()
     data["scenarios"] = {"nominal": {"duration_s": 2.0}}
     data["simulate"]["scenarios"] = ["nominal"]
+    data["checks"]["min_learning_gain"] = {}  # its scenario is gone
     wf = parse_workflow(data)
     log = read_run(simulate(wf, model_dir, "nominal", "dompc", tmp_path / "run.mcap", quiet=True))
     c = log.control

@@ -729,6 +729,7 @@ def test_same_seed_same_content_hash(tmp_path):
     data = wf.to_dict()
     data["scenarios"] = {"nominal": {"duration_s": 1.5}}
     data["simulate"]["scenarios"] = ["nominal"]
+    data["checks"]["min_learning_gain"] = {}  # its scenario is gone
     wf = parse_workflow(data)
     arts = []
     for i in range(2):

@@ -34,6 +34,8 @@ def _short(wf, duration=SHORT, event_t=None):
     data = wf.to_dict()
     data["scenarios"] = scen
     data["simulate"]["scenarios"] = list(scen)
+    gains = data["checks"]["min_learning_gain"]  # the checks of the scenarios kept
+    data["checks"]["min_learning_gain"] = {k: v for k, v in gains.items() if k in scen}
     return parse_workflow(data)
 
 
