@@ -61,7 +61,7 @@ import numpy as np
 import torch
 
 from nmpc import NmpcError, __version__
-from nmpc.controller.fastpred import N_JOINTS, NetParams
+from nmpc.controller.fastpred import N_JOINTS, NetParams, mlp_forward
 from nmpc.controller.gauss_newton import gn_system
 from nmpc.controller.model import NeuralModel, save_model
 from nmpc.data.artefact import check_output
@@ -214,9 +214,14 @@ def _data(p: NetParams, tr: Transitions) -> _Data:
     return _Data(p.inputs(tr.q, tr.dq, tr.V), p.targets(tr.q, tr.dq, tr.q_next, tr.dq_next))
 
 
+def _mse(y: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Mean squared error per net of outputs ``y`` against targets ``t`` (k, N, O): (k,)."""
+    return ((y - t) ** 2).mean(axis=(1, 2))
+
+
 def _net_loss(p: NetParams, d: _Data) -> np.ndarray:
     """Mean squared normalised error per net (4,)."""
-    return ((p.forward(d.x) - d.t) ** 2).mean(axis=(1, 2))
+    return _mse(p.forward(d.x), d.t)
 
 
 class _Progress:
@@ -339,7 +344,7 @@ def _fit_lm(
     gram, single = _lm_precision(cfg)
     y_cur, h_cur = p.forward_flat(theta, dtr.x, None, single)
     y_try, h_try = y_cur.copy(), h_cur.copy()
-    loss = ((y_cur - dtr.t) ** 2).mean(axis=(1, 2))
+    loss = _mse(y_cur, dtr.t)
     reuse = len(p.weights) == 2
     best_val = _net_loss(p, dva)
     best_theta = theta.copy()
@@ -376,7 +381,7 @@ def _fit_lm(
         def loss_of(th: np.ndarray, nets: np.ndarray, p: NetParams = p) -> np.ndarray:
             x = dtr.x if nets.size == N_JOINTS else dtr.x[nets]
             y_try[nets], h_try[nets] = p.forward_flat(th, x, nets, single)
-            return ((y_try[nets] - dtr.t[nets]) ** 2).mean(axis=(1, 2))
+            return _mse(y_try[nets], dtr.t[nets])
 
         theta, mu, loss, improved = _lm_iteration(
             theta, mu, loss, JtJ, g, loss_of, adjust, _lm_factors(cfg)
@@ -582,18 +587,15 @@ def _fit_lm_context(
     P = theta.shape[1]
     mu = np.full(N_JOINTS, cfg.lm_mu)
 
-    def loss(pp: NetParams, zz: np.ndarray) -> np.ndarray:
-        return ((pp.forward(_with_z(dtr.x, zz, inv_tr)) - dtr.t) ** 2).mean(axis=(1, 2))
-
     def val_loss(pp: NetParams, zz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         zz = fit_context(pp, dva.x, dva.t, inv_va, zz, n_in)
-        return ((pp.forward(_with_z(dva.x, zz, inv_va)) - dva.t) ** 2).mean(axis=(1, 2)), zz
+        return _mse(pp.forward(_with_z(dva.x, zz, inv_va)), dva.t), zz
 
     gram, single = _lm_precision(cfg)
     # outputs and hidden activations at the current weights and contexts (as in _fit_lm)
     y_cur, h_cur = pa.forward_flat(theta, _with_z(dtr.x, z, inv_tr), None, single)
     y_try, h_try = y_cur.copy(), h_cur.copy()
-    cur = ((y_cur - dtr.t) ** 2).mean(axis=(1, 2))
+    cur = _mse(y_cur, dtr.t)
     best_val, z_va = val_loss(pa, z_va)
     best = (theta.copy(), z.copy())
     best_epoch = np.zeros(N_JOINTS, dtype=int)
@@ -625,7 +627,7 @@ def _fit_lm_context(
         ) -> np.ndarray:
             x = _with_z(dtr.x[nets], tz[:, P:].reshape(nets.size, E, k), inv_tr)
             y_try[nets], h_try[nets] = pa.forward_flat(tz[:, :P], x, nets, single)
-            return ((y_try[nets] - dtr.t[nets]) ** 2).mean(axis=(1, 2))
+            return _mse(y_try[nets], dtr.t[nets])
 
         tz = np.concatenate([theta, z.reshape(N_JOINTS, E * k)], axis=1)
         tz, mu, cur, improved = _lm_iteration(
@@ -767,7 +769,7 @@ def _fit_lm_context_shared(
         return np.broadcast_to(ss, (N_JOINTS, *ss.shape))
 
     def loss(pp: NetParams, ss: np.ndarray, d: _Data = dtr, inv: np.ndarray = inv_tr) -> np.ndarray:
-        return ((pp.forward(_with_z(d.x, zof(ss), inv)) - d.t) ** 2).mean(axis=(1, 2))
+        return _mse(pp.forward(_with_z(d.x, zof(ss), inv)), d.t)
 
     def val_loss(pp: NetParams, ss: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ss = fit_shared_context(pp, dva.x, dva.t, inv_va, ss, eye_k)
@@ -776,8 +778,8 @@ def _fit_lm_context_shared(
     gram, single = _lm_precision(cfg)
 
     def train_loss(pp: NetParams, ss: np.ndarray) -> np.ndarray:
-        y, _ = pp.forward_flat(pp.flat(), _with_z(dtr.x, zof(ss), inv_tr), None, single)
-        return ((y - dtr.t) ** 2).mean(axis=(1, 2))
+        x = _with_z(dtr.x, zof(ss), inv_tr)
+        return _mse(mlp_forward(pp.weights, pp.biases, pp.linear, x, single)[0], dtr.t)
 
     theta = pa.flat()
     mu = np.full(N_JOINTS, cfg.lm_mu)
@@ -795,7 +797,7 @@ def _fit_lm_context_shared(
         ) -> np.ndarray:
             x = _with_z(dtr.x[nets], zof(s)[nets], inv_tr)
             y, _ = pa.forward_flat(th, x, nets, single)
-            return ((y - dtr.t[nets]) ** 2).mean(axis=(1, 2))
+            return _mse(y, dtr.t[nets])
 
         theta, mu, cur, improved = _lm_iteration(
             theta, mu, cur, gs.JtJ, gs.g, loss_of, factors=_lm_factors(cfg)
