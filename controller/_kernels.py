@@ -45,9 +45,10 @@ from numba import njit
 __all__ = ["evaluate", "recursive_update", "rollout", "shared_context_update", "work_size"]
 
 
-def work_size(Np: int, Nc: int, M: int, nh: int, no: int) -> int:
-    """Length of the float64 scratch buffer ``work`` of :func:`rollout` and :func:`evaluate`."""
-    nu, n3 = 4 * Nc, max(3 * M, 1)
+def work_size(Np: int, Nc: int, M: int, nh: int, no: int, nx: int = 0) -> int:
+    """Length of the float64 scratch buffer ``work`` of :func:`rollout` and :func:`evaluate`
+    (``nx = 8``: with the derivatives w.r.t. the initial state too)."""
+    nu, n3 = 4 * Nc + nx, max(3 * M, 1)
     roll = 8 + 8 + 13 + 2 * nh + no + 12 + 16 * nu + no * nu
     cost = 8 * Np * nu + 4 * Np + 4 * Np + 12 * Np + 2 * Np + 3 * Np + 2 * Np
     cost += Np * n3 * 6 + 2 * Np + Np * 12 * nu + 8 * nu
@@ -65,9 +66,14 @@ def rollout(
 ):
     """Rollout from ``q0``, ``dq0`` (4,) [rad, rad/s] for the held inputs ``u`` (4 Nc,) [V]: fills ``q``,
     ``dq`` (Np, 4) and, with ``jac``, ``dq_du``, ``ddq_du`` (Np, 4, 4 Nc). ``waT`` is
-    ``wa`` transposed (13, 4 H), contiguous; ``work``: see :func:`work_size`."""
+    ``wa`` transposed (13, 4 H), contiguous; ``work``: see :func:`work_size`.
+
+    With ``dq_du`` (Np, 4, 4 Nc + 8) the last 8 columns are the derivatives w.r.t. the
+    initial internal state ``s0 = [q0, d0]`` (``d0 = dq0``, or ``dq0 Ts`` without ``vel``),
+    for a real-time iteration's feedback on the measured state."""
     simple, vel = mode[0] != 0, mode[1] != 0
-    nu = 4 * Nc
+    nu = dq_du.shape[2]  # columns: the 4 Nc inputs, then (optionally) the 8 initial states
+    nin = 4 * Nc
     nh = wa.shape[0]
     H = nh // 4
     no = wo.shape[0]
@@ -91,6 +97,9 @@ def rollout(
         s[4 + k] = dq0[k] if vel else dq0[k] * Ts
     for k in range(8 * nu):
         Tf[k] = 0.0
+    if nu > nin:
+        for k in range(8):
+            T[k, nin + k] = 1.0
     x[12] = 1.0
     for j in range(Np):
         hj = j if j < Nc else Nc - 1
@@ -204,9 +213,14 @@ def evaluate(
     work,
 ):
     """Rollout + cost + constraints (+ gradient, Gauss-Newton Hessian, constraint Jacobian
-    with ``jac``) at ``u``; fills the output arrays and returns the cost ``f``."""
+    with ``jac``) at ``u``; fills the output arrays and returns the cost ``f``.
+
+    ``grad`` (4 Nc + 8,), ``hess`` (4 Nc + 8, 4 Nc + 8) and ``G`` (ng, 4 Nc + 8) take the
+    derivatives w.r.t. the initial internal state ``s0`` too (see :func:`rollout`): the
+    Gauss-Newton cross-curvature ``hess[:4 Nc, 4 Nc:]`` and ``G[:, 4 Nc:]`` are what a
+    real-time iteration's feedback needs to correct the prepared QP for the measured state."""
     Np = ref.shape[0]
-    nu = 4 * Nc
+    nu = grad.shape[0]  # derivative columns: 4 Nc, or 4 Nc + 8 with the initial state
     Ts, cP, eP0, cR, eO0 = cst[0], cst[1], cst[2], cst[3], cst[4]
     delta2, kappa, dq_max, d_min = cst[5], cst[6], cst[7], cst[8]
     hard, has_qlim = cst[9] != 0.0, cst[10] != 0.0

@@ -30,7 +30,7 @@ from numba import njit
 
 from nmpc.controller._kernels import evaluate
 
-__all__ = ["CONVERGED", "LINE_SEARCH", "MAX_ITER", "NON_FINITE", "QP_FAILED", "sqp"]
+__all__ = ["CONVERGED", "LINE_SEARCH", "MAX_ITER", "NON_FINITE", "QP_FAILED", "rti_feedback", "sqp"]
 
 CONVERGED, MAX_ITER, LINE_SEARCH, QP_FAILED, NON_FINITE = 0, 1, 2, 3, 4
 _QP_OK, _QP_INFEASIBLE, _QP_MAX_ITER = 0, 1, 2
@@ -597,3 +597,44 @@ def sqp(
     for r in range(ng):
         vmax = max(vmax, -gc[r])
     return cur, status, it, converged, vmax
+
+
+@njit(cache=True)
+def rti_feedback(ds, u_lin, T, Gm, grad, Hus, g, Js, A, b, lb, ub, W, nW, elastic_weight, u_out):
+    """The feedback phase of a split real-time iteration: the QP prepared at the predicted
+    initial state, corrected to first order for the measured one, ``ds = s - s_pred``
+    (8,), and solved once; the full step is taken.
+
+    The prepared QP (:meth:`nmpc.controller.solver.RtiPhases.prepare`): ``min ½ pᵀ Gm p +
+    (grad + Hus ds)ᵀ p  s.t.  A p >= b``, the first ``g.size`` rows of ``A`` the constraint
+    Jacobian and ``b`` there ``-(g + Js ds)`` (written here), the rest the input bounds
+    about ``u_lin``; ``Tᵀ Gm T = I``; the working set ``W[:nW]`` is tried first. Writes
+    ``u_lin + p`` (clipped to ``lb``, ``ub``) to ``u_out`` and the new working set to
+    ``W``; returns ``(ok, nW)``: ``ok`` False where every QP (the elastic one too) failed."""
+    n, ng, nx = u_lin.size, g.size, ds.size
+    c = np.empty(n)
+    for a in range(n):
+        v = grad[a]
+        for k in range(nx):
+            v += Hus[a, k] * ds[k]
+        c[a] = v
+    for r in range(ng):
+        v = g[r]
+        for k in range(nx):
+            v += Js[r, k] * ds[k]
+        b[r] = -v
+    ok, p, lam = _qp_on_working_set(Gm, c, A, b, W, nW)
+    if not ok:
+        p, lam, st = _qp_dual(T, c, A, b, 200)
+        if st != _QP_OK:
+            p, lam, st = _elastic_qp(T, c, A, b, ng, elastic_weight)
+            if st != _QP_OK:
+                u_out[:] = u_lin
+                return False, nW
+    _clip_step(u_lin, 1.0, p, lb, ub, u_out)
+    nW = 0
+    for r in range(lam.size):
+        if lam[r] > 0.0:
+            W[nW] = r
+            nW += 1
+    return True, nW

@@ -492,6 +492,7 @@ def simulate(
                     int(res.iterations),
                     float(res.solve_time_s),
                     learn_s,
+                    float(res.prepare_time_s),
                 )
                 if res.predicted_q is not None:
                     log.model_error(t + Ts, np.asarray(res.predicted_q), meas.q)

@@ -33,7 +33,9 @@ from nmpc.controller.kinds import ControlStep
 from nmpc.controller.path import Reference
 from nmpc.controller.predictors import Predictor
 from nmpc.controller.solver import (
+    RtiPhases,
     SolveResult,
+    compiled_rti,
     compiled_sqp,
     solve_rti,
     solve_slsqp,
@@ -126,6 +128,9 @@ class NMPC:
         self.predictor = predictor
         self.use_kernels = True
         self._csqp: tuple[Predictor, Callable | None] | None = None
+        self._rti: tuple[Predictor, RtiPhases | None] | None = None
+        self._prepared_t: float | None = None
+        self._refs_prepared: tuple[np.ndarray, np.ndarray | None] = (np.zeros((0, 3)), None)
         self._solved: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.posture: Callable[[np.ndarray], np.ndarray] | None = None
         """The planned posture ``q_plan(t)`` (..., 4) [rad] of the cost's posture term, or None."""
@@ -161,9 +166,13 @@ class NMPC:
         self._u_good: np.ndarray | None = None
         self._f_prev = math.inf
         self.restarts = 0
+        self.relinearisations = 0
         self.steps = 0
         self.fallbacks = 0
         self._q_next_pred: np.ndarray | None = None
+        self._prepared_t = None
+        if self._rti is not None and self._rti[1] is not None:
+            self._rti[1].discard()
         self._tube_errors: list[float] = []
         self._joint_errors: list[np.ndarray] = []
         self.clearance_margin = 0.0
@@ -318,23 +327,44 @@ class NMPC:
         return cached[1]
 
     # -- the step --------------------------------------------------------------
+    def _rti_phases(self) -> RtiPhases | None:
+        """The split real-time iteration (``[controller] rti_prepare``) for the current
+        predictor, or None (not asked for, or no compiled evaluation)."""
+        c = self.cfg
+        if not (c.solver == "rti" and c.rti_prepare and self.use_kernels):
+            return None
+        pred = self._predictor
+        cached = self._rti
+        if cached is None or cached[0] is not pred:
+            cached = self._rti = (pred, compiled_rti(self.cost, pred, self.Nc))
+            self._prepared_t = None
+        return cached[1]
+
+    def _references(self, t: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """The horizon's reference points (Np, 3) and planned postures (Np, 4) or None, for
+        the measurement at ``t``."""
+        tt = t + self.Ts * np.arange(1, self.Np + 1)
+        ref = np.asarray(self._ref(tt), dtype=float)
+        q_ref = None
+        if self.posture is not None and self.cfg.posture_weight > 0.0:
+            q_ref = np.ascontiguousarray(self.posture(tt), dtype=float)
+        return ref, q_ref
+
     def step(self, t: float, q: np.ndarray, dq: np.ndarray) -> StepResult:
         """Voltages for the measurement ``q`` [rad], ``dq`` [rad/s] at time ``t`` [s]. Never raises
         on a solver failure (falls back, see the module docstring)."""
         q = np.asarray(q, dtype=float).reshape(4)
         dq = np.asarray(dq, dtype=float).reshape(4)
+        phases = self._rti_phases()
+        if phases is not None:
+            return self._step_split(phases, t, q, dq)
         self._update_tube(q)
         self._q_next_pred = None
-        ref = np.asarray(self._ref(t + self.Ts * np.arange(1, self.Np + 1)), dtype=float)
+        ref, q_ref = self._references(t)
         pred = self._predictor
         last: dict[str, np.ndarray] = {}
         fused = self.cost.fused(pred, self.Nc) if self.use_kernels else None
         held_jac = getattr(pred, "rollout_jac_held", None)
-        q_ref = None
-        if self.posture is not None and self.cfg.posture_weight > 0.0:
-            q_ref = np.ascontiguousarray(
-                self.posture(t + self.Ts * np.arange(1, self.Np + 1)), dtype=float
-            )
 
         def evaluate(u: np.ndarray, jac: bool):
             if fused is not None:  # compiled rollout + cost, same results
@@ -376,35 +406,8 @@ class NMPC:
         solve_time = time.perf_counter() - t0
         self.steps += 1
         if reason:
-            self.fallbacks += 1
-            if self._u_good is not None:
-                u = np.clip(self._shift(self._u_good), lb, ub)
-                V_seq = u.reshape(self.Nc, 4)
-                self._u_good = u
-            else:
-                V_seq = np.tile(np.clip(self._damping(dq), lb[:4], ub[:4]), (self.Nc, 1))
-                u = V_seq.ravel()
-            self._u_prev = u
-            return StepResult(
-                V=V_seq[0].copy(),
-                V_seq=V_seq.copy(),
-                cost=float("nan"),
-                status="fallback",
-                solver_status=reason,
-                iterations=res.iterations if res is not None else 0,
-                solve_time_s=solve_time,
-                converged=False,
-                fallback=True,
-                clearance_margin=self.clearance_margin,
-                joint_margin_deg=float(np.degrees(self.joint_margin.max())),
-                max_violation=float("nan"),
-                predicted_q=None,
-                q_pred=None,
-                dq_pred=None,
-                ee_pred=None,
-                ref=ref,
-                D_P=None,
-                D_O=None,
+            return self._fallback(
+                dq, ref, reason, res.iterations if res is not None else 0, solve_time
             )
         assert res is not None
         u = res.u
@@ -414,7 +417,56 @@ class NMPC:
             last["u"], last["q"], last["dq"] = solved
         elif last.get("u") is None or not np.array_equal(last["u"], u):
             evaluate(u, False)
-        qp, dqp = last["q"], last["dq"]
+        return self._result(res, last["q"], last["dq"], ref, solve_time)
+
+    def _fallback(
+        self, dq: np.ndarray, ref: np.ndarray, reason: str, iterations: int, solve_time: float
+    ) -> StepResult:
+        """The safe input after a failed solve (module docstring), counted."""
+        lb, ub = self.lb, self.ub
+        self.fallbacks += 1
+        if self._u_good is not None:
+            u = np.clip(self._shift(self._u_good), lb, ub)
+            V_seq = u.reshape(self.Nc, 4)
+            self._u_good = u
+        else:
+            V_seq = np.tile(np.clip(self._damping(dq), lb[:4], ub[:4]), (self.Nc, 1))
+            u = V_seq.ravel()
+        self._u_prev = u
+        return StepResult(
+            V=V_seq[0].copy(),
+            V_seq=V_seq.copy(),
+            cost=float("nan"),
+            status="fallback",
+            solver_status=reason,
+            iterations=iterations,
+            solve_time_s=solve_time,
+            converged=False,
+            fallback=True,
+            clearance_margin=self.clearance_margin,
+            joint_margin_deg=float(np.degrees(self.joint_margin.max())),
+            max_violation=float("nan"),
+            predicted_q=None,
+            q_pred=None,
+            dq_pred=None,
+            ee_pred=None,
+            ref=ref,
+            D_P=None,
+            D_O=None,
+        )
+
+    def _result(
+        self,
+        res: SolveResult,
+        qp: np.ndarray,
+        dqp: np.ndarray,
+        ref: np.ndarray,
+        solve_time: float,
+        prepare_time: float = 0.0,
+    ) -> StepResult:
+        """The step's result for the solution ``res`` with its predictions ``qp``, ``dqp``;
+        the solution becomes the next warm start."""
+        u = res.u
         self._u_prev = u.copy()
         self._u_good = u.copy()
         self._q_next_pred = qp[0].copy()
@@ -427,6 +479,7 @@ class NMPC:
             solver_status=res.status,
             iterations=res.iterations,
             solve_time_s=solve_time,
+            prepare_time_s=prepare_time,
             converged=res.converged,
             fallback=False,
             clearance_margin=self.clearance_margin,
@@ -440,3 +493,89 @@ class NMPC:
             D_P=res.ev.D_P.copy(),
             D_O=res.ev.D_O.copy(),
         )
+
+    def _step_split(self, phases: RtiPhases, t: float, q: np.ndarray, dq: np.ndarray) -> StepResult:
+        """``[controller] rti_prepare``: the feedback phase on the QP prepared in the step
+        before (:class:`~nmpc.controller.solver.RtiPhases`), then, after the input is known,
+        the preparation of the next step at the model's prediction of the next state.
+
+        Timed apart: ``solve_time_s`` is the feedback (measurement to input), ``prepare_time_s``
+        the evaluation at the applied input (predictions, cost, constraint status for the
+        log and the safety tube) and the next preparation. Without a preparation for this
+        ``t`` (the first step, after a reset or a fallback, or a new predictor object) both
+        phases run now, at the measured state, within ``solve_time_s``. The safety tubes
+        are updated with this step's measurement after the feedback, so they act from the
+        next step's preparation on: one step later than with the other solvers."""
+        c = self.cfg
+        t0 = time.perf_counter()
+        pt = self._prepared_t
+        ref, q_ref = (
+            self._refs_prepared
+            if pt is not None
+            and phases.ready
+            and abs(pt - t) <= 1e-9 * (1.0 + abs(t))
+            and phases.max_deviation(q) <= math.radians(float(c.rti_relinearise_deg))
+            else (None, None)
+        )
+        cold = ref is None
+        if cold:
+            self.relinearisations += 1
+        reason = ""
+        u = None
+        try:
+            if ref is None:
+                if self.prepare(t, q, dq):  # at the measured state, now
+                    ref, q_ref = self._refs_prepared
+                else:
+                    reason = "non_finite"
+                    ref, q_ref = self._references(t)
+            if not reason:
+                u = phases.feedback(q, dq)
+                if u is None:
+                    reason = "qp_failed"
+        except Exception as err:  # a broken model or solver must not stop the loop
+            reason = f"error: {type(err).__name__}: {err}"
+        solve_time = time.perf_counter() - t0
+        self.steps += 1
+        self._prepared_t = None
+        t1 = time.perf_counter()
+        fused = self.cost.fused(self._predictor, self.Nc)
+        res = None
+        if u is not None and fused is not None:
+            ev, qp, dqp = fused(q, dq, ref, u, False, q_ref)
+            if np.isfinite(ev.f) and np.all(np.isfinite(u)):
+                viol = float(np.max(-ev.g, initial=0.0))
+                status = "rti_measured" if cold else "rti"  # where it was linearised
+                res = SolveResult(u, float(ev.f), ev, status, 1, False, viol)
+            else:
+                reason = "non_finite"
+        self._update_tube(q)
+        self._q_next_pred = None
+        if res is None:
+            return self._fallback(dq, ref, reason or "non_finite", 0, solve_time)
+        out = self._result(res, qp, dqp, ref, solve_time)
+        # the next step's preparation, at the model's one-step prediction of its state
+        self.prepare(t + self.Ts, qp[0], dqp[0])
+        out.prepare_time_s = time.perf_counter() - t1
+        return out
+
+    def prepare(self, t: float, q_pred: np.ndarray, dq_pred: np.ndarray) -> bool:
+        """``[controller] rti_prepare``: prepare the step at time ``t`` [s] for the predicted
+        state ``q_pred`` [rad], ``dq_pred`` [rad/s] from the last solution shifted (what
+        :meth:`step` does after each input; public for benchmarks and for a caller with a
+        better prediction of the next state). Returns whether a QP is prepared (False
+        without the split real-time iteration, or where the evaluation was not finite)."""
+        phases = self._rti_phases()
+        self._prepared_t = None
+        if phases is None:
+            return False
+        ref, q_ref = self._references(t)
+        u = np.clip(self._shift(self._u_prev), self.lb, self.ub)
+        q_pred = np.asarray(q_pred, dtype=float).reshape(4)
+        dq_pred = np.asarray(dq_pred, dtype=float).reshape(4)
+        floor = float(self.cfg.rti_hessian_floor)
+        if not phases.prepare(q_pred, dq_pred, ref, u, self.lb, self.ub, q_ref, floor):
+            return False
+        self._prepared_t = float(t)
+        self._refs_prepared = (ref, q_ref)
+        return True

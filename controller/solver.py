@@ -53,7 +53,16 @@ from nmpc.controller import fastpred
 from nmpc.controller.cost import CostEval, NmpcCost
 from nmpc.controller.predictors import Predictor
 
-__all__ = ["SolveResult", "compiled_sqp", "solve_qp", "solve_rti", "solve_sqp", "solve_slsqp"]
+__all__ = [
+    "RtiPhases",
+    "SolveResult",
+    "compiled_rti",
+    "compiled_sqp",
+    "solve_qp",
+    "solve_rti",
+    "solve_sqp",
+    "solve_slsqp",
+]
 
 Evaluate = Callable[[np.ndarray, bool], CostEval]
 
@@ -623,3 +632,200 @@ def compiled_sqp(cost: NmpcCost, predictor: Predictor, Nc: int):
         return res, Qb[i].copy(), DQb[i].copy()
 
     return solve
+
+
+class RtiPhases:
+    """The real-time iteration split into its two phases (acados' SQP-RTI), on the fused
+    evaluation of ``cost`` for ``predictor`` (:func:`compiled_rti` builds it).
+
+    * :meth:`prepare`, before the measurement: one evaluation with derivatives at the
+      *predicted* initial state ``s_pred`` and the warm start ``u_lin`` (the last solution
+      shifted), with the derivatives w.r.t. the initial internal state too
+      (:func:`~nmpc.controller._kernels.evaluate` with 8 more columns); the QP of one
+      Gauss-Newton SQP iteration there (Hessian eigenvalues floored at ``hess_floor`` of
+      the largest, as :func:`solve_rti`).
+    * :meth:`feedback`, when the measurement ``s`` arrives: that QP corrected to first
+      order in ``ds = s - s_pred``: gradient ``grad + H_us ds`` (``H_us``: the Gauss-Newton
+      cross-curvature of inputs and initial state) and constraints ``g + J_s ds + J_u p
+      >= 0``, solved once (working set of the last feedback first); the full step is taken.
+
+    Single shooting makes the whole linearisation depend on the initial state; the
+    first-order correction is what makes its preparation possible before the state is
+    known. The prediction ``s_pred`` must be the model's one-step prediction from the
+    previous measurement and applied input; the nearer it is to the measurement, the
+    nearer the feedback is to a real-time iteration at the measured state (equal where
+    ``ds = 0``, tested). No line search: the feedback has nothing to evaluate. The
+    predictor's weights and the cost's margins are those at :meth:`prepare`.
+    """
+
+    def __init__(self, cost: NmpcCost, predictor: fastpred.FastPredictor, Nc: int, setup):
+        from nmpc.controller import _solver_kernels as sk
+
+        self._sk = sk
+        self._k, self._cst, self._geo = setup
+        self.cost = cost
+        self.predictor = predictor
+        self.Nc = int(Nc)
+        self._bufs: dict[tuple[int, int, int], tuple] = {}
+        self._prep: tuple | None = None
+        self._W = np.zeros(0, dtype=np.int64)
+        self._nW = 0
+        self.f_pred = float("nan")
+        """The cost at the prepared linearisation point (nan before a preparation)."""
+
+    @property
+    def ready(self) -> bool:
+        """Whether a prepared QP waits for its measurement."""
+        return self._prep is not None
+
+    def discard(self) -> None:
+        """Drop the prepared QP (and the working set)."""
+        self._prep = None
+        self._nW = 0
+
+    def prepare(
+        self,
+        q_pred: np.ndarray,
+        dq_pred: np.ndarray,
+        ref: np.ndarray,
+        u_lin: np.ndarray,
+        lb: np.ndarray,
+        ub: np.ndarray,
+        q_ref: np.ndarray | None = None,
+        hess_floor: float = 1e-4,
+    ) -> bool:
+        """Linearise at the predicted state ``q_pred``, ``dq_pred`` (4,) and inputs ``u_lin``
+        (4 Nc,; clipped to ``lb``, ``ub``) for the references ``ref`` (Np, 3) (``q_ref``
+        (Np, 4): planned postures). Returns False (and keeps nothing) where the evaluation is
+        not finite."""
+        self._prep = None
+        k, cst, geo = self._k, self._cst, self._geo
+        if q_ref is not None and cst[11] > 0.0:  # the kernel reads the plan from ref[:, 3:7]
+            ref = np.concatenate([ref, q_ref], axis=1)
+        kp = self.predictor.kernel_params
+        assert kp is not None  # set_params keeps the kernels' shape
+        waT, wa, wo, bo, A, B, mode, Ts, wl = kp
+        Np, Nc = ref.shape[0], self.Nc
+        nu = 4 * Nc
+        n = nu + 8
+        key = (Np, wa.shape[0], wo.shape[0])
+        buf = self._bufs.get(key)
+        if buf is None:
+            ng = self.cost.n_constraints(Np)
+            M = len(self.cost.obstacles)
+            buf = self._bufs[key] = (
+                np.empty((Np, 4)),
+                np.empty((Np, 4)),
+                np.empty(ng),
+                np.empty(Np),
+                np.empty(Np),
+                np.empty(n),
+                np.empty((n, n)),
+                np.empty((ng, n)),
+                np.empty(k.work_size(Np, Nc, M, wa.shape[0], wo.shape[0], 8)),
+            )
+        q, dq, g, DP, DO, grad, hess, G, work = buf
+        ng = g.size
+        u = np.clip(np.asarray(u_lin, dtype=np.float64), lb, ub)
+        q_pred = np.ascontiguousarray(q_pred, dtype=np.float64).reshape(4)
+        dq_pred = np.ascontiguousarray(dq_pred, dtype=np.float64).reshape(4)
+        f = k.evaluate(
+            q_pred,
+            dq_pred,
+            u,
+            np.ascontiguousarray(ref, dtype=np.float64),
+            waT,
+            wa,
+            wo,
+            bo,
+            wl,
+            A,
+            B,
+            mode,
+            Nc,
+            cst,
+            geo,
+            True,
+            q,
+            dq,
+            g,
+            DP,
+            DO,
+            grad,
+            hess,
+            G,
+            work,
+        )
+        if not (
+            np.isfinite(f)
+            and np.isfinite(g).all()
+            and np.isfinite(grad).all()
+            and np.isfinite(hess).all()
+            and np.isfinite(G).all()
+        ):
+            return False
+        T, Gm = self._sk._convexify(np.ascontiguousarray(hess[:nu, :nu]), float(hess_floor))
+        Am = np.zeros((ng + 2 * nu, nu))
+        Am[:ng] = G[:, :nu]
+        Am[ng + np.arange(nu), np.arange(nu)] = 1.0
+        Am[ng + nu + np.arange(nu), np.arange(nu)] = -1.0
+        b = np.empty(ng + 2 * nu)
+        b[ng : ng + nu] = lb - u
+        b[ng + nu :] = u - ub
+        if self._W.size != b.size:
+            self._W, self._nW = np.zeros(b.size, dtype=np.int64), 0
+        d_scale = 1.0 if mode[1] != 0 else float(Ts)  # internal state: [q, dq] or [q, dq Ts]
+        self._prep = (
+            q_pred.copy(),
+            dq_pred.copy(),
+            d_scale,
+            u,
+            T,
+            Gm,
+            grad[:nu].copy(),
+            np.ascontiguousarray(hess[:nu, nu:]),
+            g.copy(),
+            np.ascontiguousarray(G[:, nu:]),
+            Am,
+            b,
+            np.ascontiguousarray(lb, dtype=np.float64),
+            np.ascontiguousarray(ub, dtype=np.float64),
+        )
+        self.f_pred = float(f)
+        return True
+
+    def max_deviation(self, q: np.ndarray) -> float:
+        """The largest ``|q - q_pred|`` [rad] of the measured joint angles from the prepared
+        prediction (inf without a preparation)."""
+        prep = self._prep
+        if prep is None:
+            return float("inf")
+        return float(np.max(np.abs(q - prep[0])))
+
+    def feedback(self, q: np.ndarray, dq: np.ndarray, elastic_weight: float = 1e3):
+        """The inputs (4 Nc,) for the measurement ``q``, ``dq`` (4,) from the prepared QP, or
+        None where its QP failed (then nothing is prepared any more). Consumes the preparation."""
+        prep = self._prep
+        if prep is None:
+            raise RuntimeError("feedback() without prepare()")
+        self._prep = None
+        qh, dqh, d_scale, u, T, Gm, grad, Hus, g, Js, Am, b, lb, ub = prep
+        ds = np.empty(8)
+        ds[:4] = q - qh
+        ds[4:] = (dq - dqh) * d_scale
+        u_out = np.empty(u.size)
+        ok, self._nW = self._sk.rti_feedback(
+            ds, u, T, Gm, grad, Hus, g, Js, Am, b, lb, ub, self._W, self._nW,
+            float(elastic_weight), u_out,
+        )  # fmt: skip
+        return u_out if ok else None
+
+
+def compiled_rti(cost: NmpcCost, predictor: Predictor, Nc: int) -> RtiPhases | None:
+    """:class:`RtiPhases` for ``cost`` and ``predictor``, or None where the fused evaluation
+    is not available (then ``solver = "rti"`` runs both phases after the measurement)."""
+    setup = cost.kernel_setup(predictor)
+    if setup is None:
+        return None
+    assert isinstance(predictor, fastpred.FastPredictor)  # kernel_setup checked it
+    return RtiPhases(cost, predictor, Nc, setup)

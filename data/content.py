@@ -16,11 +16,11 @@ What is left out, per artefact type:
 * model directory (``model.json``): ``train_time_s``, ``version``,
   ``package_version``, the dataset's path and file sha256 (its content hash stays);
   the weights file is hashed as written;
-* run log (``.mcap``): the per-step ``solve_time_s`` and ``learn_time_s``, the
+* run log (``.mcap``): the per-step ``solve_time_s``, ``prepare_time_s`` and ``learn_time_s``, the
   metadata ``package_version``, ``model_dir`` and ``model_sha256`` (the model's
   content hash stays), and the MCAP container itself (chunking, library string);
 * report directory: ``metrics.json`` without the step-time metrics (``runtime_*``, ``solve_time_*``,
-  ``learn_time_*``),
+  ``prepare_time_*``, ``learn_time_*``),
   the package version and the inputs' paths and file hashes (their metadata stays,
   without the fields left out of a run log); figures and HTML show timings and are
   not hashed;
@@ -40,12 +40,12 @@ from nmpc.data.artefact import sha256_file
 
 __all__ = ["content_sha256", "VOLATILE_RUN_FIELDS"]
 
-VOLATILE_RUN_FIELDS = ("solve_time_s", "learn_time_s")
+VOLATILE_RUN_FIELDS = ("solve_time_s", "learn_time_s", "prepare_time_s")
 _DATASET_DROP = ("created_utc", "version")
 _COLLECT_DROP = ("wall_s", "samples_per_s", "workers")
 _MODEL_DROP = ("train_time_s", "version", "package_version")
 _RUN_META_DROP = ("package_version", "model_dir", "model_sha256")
-_TIME_METRICS = ("runtime_", "solve_time_", "learn_time_")
+_TIME_METRICS = ("runtime_", "solve_time_", "learn_time_", "prepare_time_")
 
 
 def _canon(obj: Any) -> bytes:

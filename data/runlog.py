@@ -10,7 +10,7 @@ A run log is an MCAP file with
   ==================  ==========  =====================================================
   ``/plant/state``    log rate    ``t, q[4], dq[4], ee[3], payload_mass, links[5][3]``
   ``/control``        every Ts    ``t, V[4], cost, solver_status, iterations,
-                                  solve_time_s, learn_time_s``
+                                  solve_time_s, prepare_time_s, learn_time_s``
   ``/reference``      every Ts    ``t, ref[3], tracking_error_m, path_deviation_m``
   ``/clearance``      log rate    ``t, min_clearance_m, per_obstacle_m[]``
   ``/model/error``    every Ts    ``t, predicted_q[4], measured_q[4]``
@@ -149,6 +149,10 @@ TOPICS: dict[str, dict[str, Any]] = {
             "iterations": {"type": "integer", "description": "solver iterations [-]"},
             "solve_time_s": _num("wall time of the NMPC solve [s]"),
             "learn_time_s": _num("wall time of the online model update [s]"),
+            "prepare_time_s": _num(
+                "wall time after the input was decided, spent on preparing the next step's solve "
+                "(split real-time iteration; 0 otherwise) [s]"
+            ),
         },
     ),
     "/reference": _schema(
@@ -399,6 +403,7 @@ class RunWriter:
         iterations: int,
         solve_time_s: float,
         learn_time_s: float,
+        prepare_time_s: float = 0.0,
     ) -> None:
         """``/control`` every Ts: V (4,) [V], cost [-], solver status, iterations, wall times [s]."""
         self._put(
@@ -412,6 +417,7 @@ class RunWriter:
                 "iterations": int(iterations),
                 "solve_time_s": float(solve_time_s),
                 "learn_time_s": float(learn_time_s),
+                "prepare_time_s": float(prepare_time_s),
             },
         )
 
@@ -649,7 +655,8 @@ class StateLog:
 @dataclass(frozen=True)
 class ControlLog:
     """``/control``: t (N,) [s], V (N,4) [V], cost (N,), solver_status (N,) str,
-    iterations (N,) int, solve_time_s, learn_time_s (N,) [s]."""
+    iterations (N,) int, solve_time_s, learn_time_s, prepare_time_s (N,) [s] (logs written
+    before ``prepare_time_s`` existed read zeros)."""
 
     t: np.ndarray
     V: np.ndarray
@@ -658,6 +665,7 @@ class ControlLog:
     iterations: np.ndarray
     solve_time_s: np.ndarray
     learn_time_s: np.ndarray
+    prepare_time_s: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -864,6 +872,9 @@ def _build_log(
             iterations=np.asarray([x["iterations"] for x in c], dtype=np.int64),
             solve_time_s=_arr(c, "solve_time_s", ()),
             learn_time_s=_arr(c, "learn_time_s", ()),
+            prepare_time_s=np.asarray(
+                [float(x.get("prepare_time_s", 0.0)) for x in c], dtype=np.float64
+            ),
         ),
         reference=ReferenceLog(
             t=_arr(r, "t", ()),

@@ -81,8 +81,9 @@ def scenario_events(run: RunLog) -> list[RunEvent]:
 
 
 def step_times(run: RunLog) -> np.ndarray:
-    """Wall time of each control step: solve + online update [s], (N,)."""
-    return run.control.solve_time_s + run.control.learn_time_s
+    """Wall time of each control step: solve + preparation of the next (split RTI) + online
+    update [s], (N,)."""
+    return run.control.solve_time_s + run.control.prepare_time_s + run.control.learn_time_s
 
 
 def nn_error(run: RunLog) -> np.ndarray:
@@ -213,6 +214,8 @@ def compute_metrics(
     out["runtime_fraction_under_Ts"] = _f(np.mean(s < Ts)) if s.size else None
     out["solve_time_median_s"] = _f(np.median(ctl.solve_time_s)) if s.size else None
     out["learn_time_median_s"] = _f(np.median(ctl.learn_time_s)) if s.size else None
+    out["solve_time_p99_s"] = _f(np.percentile(ctl.solve_time_s, 99)) if s.size else None
+    out["prepare_time_median_s"] = _f(np.median(ctl.prepare_time_s)) if s.size else None
 
     nn = nn_error(run)
     out["nn_rms_error_rad"] = _rms(nn)

@@ -550,6 +550,22 @@ class ControllerConfig(_Section):
         description="(ours) solver = 'rti': the QP Hessian's eigenvalues are raised to this "
         "fraction of its largest (damping of the flat, redundant directions)",
     )
+    rti_prepare: bool = Field(
+        False,
+        description="(ours) solver = 'rti': split the iteration into its two phases (acados' "
+        "SQP-RTI): after the input is applied, linearise at the model's prediction of the next "
+        "state; when the measurement comes, correct that QP to first order for the measured "
+        "state and solve it once (full step, no line search). Needs the compiled evaluation",
+    )
+    rti_relinearise_deg: float = Field(
+        0.3,
+        gt=0.0,
+        le=180.0,
+        description="(ours) rti_prepare: where a measured joint angle is farther than this from "
+        "the prepared prediction (the model was wrong, or has just been updated after a "
+        "surprise), the QP is prepared again at the measured state with the updated model "
+        "before the feedback [deg]",
+    )
     max_iter: int = Field(50, ge=1, le=10_000)
     tol: float = Field(1e-8, gt=0.0, le=1.0)
     restart_cost_ratio: float = Field(

@@ -121,6 +121,8 @@ METRIC_COLUMNS: dict[str, pa.DataType] = {
     "runtime_fraction_under_Ts": pa.float64(),
     "solve_time_median_s": pa.float64(),
     "learn_time_median_s": pa.float64(),
+    "solve_time_p99_s": pa.float64(),
+    "prepare_time_median_s": pa.float64(),
     "nn_rms_error_rad": pa.float64(),
     "nn_rms_error_per_joint_rad": pa.string(),
     "events": pa.string(),
@@ -139,6 +141,8 @@ TIMING_METRICS = (
     "runtime_fraction_under_Ts",
     "solve_time_median_s",
     "learn_time_median_s",
+    "solve_time_p99_s",
+    "prepare_time_median_s",
 )
 
 
