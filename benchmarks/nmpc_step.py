@@ -1,4 +1,5 @@
-"""One NMPC control step (solve): dedicated SQP, one real-time iteration of it (rti) and
+"""One NMPC control step (solve): dedicated SQP, one real-time iteration of it (rti), the
+same split into its preparation and feedback phases (rti_prepare) and
 scipy SLSQP on the same problems,
 with a random-weight MLP predictor (FastPredictor, paper architecture 9-10-1), for
 Np in {5, 10} x Nc in {1, 2} (paper workflow otherwise). Prints, per solver, the
@@ -7,6 +8,13 @@ cost agreement (states where SQP's cost is within 1e-6 relative of SLSQP's, lowe
 and how much above SLSQP's cost one real-time iteration ends (median, p90, relative).
 First, the time of one evaluation (rollout + cost + constraints with all derivatives,
 Np=5, Nc=1) on the compiled path and on the numpy path, and the kernels' load time.
+
+rti_prepare rows: for each state the QP is prepared (``NMPC.prepare``) at a predicted
+state off the measured one by a typical one-step prediction error (0.1 deg, 1 deg/s
+standard deviation, within the relinearisation threshold), then the step runs its
+feedback; "median" is the feedback (the latency, measurement to voltages), "prepare" the
+preparation, "after" the rest of the step after the voltages (evaluation at the applied
+input and the next preparation).
 
     python benchmarks/nmpc_step.py [--steps 60] [--no-kernels]
 """
@@ -92,20 +100,40 @@ def main() -> None:
             for k in range(args.steps)
         ]
         out = {}
-        for solver in ("sqp", "slsqp", "rti"):
-            cfg = wf.controller.model_copy(update={"solver": solver, "Np": Np, "Nc": Nc})
+        noise = [
+            (
+                np.clip(rng.normal(0, np.radians(0.1), 4), -np.radians(0.25), np.radians(0.25)),
+                rng.normal(0, np.radians(1.0), 4),
+            )
+            for _ in states
+        ]
+        for solver in ("sqp", "slsqp", "rti", "rti_prepare"):
+            split = solver == "rti_prepare"
+            upd = {"solver": "rti", "rti_prepare": True} if split else {"solver": solver}
+            cfg = wf.controller.model_copy(update={**upd, "Np": Np, "Nc": Nc})
             ctrl = NMPC(cfg, path, wf.obstacles, pred, wf.Ts)
-            times, costs, its = [], [], []
-            for t, qk, dqk in states:
+            times, costs, its, prep, after = [], [], [], [], []
+            for (t, qk, dqk), (nq, ndq) in zip(states, noise, strict=True):
+                if split:
+                    t0 = time.perf_counter()
+                    ctrl.prepare(t, qk + nq, dqk + ndq)
+                    prep.append(time.perf_counter() - t0)
                 r = ctrl.step(t, qk, dqk)
                 times.append(r.solve_time_s)
+                after.append(r.prepare_time_s)
                 costs.append(r.cost)
                 its.append(r.iterations)
             out[solver] = np.array(times), np.array(costs)
+            extra = (
+                f"  prepare {1e3 * np.median(prep):5.3f} ms  after {1e3 * np.median(after):5.3f} ms"
+                f"  relinearised {ctrl.relinearisations}"
+                if split
+                else ""
+            )
             print(
-                f"Np={Np:2d} Nc={Nc} {solver:6s} median {1e3 * np.median(times):7.2f} ms  "
-                f"p99 {1e3 * np.percentile(times, 99):7.2f} ms  mean iterations {np.mean(its):5.1f}  "
-                f"fallbacks {ctrl.fallbacks}"
+                f"Np={Np:2d} Nc={Nc} {solver:11s} median {1e3 * np.median(times):7.3f} ms  "
+                f"p99 {1e3 * np.percentile(times, 99):7.3f} ms  mean iterations {np.mean(its):5.1f}  "
+                f"fallbacks {ctrl.fallbacks}{extra}"
             )
         (ta, fa), (tb, fb) = out["sqp"], out["slsqp"]
         d = (fa - fb) / (np.abs(fb) + 1e-3)
@@ -114,13 +142,14 @@ def main() -> None:
             f"p99 {np.percentile(tb, 99) / np.percentile(ta, 99):.2f}x; cost: same {int(np.sum(np.abs(d) <= 1e-6))}, "
             f"SQP lower {int(np.sum(d < -1e-6))}, SQP higher {int(np.sum(d > 1e-6))} of {len(d)}"
         )
-        tr, fr = out["rti"]
-        dr = (fr - fb) / (np.abs(fb) + 1e-3)
-        print(
-            f"Np={Np:2d} Nc={Nc} SLSQP/RTI time: median {np.median(tb) / np.median(tr):.2f}x, "
-            f"p99 {np.percentile(tb, 99) / np.percentile(tr, 99):.2f}x; RTI cost above SLSQP's: "
-            f"median {np.median(dr):.2e}, p90 {np.percentile(dr, 90):.2e}"
-        )
+        for name in ("rti", "rti_prepare"):
+            tr, fr = out[name]
+            dr = (fr - fb) / (np.abs(fb) + 1e-3)
+            print(
+                f"Np={Np:2d} Nc={Nc} SLSQP/{name} time: median {np.median(tb) / np.median(tr):.2f}x, "
+                f"p99 {np.percentile(tb, 99) / np.percentile(tr, 99):.2f}x; its cost above SLSQP's: "
+                f"median {np.median(dr):.2e}, p90 {np.percentile(dr, 90):.2e}"
+            )
 
 
 if __name__ == "__main__":
