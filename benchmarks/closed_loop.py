@@ -6,7 +6,11 @@ per-step solve, learn and total times from the run log, against the sampling
 time Ts (the paper's bound: runtime < Ts in MATLAB).
 
     python benchmarks/closed_loop.py [--workflow paper] [--model DIR] [--scenario nominal]
-                                     [--controller neuro] [--solver sqp|slsqp] [--no-kernels]
+                                     [--controller neuro] [--solver sqp|slsqp|rti|rti_prepare]
+                                     [--no-kernels]
+
+``--solver rti_prepare`` is ``solver = "rti"`` with ``rti_prepare = true``: its "solve" is
+the feedback (the latency), "prepare" the work after the voltages are out.
 
 Without ``--model`` a model is collected and trained first with the workflow's
 settings (not timed). The compiled rollout + cost kernels (numba) are loaded, or
@@ -63,7 +67,7 @@ def main() -> None:
     ap.add_argument("--model", type=Path)
     ap.add_argument("--scenario", default="nominal")
     ap.add_argument("--controller", default="neuro")
-    ap.add_argument("--solver", choices=("sqp", "slsqp"))
+    ap.add_argument("--solver", choices=("sqp", "slsqp", "rti", "rti_prepare"))
     ap.add_argument(
         "--no-kernels", action="store_true", help="numpy path instead of the compiled kernels"
     )
@@ -78,7 +82,8 @@ def main() -> None:
     wf = load_workflow(args.workflow)
     if args.solver:
         data = wf.to_dict()
-        data["controller"]["solver"] = args.solver
+        data["controller"]["solver"] = "rti" if args.solver == "rti_prepare" else args.solver
+        data["controller"]["rti_prepare"] = args.solver == "rti_prepare"
         wf = parse_workflow(data)
     with tempfile.TemporaryDirectory() as tmp:
         model = args.model
@@ -97,15 +102,18 @@ def main() -> None:
         wall = time.perf_counter() - t0
         log = read_run(run)
     c = log.control
-    total = c.solve_time_s + c.learn_time_s
+    total = c.solve_time_s + c.prepare_time_s + c.learn_time_s
+    split = wf.controller.solver == "rti" and wf.controller.rti_prepare
     print(
         f"workflow {wf.name}, scenario {args.scenario}, controller {args.controller}, "
-        f"solver {wf.controller.solver}, Np {wf.controller.Np}, Nc {wf.controller.Nc}, Ts {wf.Ts} s, "
-        f"{c.t.size} control steps"
+        f"solver {wf.controller.solver}{' (split)' if split else ''}, Np {wf.controller.Np}, "
+        f"Nc {wf.controller.Nc}, Ts {wf.Ts} s, {c.t.size} control steps"
     )
     print(f"  solve         {_stats(c.solve_time_s)}   iterations mean {np.mean(c.iterations):.1f}")
+    if split:
+        print(f"  prepare       {_stats(c.prepare_time_s)}")
     print(f"  online update {_stats(c.learn_time_s)}")
-    print(f"  solve+update  {_stats(total)}")
+    print(f"  whole step    {_stats(total)}")
     print(
         f"  steps under Ts: {np.mean(total < wf.Ts) * 100:.1f} %   (median step / Ts = {np.median(total) / wf.Ts:.2e})"
     )

@@ -30,7 +30,7 @@ from numba import njit
 
 from nmpc.controller._kernels import evaluate
 
-__all__ = ["CONVERGED", "LINE_SEARCH", "MAX_ITER", "NON_FINITE", "QP_FAILED", "rti_feedback", "sqp"]
+__all__ = ["CONVERGED", "LINE_SEARCH", "MAX_ITER", "NON_FINITE", "QP_FAILED", "rti_feedback", "rti_prepare_qp", "sqp"]
 
 CONVERGED, MAX_ITER, LINE_SEARCH, QP_FAILED, NON_FINITE = 0, 1, 2, 3, 4
 _QP_OK, _QP_INFEASIBLE, _QP_MAX_ITER = 0, 1, 2
@@ -638,3 +638,43 @@ def rti_feedback(ds, u_lin, T, Gm, grad, Hus, g, Js, A, b, lb, ub, W, nW, elasti
             W[nW] = r
             nW += 1
     return True, nW
+
+
+@njit(cache=True)
+def rti_prepare_qp(f, g, grad, hess, G, u, lb, ub, hess_floor, Am, b, grad_u, Hus, Js):
+    """The preparation phase's QP from an evaluation with the initial-state columns
+    (:func:`~nmpc.controller._kernels.evaluate` with ``grad`` (n + nx,) …): the input
+    block's Gauss-Newton Hessian convexified (floor ``hess_floor``), the gradient
+    ``grad_u``, the cross-curvature ``Hus`` (n, nx), the constraint Jacobian into the first
+    rows of ``Am`` (whose bound rows the caller has set) and its state block ``Js``, and the
+    bound rows of ``b`` about ``u``. Returns ``(ok, T, Gm)``; ``ok`` False (nothing usable)
+    where anything evaluated is not finite."""
+    n, ng = u.size, g.size
+    nx = grad.size - n
+    ok = math.isfinite(f)
+    for r in range(ng):
+        ok = ok and math.isfinite(g[r])
+        for a in range(n + nx):
+            ok = ok and math.isfinite(G[r, a])
+    for a in range(n + nx):
+        ok = ok and math.isfinite(grad[a])
+        for c in range(n + nx):
+            ok = ok and math.isfinite(hess[a, c])
+    if not ok:
+        return False, np.empty((0, 0)), np.empty((0, 0))
+    B = np.empty((n, n))
+    for a in range(n):
+        grad_u[a] = grad[a]
+        for c in range(n):
+            B[a, c] = hess[a, c]
+        for k in range(nx):
+            Hus[a, k] = hess[a, n + k]
+        b[ng + a] = lb[a] - u[a]
+        b[ng + n + a] = u[a] - ub[a]
+    for r in range(ng):
+        for a in range(n):
+            Am[r, a] = G[r, a]
+        for k in range(nx):
+            Js[r, k] = G[r, n + k]
+    T, Gm = _convexify(B, hess_floor)
+    return True, T, Gm

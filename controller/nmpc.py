@@ -509,26 +509,20 @@ class NMPC:
         c = self.cfg
         t0 = time.perf_counter()
         pt = self._prepared_t
-        ref, q_ref = (
-            self._refs_prepared
-            if pt is not None
+        cold = not (
+            pt is not None
             and phases.ready
             and abs(pt - t) <= 1e-9 * (1.0 + abs(t))
             and phases.max_deviation(q) <= math.radians(float(c.rti_relinearise_deg))
-            else (None, None)
         )
-        cold = ref is None
+        ref, q_ref = self._references(t) if cold else self._refs_prepared
         if cold:
             self.relinearisations += 1
         reason = ""
         u = None
         try:
-            if ref is None:
-                if self.prepare(t, q, dq):  # at the measured state, now
-                    ref, q_ref = self._refs_prepared
-                else:
-                    reason = "non_finite"
-                    ref, q_ref = self._references(t)
+            if cold and not self.prepare(t, q, dq):  # at the measured state, now
+                reason = "non_finite"
             if not reason:
                 u = phases.feedback(q, dq)
                 if u is None:

@@ -25,9 +25,14 @@ where ``evaluate(u, jac)`` returns a :class:`~nmpc.controller.cost.CostEval`
   of the largest (damping along the arm's redundancy); the full step is taken when the
   merit accepts it
   (acados takes it always: here a full step from a cold start can oscillate on cost
-  eq. 10) and backtracked otherwise. One evaluation with derivatives per control step.
-  With single shooting the linearisation depends on the measured state, so the whole
-  iteration runs after the measurement (no separate preparation phase).
+  eq. 10) and backtracked otherwise. One evaluation with derivatives per control step,
+  all of it after the measurement.
+* :class:`RtiPhases` (:func:`compiled_rti`) — the same iteration split into acados'
+  two phases: with single shooting the linearisation depends on the initial state, so
+  the preparation (before the measurement) linearises at the model's prediction of it,
+  with the derivatives w.r.t. the initial state too, and the feedback corrects that QP to
+  first order for the measured state and solves it once (full step). What the NMPC runs
+  for ``solver = "rti"`` with ``rti_prepare = true``.
 * :func:`solve_slsqp` — the reference: scipy's SLSQP on the same functions.
 * :func:`compiled_sqp` — :func:`solve_sqp` and :func:`solve_rti` compiled in one call
   around the fused evaluation (:mod:`nmpc.controller._solver_kernels`; same decisions to
@@ -713,6 +718,9 @@ class RtiPhases:
         if buf is None:
             ng = self.cost.n_constraints(Np)
             M = len(self.cost.obstacles)
+            Am = np.zeros((ng + 2 * nu, nu))
+            Am[ng + np.arange(nu), np.arange(nu)] = 1.0
+            Am[ng + nu + np.arange(nu), np.arange(nu)] = -1.0
             buf = self._bufs[key] = (
                 np.empty((Np, 4)),
                 np.empty((Np, 4)),
@@ -723,12 +731,18 @@ class RtiPhases:
                 np.empty((n, n)),
                 np.empty((ng, n)),
                 np.empty(k.work_size(Np, Nc, M, wa.shape[0], wo.shape[0], 8)),
+                Am,
+                np.empty(ng + 2 * nu),
+                np.empty(nu),
+                np.empty((nu, 8)),
+                np.empty((ng, 8)),
             )
-        q, dq, g, DP, DO, grad, hess, G, work = buf
-        ng = g.size
-        u = np.clip(np.asarray(u_lin, dtype=np.float64), lb, ub)
-        q_pred = np.ascontiguousarray(q_pred, dtype=np.float64).reshape(4)
-        dq_pred = np.ascontiguousarray(dq_pred, dtype=np.float64).reshape(4)
+        q, dq, g, DP, DO, grad, hess, G, work, Am, b, grad_u, Hus, Js = buf
+        lb = np.ascontiguousarray(lb, dtype=np.float64)
+        ub = np.ascontiguousarray(ub, dtype=np.float64)
+        u = np.minimum(np.maximum(np.asarray(u_lin, dtype=np.float64), lb), ub)
+        q_pred = np.array(q_pred, dtype=np.float64).reshape(4)  # copies: kept until feedback
+        dq_pred = np.array(dq_pred, dtype=np.float64).reshape(4)
         f = k.evaluate(
             q_pred,
             dq_pred,
@@ -756,41 +770,16 @@ class RtiPhases:
             G,
             work,
         )
-        if not (
-            np.isfinite(f)
-            and np.isfinite(g).all()
-            and np.isfinite(grad).all()
-            and np.isfinite(hess).all()
-            and np.isfinite(G).all()
-        ):
+        ok, T, Gm = self._sk.rti_prepare_qp(
+            f, g, grad, hess, G, u, lb, ub, float(hess_floor), Am, b, grad_u, Hus, Js
+        )
+        if not ok:
             return False
-        T, Gm = self._sk._convexify(np.ascontiguousarray(hess[:nu, :nu]), float(hess_floor))
-        Am = np.zeros((ng + 2 * nu, nu))
-        Am[:ng] = G[:, :nu]
-        Am[ng + np.arange(nu), np.arange(nu)] = 1.0
-        Am[ng + nu + np.arange(nu), np.arange(nu)] = -1.0
-        b = np.empty(ng + 2 * nu)
-        b[ng : ng + nu] = lb - u
-        b[ng + nu :] = u - ub
         if self._W.size != b.size:
             self._W, self._nW = np.zeros(b.size, dtype=np.int64), 0
         d_scale = 1.0 if mode[1] != 0 else float(Ts)  # internal state: [q, dq] or [q, dq Ts]
-        self._prep = (
-            q_pred.copy(),
-            dq_pred.copy(),
-            d_scale,
-            u,
-            T,
-            Gm,
-            grad[:nu].copy(),
-            np.ascontiguousarray(hess[:nu, nu:]),
-            g.copy(),
-            np.ascontiguousarray(G[:, nu:]),
-            Am,
-            b,
-            np.ascontiguousarray(lb, dtype=np.float64),
-            np.ascontiguousarray(ub, dtype=np.float64),
-        )
+        # the buffers are overwritten by the next prepare(); feedback() consumes them first
+        self._prep = (q_pred, dq_pred, d_scale, u, T, Gm, grad_u, Hus, g, Js, Am, b, lb, ub)
         self.f_pred = float(f)
         return True
 
