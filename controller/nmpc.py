@@ -146,6 +146,9 @@ class NMPC:
             solve = self._compiled_solver() if self.cfg.solver in ("sqp", "rti") else None
             if solve is not None:
                 solve(z4, z4, ref, u, self.lb, self.ub, max_iter=1)
+            phases = self._rti_phases()
+            if phases is not None and phases.prepare(z4, z4, ref, u, self.lb, self.ub):
+                phases.feedback(z4, z4)
 
     @property
     def predictor(self) -> Predictor:
