@@ -77,7 +77,7 @@ def _train(
     """
     import warnings
 
-    from nmpc.controller.model import read_model_meta
+    from nmpc.controller.numpy_model import read_model_meta
     from nmpc.controller.train import train
     from nmpc.workflows.schema import load_workflow
 

@@ -30,7 +30,16 @@ from numba import njit
 
 from nmpc.controller._kernels import evaluate
 
-__all__ = ["CONVERGED", "LINE_SEARCH", "MAX_ITER", "NON_FINITE", "QP_FAILED", "rti_feedback", "rti_prepare_qp", "sqp"]
+__all__ = [
+    "CONVERGED",
+    "LINE_SEARCH",
+    "MAX_ITER",
+    "NON_FINITE",
+    "QP_FAILED",
+    "rti_feedback",
+    "rti_prepare_qp",
+    "sqp",
+]
 
 CONVERGED, MAX_ITER, LINE_SEARCH, QP_FAILED, NON_FINITE = 0, 1, 2, 3, 4
 _QP_OK, _QP_INFEASIBLE, _QP_MAX_ITER = 0, 1, 2

@@ -232,7 +232,7 @@ def _replay_data(wf: Workflow, model_dir: Path) -> Transitions | None:
     """The offline transitions the model was trained on, when ``online.replay`` asks for them."""
     if wf.online.replay == 0:
         return None
-    from nmpc.controller.model import read_model_meta
+    from nmpc.controller.numpy_model import read_model_meta
     from nmpc.controller.train import load_transitions
 
     ds = read_model_meta(model_dir).get("dataset", {}).get("path")

@@ -21,7 +21,6 @@ Model artefact (a directory, written atomically):
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -29,16 +28,18 @@ import numpy as np
 import torch
 from torch import nn
 
-from nmpc import NmpcError, __version__
 from nmpc.controller.fastpred import (
-    INPUT_LAYOUTS,
     N_INPUTS,
     N_JOINTS,
     FastPredictor,
     NetParams,
     input_layout,
 )
-from nmpc.data.artefact import atomic_dir
+from nmpc.controller.numpy_model import META as _META
+from nmpc.controller.numpy_model import MODEL_FORMAT, ModelError, read_model_meta, save_params
+from nmpc.controller.numpy_model import WEIGHTS as _WEIGHTS
+from nmpc.controller.numpy_model import architecture as _architecture
+from nmpc.controller.numpy_model import check_stats as _check_stats
 from nmpc.workflows.schema import ModelConfig, Workflow
 
 __all__ = [
@@ -51,36 +52,6 @@ __all__ = [
     "read_model_meta",
     "export_onnx",
 ]
-
-MODEL_FORMAT = 1
-_WEIGHTS = "weights.safetensors"
-_META = "model.json"
-
-
-class ModelError(NmpcError):
-    """A model artefact that is missing, malformed or does not fit the workflow."""
-
-
-def _reject_constant(name: str) -> Any:
-    raise ValueError(f"non-finite number {name} (JSON has no NaN or Infinity)")
-
-
-def _finite_json(obj: Any) -> Any:
-    """``obj`` with every non-finite float replaced by None (strict JSON)."""
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite_json(v) for v in obj]
-    return obj
-
-
-def _check_stats(name: str, arr: np.ndarray, positive: bool) -> None:
-    if not np.all(np.isfinite(arr)):
-        raise ModelError(f"normalisation.{name} has non-finite values")
-    if positive and not np.all(arr > 0.0):
-        raise ModelError(f"normalisation.{name} must be > 0 everywhere (a zero scale cannot run)")
 
 
 class JointMLP(nn.Module):
@@ -317,18 +288,7 @@ class NeuralModel(nn.Module):
 
     # -- metadata --------------------------------------------------------------
     def architecture(self) -> dict[str, Any]:
-        return {
-            "n_joints": N_JOINTS,
-            "input_layout": list(self.layout),
-            "inputs": self.cfg.inputs,
-            "hidden": list(self.cfg.hidden),
-            "activation": self.cfg.activation,
-            "predict_velocity": self.cfg.predict_velocity,
-            "increment_target": self.cfg.increment_target,
-            "context": self.cfg.context,
-            "n_out": self.n_out,
-            "Ts": self.Ts,
-        }
+        return _architecture(self.cfg, self.Ts)
 
     def check_compatible(self, workflow: Workflow) -> None:
         """Raise :class:`ModelError` unless ``workflow``'s Ts and ``[model]`` match this model."""
@@ -366,77 +326,10 @@ def save_model(
     """Write the model artefact directory ``out`` atomically (see the module docstring).
 
     ``meta`` (JSON-able) is merged into ``model.json`` (training config, metrics, ...).
-    Refuses an existing ``out`` without ``force``.
+    Refuses an existing ``out`` without ``force``. The same files as
+    :func:`nmpc.controller.numpy_model.save_params` of ``model.params()``, which it calls.
     """
-    from safetensors.torch import save_file
-
-    doc: dict[str, Any] = {"format": MODEL_FORMAT, "version": __version__}
-    doc.update(model.architecture())
-    doc["normalisation"] = {
-        k: getattr(model, k).numpy().tolist() for k in ("x_mean", "x_std", "y_mean", "y_std")
-    }
-    for k, v in (meta or {}).items():
-        if k in doc:
-            raise ModelError(f"model metadata key {k!r} is reserved")
-        doc[k] = v
-    if onnx:
-        _require_onnx()
-    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
-    for k, v in state.items():
-        if not bool(torch.isfinite(v).all()):
-            raise ModelError(f"refusing to save a model with non-finite weights ({k})")
-    for k in ("x_mean", "x_std", "y_mean", "y_std"):
-        _check_stats(k, np.asarray(doc["normalisation"][k]), k.endswith("std"))
-    text = json.dumps(_finite_json(doc), indent=1, sort_keys=True, allow_nan=False)
-    from safetensors import SafetensorError
-
-    with atomic_dir(out, force=force) as tmp:
-        try:
-            save_file(state, str(tmp / _WEIGHTS))
-        except SafetensorError as err:  # the Rust writer's I/O errors (disk full, file too large)
-            raise ModelError(
-                f"cannot write {Path(out) / _WEIGHTS}: {' '.join(str(err).split())[:200]}"
-            ) from None
-        (tmp / _META).write_text(text, encoding="utf-8")
-        if onnx:
-            export_onnx(model, tmp / "model.onnx")
-    return Path(out)
-
-
-def read_model_meta(path: str | Path) -> dict[str, Any]:
-    """``model.json`` of a model artefact directory, checked for format and layout."""
-    p = Path(path)
-    f = p / _META
-    if not p.is_dir() or not f.is_file():
-        raise ModelError(f"not a model directory (no {_META}): {p}")
-    try:
-        doc = json.loads(f.read_text(encoding="utf-8"), parse_constant=_reject_constant)
-    except (OSError, UnicodeDecodeError, ValueError) as err:  # JSONDecodeError is a ValueError
-        raise ModelError(f"{f}: cannot read: {' '.join(str(err).split())[:200]}") from None
-    if not isinstance(doc, dict):
-        raise ModelError(f"{f}: must be a JSON object, got a {type(doc).__name__}")
-    if doc.get("format") != MODEL_FORMAT:
-        raise ModelError(
-            f"{p}: model format {doc.get('format')!r} is not supported (this is {MODEL_FORMAT})"
-        )
-    if doc.get("n_joints") != N_JOINTS:
-        raise ModelError(f"{p}: model is for {doc.get('n_joints')} joints, this arm has {N_JOINTS}")
-    layout = doc.get("input_layout", list(INPUT_LAYOUTS["paper"]))
-    names = {tuple(v): k for k, v in INPUT_LAYOUTS.items()}
-    if (
-        not isinstance(layout, list)
-        or not all(isinstance(v, str) for v in layout)
-        or tuple(layout) not in names
-    ):
-        known = "; ".join(f"{k}: {list(v)}" for k, v in INPUT_LAYOUTS.items())
-        raise ModelError(f"{p}: model input layout {layout} is not one of: {known}")
-    inputs = names[tuple(layout)]
-    if doc.get("inputs", inputs) != inputs:
-        raise ModelError(
-            f"{p}: model inputs {doc.get('inputs')!r} contradict its input layout {layout}"
-        )
-    doc["input_layout"], doc["inputs"] = layout, inputs
-    return doc
+    return save_params(model.params(), model.cfg, out, meta, force=force, onnx=onnx)
 
 
 def load_model(path: str | Path, workflow: Workflow | None = None) -> NeuralModel:

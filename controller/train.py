@@ -55,19 +55,23 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from nmpc import NmpcError, __version__
 from nmpc.controller.fastpred import N_JOINTS, NetParams, mlp_forward
 from nmpc.controller.gauss_newton import gn_system
-from nmpc.controller.model import NeuralModel, save_model
+from nmpc.controller.numpy_model import initial_params, save_params, stored_params
 from nmpc.data.artefact import check_output
 from nmpc.data.content import content_sha256
 from nmpc.data.types import Transitions
 from nmpc.workflows.schema import ModelConfig, TrainConfig, Workflow, resolve_seed, section_hash
+
+if TYPE_CHECKING:  # torch is imported by the torch optimisers only (adam, lbfgs)
+    import torch
+
+    from nmpc.controller.model import NeuralModel
 
 __all__ = [
     "TrainError",
@@ -255,7 +259,29 @@ def fit(
     quiet: bool = True,
     reference_episodes: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """Train ``model`` in place (its normalisation must already be set); returns the history.
+    """Train ``model`` in place (its normalisation must already be set); returns the history
+    (:func:`fit_params` on its weights)."""
+    p, hist = fit_params(
+        model.params(), model.cfg, tr_train, tr_val, cfg, seed, quiet, reference_episodes
+    )
+    model.load_params(p)
+    return hist
+
+
+def fit_params(
+    p: NetParams,
+    model_cfg: ModelConfig,
+    tr_train: Transitions,
+    tr_val: Transitions,
+    cfg: TrainConfig,
+    seed: int = 0,
+    quiet: bool = True,
+    reference_episodes: np.ndarray | None = None,
+) -> tuple[NetParams, dict[str, Any]]:
+    """Train the nets ``p`` (architecture ``model_cfg``; their normalisation must already be
+    set) from their weights; returns the trained nets (as the model artefact stores them)
+    and the history. The Levenberg-Marquardt trainers run on numpy; only ``adam`` and
+    ``lbfgs`` import torch.
 
     ``reference_episodes``: for a context model, the episodes of the reference plant whose
     mean context becomes ``z = 0`` (None or none of them present: the mean of all).
@@ -264,24 +290,30 @@ def fit(
     for ``lm``, whose nets are trained independently). History keys:
     ``epochs``, ``best_epoch``, ``train_loss``, ``val_loss`` (lists), ``stopped_early``.
     """
-    torch.manual_seed(seed)
-    p = model.params()
     dtr, dva = _data(p, tr_train), _data(p, tr_val)
     prog = _Progress(cfg.max_epochs, quiet)
     try:
         if p.n_context:
             if cfg.optimizer != "lm":
                 raise TrainError("a context model ([model] context > 0) trains with 'lm' only")
-            hist = _fit_context_restarts(
-                model, p, dtr, dva, tr_train, tr_val, cfg, prog, seed, reference_episodes
+            out, hist = _fit_context_restarts(
+                model_cfg, p, dtr, dva, tr_train, tr_val, cfg, prog, seed, reference_episodes
             )
         elif cfg.optimizer == "lm":
-            hist = _fit_lm(model, p, dtr, dva, cfg, prog)
+            out, hist = _fit_lm(p, dtr, dva, cfg, prog)
         else:
+            import torch
+
+            from nmpc.controller.model import NeuralModel
+
+            model = NeuralModel(model_cfg, p.Ts, p.x_mean, p.x_std, p.y_mean, p.y_std)
+            model.load_params(p)
+            torch.manual_seed(seed)
             hist = _fit_torch(model, dtr, dva, cfg, prog, seed)
+            out = model.params()
     finally:
         prog.close()
-    return hist
+    return stored_params(out), hist
 
 
 class _Epochs:
@@ -334,8 +366,8 @@ class _Epochs:
 
 
 def _fit_lm(
-    model: NeuralModel, p: NetParams, dtr: _Data, dva: _Data, cfg: TrainConfig, prog: _Progress
-) -> dict[str, Any]:
+    p: NetParams, dtr: _Data, dva: _Data, cfg: TrainConfig, prog: _Progress
+) -> tuple[NetParams, dict[str, Any]]:
     theta = p.flat()
     P = theta.shape[1]
     mu = np.full(N_JOINTS, cfg.lm_mu)
@@ -395,8 +427,7 @@ def _fit_lm(
         best_epoch = np.where(better, epoch, best_epoch)
         if log.end(epoch, loss, vl, best_val, bool(better.any()), improved, mu):
             break
-    model.load_params(p.with_flat(best_theta))
-    return log.finish(epoch, best_epoch.tolist(), best_val)
+    return p.with_flat(best_theta), log.finish(epoch, best_epoch.tolist(), best_val)
 
 
 def _lm_iteration(
@@ -820,7 +851,7 @@ def _fit_lm_context_shared(
 
 
 def _fit_context_restarts(
-    model: NeuralModel,
+    model_cfg: ModelConfig,
     p: NetParams,
     dtr: _Data,
     dva: _Data,
@@ -830,15 +861,14 @@ def _fit_context_restarts(
     prog: _Progress,
     seed: int,
     reference_episodes: np.ndarray | None = None,
-) -> dict[str, Any]:
+) -> tuple[NetParams, dict[str, Any]]:
     """``cfg.restarts`` trainings of a context model from different initial weights and
     contexts; per net (the nets train independently) the one with the lowest validation
     loss is kept. Then the shared axes (``context_map``) of the kept nets' contexts."""
     best: tuple[NetParams, dict[str, Any], np.ndarray, np.ndarray, int] | None = None
     for r in range(cfg.restarts):
-        if r:
-            torch.manual_seed(seed + r)
-            p = NeuralModel(model.cfg, model.Ts, p.x_mean, p.x_std, p.y_mean, p.y_std).params()
+        if r:  # the initial weights of a NeuralModel built after torch.manual_seed(seed + r)
+            p = initial_params(model_cfg, p.Ts, p.x_mean, p.x_std, p.y_mean, p.y_std, seed + r)
         fit_one = _fit_lm_context_shared if cfg.context_shared else _fit_lm_context
         got = fit_one(p, dtr, dva, tr_train, tr_val, cfg, prog, seed + r, reference_episodes)
         if best is None:
@@ -873,7 +903,7 @@ def _fit_context_restarts(
     Z = z_w.transpose(1, 0, 2).reshape(E, N_JOINTS * k)
     _, sv, Vt = np.linalg.svd(Z, full_matrices=False)
     A = (Vt[:k].T * (sv[:k] / np.sqrt(E))).reshape(N_JOINTS, k, k)
-    model.load_params(replace(out, context_map=A))
+    trained = replace(out, context_map=A)
     eps_tr, _ = _episode_index(tr_train)
     hist.update(
         best_val_loss=best_val.tolist(),
@@ -885,12 +915,14 @@ def _fit_context_restarts(
             "shared_axes_explained": float((sv[:k] ** 2).sum() / (sv**2).sum()),
         },
     )
-    return hist
+    return trained, hist
 
 
 def _fit_torch(
     model: NeuralModel, dtr: _Data, dva: _Data, cfg: TrainConfig, prog: _Progress, seed: int
 ) -> dict[str, Any]:
+    import torch
+
     xt = torch.as_tensor(dtr.x.transpose(1, 0, 2).copy())
     tt = torch.as_tensor(dtr.t.transpose(1, 0, 2).copy())
     xv = torch.as_tensor(dva.x.transpose(1, 0, 2).copy())
@@ -1069,10 +1101,12 @@ def train(
     tr_train, tr_val = tr.select(m_train), tr.select(m_val)
     if len(tr_train) < 2:
         raise TrainError(f"dataset {dataset_path}: only {len(tr_train)} training rows")
-    torch.manual_seed(seed)
-    model = NeuralModel(workflow.model, workflow.Ts, *fit_normalisation(tr_train, workflow.model))
-    hist = fit(
-        model,
+    # the initial weights of NeuralModel after torch.manual_seed(seed), without torch
+    x_mean, x_std, y_mean, y_std = fit_normalisation(tr_train, workflow.model)
+    p0 = initial_params(workflow.model, workflow.Ts, x_mean, x_std, y_mean, y_std, seed=seed)
+    p, hist = fit_params(
+        p0,
+        workflow.model,
         tr_train,
         tr_val,
         workflow.train,
@@ -1080,11 +1114,7 @@ def train(
         quiet=quiet,
         reference_episodes=nominal_episodes(dataset_path),
     )
-    metrics = (
-        evaluate_context(model.params(), tr_val)
-        if workflow.model.context
-        else evaluate(model.params(), tr_val)
-    )
+    metrics = evaluate_context(p, tr_val) if workflow.model.context else evaluate(p, tr_val)
     meta = {
         "train_config": workflow.train.model_dump(mode="json"),
         "workflow": workflow.to_dict(),
@@ -1106,4 +1136,4 @@ def train(
         "metrics": metrics,
         "train_time_s": time.perf_counter() - t0,
     }
-    return save_model(model, out, meta, force=force, onnx=onnx)
+    return save_params(p, workflow.model, out, meta, force=force, onnx=onnx)
