@@ -26,7 +26,7 @@ from nmpc.controller.path import PolylinePath
 from nmpc.workflows.schema import ControllerConfig, Workflow, resolve_seed
 
 if TYPE_CHECKING:
-    from nmpc.controller.model import NeuralModel
+    from nmpc.controller.fastpred import NetParams
     from nmpc.controller.predictors import Predictor
     from nmpc.data.types import Transitions
     from nmpc.plant_fmu.plant import Plant
@@ -137,7 +137,7 @@ class RunSetup:
     arm: Arm
     path: PolylinePath
     obstacles: Spheres
-    model: NeuralModel | None
+    model: NetParams | None
     model_dir: Path | None
     model_meta: dict[str, Any] | None
 
@@ -217,7 +217,9 @@ def make_controller(
         learner = OnlineLearner(model, wf.online, replay=_replay_data(wf, model_dir), seed=seed)
         predictor = learner.predictor
     else:
-        predictor = model.predictor()
+        from nmpc.controller.fastpred import FastPredictor
+
+        predictor = FastPredictor(model)
     if kind.name == "dompc":  # do-mpc as a peer (the dompc extra), imported only when asked for
         from nmpc.controller.dompc import DoMpcController
 
@@ -274,9 +276,9 @@ def preflight(
     if kind.needs_model:
         if mdir is None:
             raise NmpcError(f"controller {controller!r} needs a trained model: pass --model DIR")
-        from nmpc.controller.model import load_model, read_model_meta
+        from nmpc.controller.numpy_model import load_params, read_model_meta
 
-        model = load_model(mdir, workflow=wf)  # small nets: loading is the compatibility check
+        model, _ = load_params(mdir, workflow=wf)  # small nets: loading is the check
         meta = read_model_meta(mdir)
     check_output(out, force, kind="file", inputs=[mdir] if mdir is not None else [])
     from nmpc.data.runlog import check_partial

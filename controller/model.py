@@ -35,10 +35,15 @@ from nmpc.controller.fastpred import (
     NetParams,
     input_layout,
 )
-from nmpc.controller.numpy_model import META as _META
-from nmpc.controller.numpy_model import MODEL_FORMAT, ModelError, read_model_meta, save_params
-from nmpc.controller.numpy_model import WEIGHTS as _WEIGHTS
+from nmpc.controller.numpy_model import (
+    MODEL_FORMAT,
+    ModelError,
+    load_params,
+    read_model_meta,
+    save_params,
+)
 from nmpc.controller.numpy_model import architecture as _architecture
+from nmpc.controller.numpy_model import check_compatible as _check_compatible
 from nmpc.controller.numpy_model import check_stats as _check_stats
 from nmpc.workflows.schema import ModelConfig, Workflow
 
@@ -295,27 +300,6 @@ class NeuralModel(nn.Module):
         _check_compatible(self.architecture(), workflow)
 
 
-def _check_compatible(arch: dict[str, Any], workflow: Workflow) -> None:
-    if not np.isclose(arch["Ts"], workflow.Ts, rtol=1e-12, atol=0.0):
-        raise ModelError(
-            f"model was trained for Ts = {arch['Ts']} s, the workflow has Ts = {workflow.Ts} s"
-        )
-    m = workflow.model
-    for key, want in (
-        ("inputs", m.inputs),
-        ("hidden", list(m.hidden)),
-        ("activation", m.activation),
-        ("predict_velocity", m.predict_velocity),
-        ("increment_target", m.increment_target),
-        ("context", m.context),
-    ):
-        if arch.get(key, 0 if key == "context" else None) != want:
-            raise ModelError(
-                f"model architecture differs from the workflow's [model]: "
-                f"{key} = {arch[key]!r} in the model, {want!r} in the workflow"
-            )
-
-
 def save_model(
     model: NeuralModel,
     out: str | Path,
@@ -333,54 +317,12 @@ def save_model(
 
 
 def load_model(path: str | Path, workflow: Workflow | None = None) -> NeuralModel:
-    """Load a model artefact directory; with ``workflow``, also check it is compatible."""
-    from pydantic import ValidationError
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
-    doc = read_model_meta(path)
-    try:
-        hidden = doc["hidden"]
-        if not isinstance(hidden, list):
-            raise TypeError(f"hidden must be a list, got {type(hidden).__name__}")
-        cfg = ModelConfig(
-            inputs=doc["inputs"],
-            hidden=tuple(hidden),
-            activation=doc["activation"],
-            predict_velocity=doc["predict_velocity"],
-            increment_target=doc["increment_target"],
-            context=doc.get("context", 0),
-        )
-        Ts = doc["Ts"]
-        if isinstance(Ts, bool) or not isinstance(Ts, (int, float)):
-            raise TypeError(f"Ts must be a number, got {Ts!r}")
-        nrm = doc["normalisation"]
-        stats = [
-            np.asarray(nrm[k], dtype=np.float64) for k in ("x_mean", "x_std", "y_mean", "y_std")
-        ]
-        model = NeuralModel(cfg, float(Ts), *stats)
-    except ValidationError as err:
-        first = err.errors()[0]
-        loc = ".".join(str(x) for x in first["loc"])
-        raise ModelError(f"{path}: {_META}: {loc}: {first['msg']}") from None
-    except KeyError as err:
-        raise ModelError(f"{path}: malformed {_META}: missing key {err}") from None
-    except (TypeError, ValueError) as err:
-        raise ModelError(f"{path}: malformed {_META}: {' '.join(str(err).split())[:200]}") from None
-    try:
-        state = load_file(str(Path(path) / _WEIGHTS))
-        model.load_state_dict(state, strict=True)
-    except (OSError, SafetensorError, RuntimeError) as err:
-        raise ModelError(
-            f"{path}: weights do not match the architecture in {_META}: "
-            f"{' '.join(str(err).split())[:200]}"
-        ) from None
-    for k, v in model.state_dict().items():
-        if not bool(torch.isfinite(v).all()):
-            raise ModelError(f"{path}: weights have non-finite values ({k})")
+    """Load a model artefact directory; with ``workflow``, also check it is compatible
+    (:func:`nmpc.controller.numpy_model.load_params`, into the torch nets)."""
+    p, cfg = load_params(path, workflow)
+    model = NeuralModel(cfg, p.Ts, p.x_mean, p.x_std, p.y_mean, p.y_std)
+    model.load_params(p)
     model.eval()
-    if workflow is not None:
-        model.check_compatible(workflow)
     return model
 
 

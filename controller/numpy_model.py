@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -30,13 +31,15 @@ import numpy as np
 from nmpc import NmpcError, __version__
 from nmpc.controller.fastpred import INPUT_LAYOUTS, N_JOINTS, NetParams, input_layout
 from nmpc.data.artefact import atomic_dir
-from nmpc.workflows.schema import ModelConfig
+from nmpc.workflows.schema import ModelConfig, Workflow
 
 __all__ = [
     "MODEL_FORMAT",
     "ModelError",
     "architecture",
+    "check_compatible",
     "initial_params",
+    "load_params",
     "read_model_meta",
     "save_params",
     "state_dict",
@@ -279,3 +282,107 @@ def read_model_meta(path: str | Path) -> dict[str, Any]:
         )
     doc["input_layout"], doc["inputs"] = layout, inputs
     return doc
+
+
+def check_compatible(arch: dict[str, Any], workflow: Workflow) -> None:
+    """Raise :class:`ModelError` unless ``workflow``'s Ts and ``[model]`` match ``arch``."""
+    if not np.isclose(arch["Ts"], workflow.Ts, rtol=1e-12, atol=0.0):
+        raise ModelError(
+            f"model was trained for Ts = {arch['Ts']} s, the workflow has Ts = {workflow.Ts} s"
+        )
+    m = workflow.model
+    for key, want in (
+        ("inputs", m.inputs),
+        ("hidden", list(m.hidden)),
+        ("activation", m.activation),
+        ("predict_velocity", m.predict_velocity),
+        ("increment_target", m.increment_target),
+        ("context", m.context),
+    ):
+        if arch.get(key, 0 if key == "context" else None) != want:
+            raise ModelError(
+                f"model architecture differs from the workflow's [model]: "
+                f"{key} = {arch[key]!r} in the model, {want!r} in the workflow"
+            )
+
+
+def load_params(
+    path: str | Path, workflow: Workflow | None = None
+) -> tuple[NetParams, ModelConfig]:
+    """The nets of a model artefact directory and their architecture, without torch; with
+    ``workflow``, also check they fit it. Every defect is one :class:`ModelError`."""
+    from pydantic import ValidationError
+    from safetensors import SafetensorError
+    from safetensors.numpy import load_file
+
+    doc = read_model_meta(path)
+    try:
+        hidden = doc["hidden"]
+        if not isinstance(hidden, list):
+            raise TypeError(f"hidden must be a list, got {type(hidden).__name__}")
+        cfg = ModelConfig(
+            inputs=doc["inputs"],
+            hidden=tuple(hidden),
+            activation=doc["activation"],
+            predict_velocity=doc["predict_velocity"],
+            increment_target=doc["increment_target"],
+            context=doc.get("context", 0),
+        )
+        Ts = doc["Ts"]
+        if isinstance(Ts, bool) or not isinstance(Ts, (int, float)):
+            raise TypeError(f"Ts must be a number, got {Ts!r}")
+        nrm = doc["normalisation"]
+        xm, xs, ym, ys = (
+            np.asarray(nrm[k], dtype=np.float64) for k in ("x_mean", "x_std", "y_mean", "y_std")
+        )
+        template = initial_params(cfg, float(Ts), xm, xs, ym, ys, seed=0)  # checks Ts, shapes
+    except ValidationError as err:
+        first = err.errors()[0]
+        loc = ".".join(str(x) for x in first["loc"])
+        raise ModelError(f"{path}: {META}: {loc}: {first['msg']}") from None
+    except KeyError as err:
+        raise ModelError(f"{path}: malformed {META}: missing key {err}") from None
+    except (TypeError, ValueError) as err:
+        raise ModelError(f"{path}: malformed {META}: {' '.join(str(err).split())[:200]}") from None
+    want = state_dict(template)
+    try:
+        state = load_file(str(Path(path) / WEIGHTS))
+        missing = sorted(set(want) - set(state))
+        extra = sorted(set(state) - set(want))
+        if missing or extra:
+            raise ValueError(f"missing keys {missing}, unexpected keys {extra}")
+        for k, v in want.items():
+            if state[k].shape != v.shape:
+                raise ValueError(f"{k}: shape {state[k].shape} in the file, {v.shape} expected")
+    except (OSError, SafetensorError, ValueError) as err:
+        raise ModelError(
+            f"{path}: weights do not match the architecture in {META}: "
+            f"{' '.join(str(err).split())[:200]}"
+        ) from None
+    for k, v in state.items():
+        if not np.all(np.isfinite(v)):
+            raise ModelError(f"{path}: weights have non-finite values ({k})")
+    layers = range(len(template.weights))
+
+    def stack(kind: str, li: int) -> np.ndarray:
+        return np.stack(
+            [
+                np.asarray(state[f"nets.{i}.layers.{2 * li}.{kind}"], np.float64)
+                for i in range(N_JOINTS)
+            ]
+        )
+
+    p = replace(
+        template,
+        weights=tuple(stack("weight", li) for li in layers),
+        biases=tuple(stack("bias", li) for li in layers),
+    )
+    if cfg.context:
+        p = replace(
+            p,
+            context_weights=np.asarray(state["context_weights"], np.float64),
+            context_map=np.asarray(state["context_map"], np.float64),
+        )
+    if workflow is not None:
+        check_compatible(architecture(cfg, p.Ts), workflow)
+    return p, cfg

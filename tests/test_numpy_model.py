@@ -122,3 +122,32 @@ def test_numpy_training_does_not_import_torch(tmp_path: Path) -> None:
     got = load_model(tmp_path / "m").params()
     want = model.params()
     assert _same(got.weights, want.weights) and _same(got.biases, want.biases)
+
+
+def test_a_neuro_run_loads_its_model_without_torch(tmp_path: Path) -> None:
+    """``nmpc simulate``'s set-up reads the model with numpy (``load_params``): the same
+    nets as ``load_model``, and torch is never imported."""
+    from nmpc.controller.numpy_model import load_params
+    from nmpc.workflows.schema import builtin_workflow
+
+    wf = builtin_workflow("fast")
+    rng = np.random.default_rng(0)
+    p = initial_params(wf.model, wf.Ts, *_stats(rng, wf.model), seed=4)
+    save_params(p, wf.model, tmp_path / "m")
+    got, cfg = load_params(tmp_path / "m", wf)
+    want = load_model(tmp_path / "m", wf).params()
+    assert cfg == wf.model
+    assert _same(got.weights, want.weights) and _same(got.biases, want.biases)
+    code = (
+        "import sys\n"
+        "from nmpc.workflows.schema import builtin_workflow\n"
+        "from nmpc.controller.closed_loop import preflight, make_controller\n"
+        "wf = builtin_workflow('fast')\n"
+        f"s = preflight(wf, {str(tmp_path / 'm')!r}, 'nominal', 'neuro', {str(tmp_path / 'r.mcap')!r})\n"
+        "class P: fmu_path = None\n"
+        "ctrl, sha = make_controller(s, wf, P(), 0, 1.0)\n"
+        "r = ctrl.step(0.0, s.q0, s.q0 * 0)\n"
+        "assert not r.fallback\n"
+        "assert 'torch' not in sys.modules, 'torch was imported'\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=300)
