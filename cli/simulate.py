@@ -32,6 +32,8 @@ def _summary_table(metrics: dict, title: str):
         ("solver fallbacks", "fallback_count", 1, ""),
         ("step time median", "runtime_median_s", 1e3, "ms"),
         ("step time p99", "runtime_p99_s", 1e3, "ms"),
+        ("latency (solve) median", "solve_time_median_s", 1e3, "ms"),
+        ("latency (solve) p99", "solve_time_p99_s", 1e3, "ms"),
     ]
     table = Table(title=title, show_header=False)
     for label, key, scale, unit in rows:

@@ -56,6 +56,8 @@ METRIC_UNITS: dict[str, tuple[str, str, float]] = {
     "runtime_p99_s": ("step time p99", "ms", 1e3),
     "runtime_max_s": ("step time max", "ms", 1e3),
     "runtime_fraction_under_Ts": ("steps under Ts", "%", 100.0),
+    "solve_time_median_s": ("latency (solve) median", "ms", 1e3),
+    "solve_time_p99_s": ("latency (solve) p99", "ms", 1e3),
     "nn_rms_error_rad": ("NN one-step RMS error", "mrad", 1e3),
     "recovery_time_s": ("recovery time after payload change", "s", 1.0),
     "settling_time_s": ("settling time after payload change", "s", 1.0),
