@@ -336,6 +336,8 @@ class NMPC:
         c = self.cfg
         if not (c.solver == "rti" and c.rti_prepare and self.use_kernels):
             return None
+        if type(self)._solve is not NMPC._solve:  # a subclass solves another way (do-mpc)
+            return None
         pred = self._predictor
         cached = self._rti
         if cached is None or cached[0] is not pred:
