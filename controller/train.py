@@ -93,24 +93,26 @@ class TrainError(NmpcError):
 
 def load_transitions(path: str | Path) -> tuple[Transitions, str, int]:
     """Read a dataset; returns (finite rows, file sha256, number of dropped non-finite rows)."""
-    from nmpc.data.dataset import read_dataset
+    from nmpc.data.dataset import columns_to_transitions, read_columns
 
-    ds = read_dataset(path)
-    frame = ds.frame
-    if len(frame) == 0:
+    cols, _, sha = read_columns(path)
+    n = len(cols["t"])
+    if n == 0:
         raise TrainError(f"dataset {path} has no rows")
-    num = frame.drop(columns=["episode", "k"]).to_numpy(np.float64)
-    good = np.isfinite(num).all(axis=1)
+    good = np.ones(n, dtype=bool)
+    for c, v in cols.items():
+        if c not in ("episode", "k"):
+            good &= np.isfinite(v)
     dropped = int((~good).sum())
-    if dropped == len(frame):
+    if dropped == n:
         raise TrainError(f"dataset {path}: all {dropped} rows have non-finite values")
     if dropped:
         warnings.warn(
-            f"dataset {path}: dropped {dropped} of {len(frame)} rows with non-finite values",
+            f"dataset {path}: dropped {dropped} of {n} rows with non-finite values",
             stacklevel=2,
         )
-        frame = frame[good]
-    return ds.transitions() if not dropped else _frame_tr(frame), ds.sha256, dropped
+        cols = {c: v[good] for c, v in cols.items()}
+    return columns_to_transitions(cols), sha, dropped
 
 
 def joint_box(path: str | Path) -> dict[str, list[float]] | None:
@@ -159,12 +161,6 @@ def check_dataset_fits(path: str | Path, tr: Transitions, workflow: Workflow) ->
                 f"dataset {path} {what} Ts = {ts:g} s, the workflow has Ts = {workflow.Ts:g} s; "
                 "collect data with this workflow or train with the dataset's"
             )
-
-
-def _frame_tr(frame: Any) -> Transitions:
-    from nmpc.data.dataset import frame_to_transitions
-
-    return frame_to_transitions(frame.reset_index(drop=True))
 
 
 def split_by_episode(

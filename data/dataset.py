@@ -35,16 +35,18 @@ import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from nmpc import NmpcError, __version__
 from nmpc.data.artefact import atomic_path, sha256_file
 from nmpc.data.types import Transitions
+
+if TYPE_CHECKING:  # pandas is imported where a frame is made (not by read_columns)
+    import pandas as pd
 
 __all__ = [
     "COLUMNS",
@@ -152,26 +154,34 @@ def transitions_to_frame(tr: Transitions) -> pd.DataFrame:
         for i in _J:
             cols[f"{name}{i}_next"] = getattr(tr, f"{name}_next")[:, i - 1]
     cols["payload_mass"] = tr.payload_mass
+    import pandas as pd
+
     return pd.DataFrame(cols, columns=list(COLUMNS))
 
 
 def frame_to_transitions(frame: pd.DataFrame) -> Transitions:
     """Inverse of :func:`transitions_to_frame`."""
     _check_columns(list(frame.columns))
+    return columns_to_transitions({c: frame[c].to_numpy() for c in COLUMNS})
+
+
+def columns_to_transitions(cols: dict[str, np.ndarray]) -> Transitions:
+    """A batch from the declared columns (name -> (N,) array), e.g. :func:`read_columns`'."""
+    _check_columns(list(cols))
 
     def mat(fmt: str) -> np.ndarray:
-        return frame[[fmt.format(i) for i in _J]].to_numpy(np.float64)
+        return np.stack([np.asarray(cols[fmt.format(i)], np.float64) for i in _J], axis=1)
 
-    return Transitions(
-        episode=frame["episode"].to_numpy(np.int64),
-        k=frame["k"].to_numpy(np.int64),
-        t=frame["t"].to_numpy(np.float64),
+    return Transitions(  # copies: Arrow's zero-copy arrays are read-only
+        episode=np.array(cols["episode"], np.int64),
+        k=np.array(cols["k"], np.int64),
+        t=np.array(cols["t"], np.float64),
         q=mat("q{}"),
         dq=mat("dq{}"),
         V=mat("V{}"),
         q_next=mat("q{}_next"),
         dq_next=mat("dq{}_next"),
-        payload_mass=frame["payload_mass"].to_numpy(np.float64),
+        payload_mass=np.array(cols["payload_mass"], np.float64),
     )
 
 
@@ -336,11 +346,12 @@ def _group(col: str) -> str:
     return col.removesuffix("_next").rstrip("1234")
 
 
-def check_values(frame: pd.DataFrame, source: str = "dataset") -> None:
+def check_values(frame: pd.DataFrame | dict[str, np.ndarray], source: str = "dataset") -> None:
     """Refuse absurd values: magnitudes beyond :data:`LIMITS`, negative indices or payloads.
-    (Non-finite rows are left to the reader: training drops them and says so.)"""
+    (Non-finite rows are left to the reader: training drops them and says so.) ``frame``:
+    a data frame or the columns (name -> array)."""
     for c in COLUMNS:
-        v = frame[c].to_numpy()
+        v = np.asarray(frame[c])
         if c in ("episode", "k"):
             if v.size and v.min() < 0:
                 raise DatasetError(f"{source}: column {c!r} has negative values")
@@ -356,8 +367,10 @@ def check_values(frame: pd.DataFrame, source: str = "dataset") -> None:
             raise DatasetError(f"{source}: column 'payload_mass' has negative values")
 
 
-def read_dataset(path: str | Path) -> Dataset:
-    """Read and validate a dataset written by :func:`write_dataset`.
+def read_columns(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any], str]:
+    """The rows of a dataset written by :func:`write_dataset` as numpy columns (name ->
+    (N,) array, the declared order), its metadata and the file's sha256: the checks of
+    :func:`read_dataset` without pandas.
 
     Raises :class:`DatasetError` for a missing or unreadable file, a file that
     is not Parquet, a different schema version or columns that do not match.
@@ -366,7 +379,7 @@ def read_dataset(path: str | Path) -> Dataset:
     if not p.is_file():
         raise DatasetError(f"dataset not found: {p}")
     try:
-        table = pq.read_table(p)
+        table = pq.ParquetFile(p).read()  # not read_table: its dataset layer imports pandas
     except (pa.ArrowException, OSError) as err:
         raise DatasetError(f"{p}: cannot read Parquet: {' '.join(str(err).split())}") from None
     meta = _decode_meta(table.schema.metadata)
@@ -380,8 +393,33 @@ def read_dataset(path: str | Path) -> Dataset:
         want = pa.int64() if _DTYPES[field.name] == "int64" else pa.float64()
         if field.type != want:
             raise DatasetError(f"{p}: column {field.name!r} is {field.type}, expected {want}")
-    frame = table.replace_schema_metadata(None).to_pandas()
-    check_values(frame, str(p))
-    return Dataset(
-        frame=frame, metadata=meta, sha256=sha256_file(p), data_sha256=data_section_sha256(p)
-    )
+    cols = {c: _numpy_column(table.column(c), c, p) for c in COLUMNS}
+    check_values(cols, str(p))
+    return cols, meta, sha256_file(p)
+
+
+def _numpy_column(col: pa.ChunkedArray, name: str, p: Path) -> np.ndarray:
+    """A non-null int64 / float64 column as a numpy array, read from its data buffers
+    (``to_numpy`` would import pandas only to probe for it, a third of a second)."""
+    arr = col.combine_chunks()
+    if arr.null_count:
+        raise DatasetError(f"{p}: column {name!r} has {arr.null_count} missing values")
+    dtype = np.int64 if _DTYPES[name] == "int64" else np.float64
+    data = arr.buffers()[1]
+    if data is None:  # an empty column
+        return np.zeros(0, dtype=dtype)
+    return np.frombuffer(data, dtype=dtype, count=len(arr), offset=arr.offset * 8).copy()
+
+
+def read_dataset(path: str | Path) -> Dataset:
+    """Read and validate a dataset written by :func:`write_dataset` (:func:`read_columns`,
+    as a data frame).
+
+    Raises :class:`DatasetError` for a missing or unreadable file, a file that
+    is not Parquet, a different schema version or columns that do not match.
+    """
+    import pandas as pd
+
+    cols, meta, sha = read_columns(path)
+    frame = pd.DataFrame(cols, columns=list(COLUMNS))
+    return Dataset(frame=frame, metadata=meta, sha256=sha, data_sha256=data_section_sha256(path))

@@ -181,3 +181,37 @@ def test_concat_and_select(rng):
     assert len(c) == 7
     np.testing.assert_array_equal(c.select(np.arange(3, 7)).V, b.V)
     assert isinstance(transitions_to_frame(c), pd.DataFrame)
+
+
+def test_read_columns_is_read_dataset_without_pandas(tmp_path, rng):
+    """``read_columns`` (training's reader) gives the frame's columns, dtypes and checks,
+    and never imports pandas; a column with missing values is refused."""
+    import subprocess
+    import sys
+
+    import pyarrow as pa
+
+    from nmpc.data.dataset import read_columns
+
+    path = tmp_path / "d.parquet"
+    _write(_batch(rng, episodes=3, steps=7), path)
+    cols, meta, sha = read_columns(path)
+    ds = read_dataset(path)
+    assert list(cols) == list(COLUMNS) and meta == ds.metadata and sha == ds.sha256
+    for c in COLUMNS:
+        assert cols[c].dtype == ds.frame[c].to_numpy().dtype
+        np.testing.assert_array_equal(cols[c], ds.frame[c].to_numpy())
+        cols[c][:1] = cols[c][:1]  # writable
+    code = (
+        "import sys\n"
+        "from nmpc.data.dataset import read_columns\n"
+        f"read_columns({str(path)!r})\n"
+        "assert 'pandas' not in sys.modules\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    table = pq.read_table(path)
+    i = table.column_names.index("q1")
+    q1 = pa.array([None] + table.column("q1").to_pylist()[1:], type=pa.float64())
+    pq.write_table(table.set_column(i, "q1", q1), tmp_path / "nulls.parquet")
+    with pytest.raises(DatasetError, match="missing values"):
+        read_columns(tmp_path / "nulls.parquet")
