@@ -263,3 +263,50 @@ def test_without_the_compiled_evaluation_rti_runs_in_one_phase() -> None:
     assert not res.fallback and res.prepare_time_s == 0.0
     assert res.solver_status in ("rti", "converged", "line_search")
     assert not ctrl.prepare(wf.Ts, q, dq)
+
+
+def _toy_as_nets(Ts: float) -> tuple[FastPredictor, object]:
+    """``LinearToyPredictor`` written as nets (a linear term, silent hidden layer), so that
+    the compiled evaluation runs it: the exactly known model of the straight-segment test."""
+    from nmpc.controller.predictors import LinearToyPredictor
+
+    toy = LinearToyPredictor(Ts)
+    lin = np.zeros((4, 2, 9))
+    for i in range(4):
+        lin[i, 0, 0], lin[i, 0, 5 + i] = toy._b[i], toy._a[i]  # dq+ = q + a dq + b V
+        lin[i, 1, 0], lin[i, 1, 5 + i] = toy._c[i], toy._e[i] - 1.0  # ddq = (e - 1) dq + c V
+    p = NetParams(
+        weights=(np.zeros((4, 3, 9)), np.zeros((4, 2, 3))),
+        biases=(np.zeros((4, 3)), np.zeros((4, 2))),
+        x_mean=np.zeros((4, 9)),
+        x_std=np.ones((4, 9)),
+        y_mean=np.zeros((4, 2)),
+        y_std=np.ones((4, 2)),
+        Ts=Ts,
+        predict_velocity=True,
+        linear=lin,
+    )
+    return FastPredictor(p), toy
+
+
+def test_split_rti_tracks_a_straight_segment_at_Ts_0_1_exact_model() -> None:
+    """Within 2 mm after 1 s (the one-phase RTI's test, tests/test_nmpc.py), prepared at
+    every step after the first."""
+    from nmpc.controller.geometry import Spheres, end_effector, inverse_kinematics
+    from nmpc.workflows.schema import ControllerConfig
+
+    Ts = 0.1
+    pred, toy = _toy_as_nets(Ts)
+    cfg = ControllerConfig(Np=10, Nc=2, Q=1.0, R=0.02, solver="rti", rti_prepare=True)
+    path = PolylinePath([(0.5, -0.3, 0.5), (0.5, 0.3, 0.5)], closed=False, lap_time_s=7.5)
+    ctrl = NMPC(cfg, path, Spheres(np.zeros((0, 3)), np.zeros(0)), pred, Ts)
+    q, dq = inverse_kinematics([0.5, -0.3, 0.5], np.radians([-30, 60, -60, -60])), np.zeros(4)
+    errs = []
+    for k in range(45):
+        res = ctrl.step(k * Ts, q, dq)
+        assert not res.fallback and np.all(np.abs(res.V) <= 24.0)
+        q, dq = toy.step(q, dq, res.V)
+        np.testing.assert_allclose(res.predicted_q, q, rtol=0, atol=1e-12)  # the exact model
+        errs.append(np.linalg.norm(end_effector(q) - path.reference((k + 1) * Ts)))
+    assert max(errs[10:]) < 2e-3
+    assert ctrl.relinearisations == 1 and ctrl.fallbacks == 0
