@@ -553,8 +553,12 @@ class NMPC:
         if res is None:
             return self._fallback(dq, ref, reason or "non_finite", 0, solve_time)
         out = self._result(res, qp, dqp, ref, solve_time)
-        # the next step's preparation, at the model's one-step prediction of its state
-        self.prepare(t + self.Ts, qp[0], dqp[0])
+        # the next step's preparation, at the model's one-step prediction of its state; a
+        # failure there leaves the next step to prepare at its measurement
+        try:
+            self.prepare(t + self.Ts, qp[0], dqp[0])
+        except Exception:  # the input of this step is decided already
+            self._prepared_t = None
         out.prepare_time_s = time.perf_counter() - t1
         return out
 

@@ -310,3 +310,27 @@ def test_split_rti_tracks_a_straight_segment_at_Ts_0_1_exact_model() -> None:
         errs.append(np.linalg.norm(end_effector(q) - path.reference((k + 1) * Ts)))
     assert max(errs[10:]) < 2e-3
     assert ctrl.relinearisations == 1 and ctrl.fallbacks == 0
+
+
+def test_a_failed_preparation_keeps_the_steps_input_and_the_next_step_prepares_again(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    wf, path, rng, pred, ctrl = _controller(5, 1, seed=6)
+    q, dq = np.radians(wf.simulate.q0_deg), np.zeros(4)
+    first = ctrl.step(0.0, q, dq)
+    assert not first.fallback
+    phases = ctrl._rti_phases()
+    assert phases is not None and phases.ready
+    real = phases.prepare
+
+    def broken(*a, **k):
+        raise np.linalg.LinAlgError("eigh did not converge")
+
+    monkeypatch.setattr(phases, "prepare", broken)
+    q1, dq1 = _plant_step(pred, q, dq, first.V)
+    res = ctrl.step(wf.Ts, q1, dq1)  # its feedback is the prepared one; preparing next fails
+    assert not res.fallback and res.solver_status == "rti" and not phases.ready
+    monkeypatch.setattr(phases, "prepare", real)
+    q2, dq2 = _plant_step(pred, q1, dq1, res.V)
+    again = ctrl.step(2 * wf.Ts, q2, dq2)
+    assert not again.fallback and again.solver_status == "rti_measured"
