@@ -395,6 +395,32 @@ def _elastic_qp(T, c, A, b, ng, weight):
 
 
 @njit(cache=True)
+def _qp_step(T, G, c, A, b, W, nW, ng, elastic_weight):
+    """The SQP's QP (:func:`nmpc.controller.solver._qp_step`): the working set ``W[:nW]``
+    first, then the dual active-set method, then the elastic QP; ``(ok, p, lam)``, ``ok``
+    False where all three failed."""
+    ok, p, lam = _qp_on_working_set(G, c, A, b, W, nW)
+    if ok:
+        return True, p, lam
+    p, lam, st = _qp_dual(T, c, A, b, 200)
+    if st == _QP_OK:
+        return True, p, lam
+    p, lam, st = _elastic_qp(T, c, A, b, ng, elastic_weight)
+    return st == _QP_OK, p, lam
+
+
+@njit(cache=True)
+def _active_set(lam, W):
+    """The rows with a positive multiplier into ``W``; returns their number."""
+    nW = 0
+    for r in range(lam.size):
+        if lam[r] > 0.0:
+            W[nW] = r
+            nW += 1
+    return nW
+
+
+@njit(cache=True)
 def sqp(
     P,
     u0,
@@ -477,19 +503,11 @@ def sqp(
         for a in range(n):
             b[ng + a] = lb[a] - u[a]
             b[ng + n + a] = u[a] - ub[a]
-        ok, p, lam = _qp_on_working_set(G, grad, A, b, W, nW)
+        ok, p, lam = _qp_step(T, G, grad, A, b, W, nW, ng, elastic_weight)
         if not ok:
-            p, lam, st = _qp_dual(T, grad, A, b, 200)
-            if st != _QP_OK:
-                p, lam, st = _elastic_qp(T, grad, A, b, ng, elastic_weight)
-                if st != _QP_OK:
-                    status = QP_FAILED
-                    break
-        nW = 0
-        for r in range(lam.size):
-            if lam[r] > 0.0:
-                W[nW] = r
-                nW += 1
+            status = QP_FAILED
+            break
+        nW = _active_set(lam, W)
         v0 = _viol(g)
         gp = 0.0
         pGp = 0.0
@@ -632,21 +650,12 @@ def rti_feedback(ds, u_lin, T, Gm, grad, Hus, g, Js, A, b, lb, ub, W, nW, elasti
         for k in range(nx):
             v += Js[r, k] * ds[k]
         b[r] = -v
-    ok, p, lam = _qp_on_working_set(Gm, c, A, b, W, nW)
+    ok, p, lam = _qp_step(T, Gm, c, A, b, W, nW, ng, elastic_weight)
     if not ok:
-        p, lam, st = _qp_dual(T, c, A, b, 200)
-        if st != _QP_OK:
-            p, lam, st = _elastic_qp(T, c, A, b, ng, elastic_weight)
-            if st != _QP_OK:
-                u_out[:] = u_lin
-                return False, nW
+        u_out[:] = u_lin
+        return False, nW
     _clip_step(u_lin, 1.0, p, lb, ub, u_out)
-    nW = 0
-    for r in range(lam.size):
-        if lam[r] > 0.0:
-            W[nW] = r
-            nW += 1
-    return True, nW
+    return True, _active_set(lam, W)
 
 
 @njit(cache=True)

@@ -526,7 +526,7 @@ class NMPC:
         reason = ""
         u = None
         try:
-            if cold and not self.prepare(t, q, dq):  # at the measured state, now
+            if cold and not self._prepare(phases, t, q, dq, ref, q_ref):  # at the measurement
                 reason = "non_finite"
             if not reason:
                 u = phases.feedback(q, dq)
@@ -572,7 +572,19 @@ class NMPC:
         self._prepared_t = None
         if phases is None:
             return False
-        ref, q_ref = self._references(t)
+        return self._prepare(phases, t, q_pred, dq_pred, *self._references(t))
+
+    def _prepare(
+        self,
+        phases: RtiPhases,
+        t: float,
+        q_pred: np.ndarray,
+        dq_pred: np.ndarray,
+        ref: np.ndarray,
+        q_ref: np.ndarray | None,
+    ) -> bool:
+        """:meth:`prepare` with the step's references ``ref``, ``q_ref`` (:meth:`_references`)."""
+        self._prepared_t = None
         u = np.clip(self._shift(self._u_prev), self.lb, self.ub)
         q_pred = np.asarray(q_pred, dtype=float).reshape(4)
         dq_pred = np.asarray(dq_pred, dtype=float).reshape(4)
