@@ -74,6 +74,12 @@ Step rules (``[online] method``):
   ``Σ |t - y(M s)|² / R + (s - s_c)² / P_0`` (``s_c`` the context before the change):
   where the outputs' slope in ``s`` is small at ``s_c`` the plain step barely moves,
   while the family's whole range is searched here.
+  ``context_change_gain = g`` (ours; a shared context, off at 1): after the update on the
+  sample that detects a change (context step and residual), ``s = s_c + g (s - s_c)``,
+  clipped to ``±context_bound``: an over-relaxed first step. The first sample after a
+  payload is the arm starting to fall on the old plant's voltages, a transition the
+  nets fit worse than those that follow, and its one-sample estimate stops short of
+  what every later sample says (docs/scenario.md, "Over-relaxing the first step").
   ``context_residual`` follows the context step with a residual step on the output
   layer, reset to the offline one on a detected change: the ``rls`` step above
   (``context_residual_terms = "all"``), or (``"bias"``) recursive least squares on
@@ -391,10 +397,14 @@ class OnlineLearner:
             if self._search_left > 0:
                 self._search_left -= 1
                 self._s_lin = self._context_search()
+            s_before = self._s.copy()  # the kernel updates it in place
             try:
-                return self._recursive_update(change, loss0, t0)
+                out = self._recursive_update(change, loss0, t0)
             finally:
                 self._s_lin = None
+            if change and cfg.context_change_gain != 1.0:
+                self._over_relax(s_before)
+            return out
         boost = self._boost > 0
         if boost:
             self._boost -= 1
@@ -674,6 +684,22 @@ class OnlineLearner:
             if not (c_plain - cost[best] > cfg.context_search_threshold):
                 return None
         return np.array([grid[best]])
+
+    def _over_relax(self, s_before: np.ndarray) -> None:
+        """``context_change_gain`` on the sample that detected a change: the shared context
+        moves ``gain`` times as far as the filter's step from ``s_before`` (clipped to
+        ``context_bound``); the nets are refolded there, the rest of the update kept."""
+        p = self._p
+        A = p.context_map
+        if A is None or not self.cfg.context_shared:
+            return
+        gain, bound = self.cfg.context_change_gain, self.cfg.context_bound
+        s = np.clip(s_before + gain * (self._s - s_before), -bound, bound)
+        if not np.isfinite(s).all():
+            return
+        self._s = s
+        self._p = p.with_context(np.einsum("ikl,l->ik", A, s))
+        self.predictor.set_params(self._p)
 
     def _plain_context_step(self, p: NetParams, A: np.ndarray) -> float:
         """Where one plain extended-Kalman step of the shared one-dimensional context on

@@ -343,10 +343,14 @@ def solve_sqp(
     kkt_tol: float | None = None,
     final_derivatives: bool = True,
     hess_floor: float = 1e-8,
+    hessian: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> SolveResult:
     """Dedicated SQP from ``u0`` (clipped to the bounds); ``tol``, ``kkt_tol``: see the module
     docstring; ``hess_floor``: the eigenvalue floor of the QP's Hessian, relative to its
-    largest eigenvalue.
+    largest eigenvalue. ``hessian(u, hess_gn, lam_g)``, for studies of the Hessian model
+    (``benchmarks/sqp_curvature.py``): the QP's Hessian at ``u`` (before the floor) in
+    place of the Gauss-Newton one plus the SR1 correction, given the Gauss-Newton one and
+    the constraints' multipliers of the last QP (zeros at the first).
     The returned ``ev`` is the evaluation (with derivatives) at ``u``, the last point
     evaluated; with ``final_derivatives = False`` the last iteration's new point is not
     differentiated (its ``ev`` may lack them)."""
@@ -360,6 +364,7 @@ def solve_sqp(
     ng = ev.g.size
     A, b = _qp_rows(ng, n)
     S = np.zeros((n, n))  # secant correction to the Gauss-Newton Hessian
+    lam_g = np.zeros(ng)
     rho = 0.0
     scale_g = 1.0 + float(np.abs(ev.g).max(initial=0.0))
     W = np.flatnonzero(ev.g <= 1e-6 * scale_g)  # guess of the working set: nearly active rows
@@ -368,7 +373,7 @@ def solve_sqp(
     for it in range(1, max_iter + 1):
         g = ev.g
         grad, hess, J = ev.derivatives()
-        T, G = _convexify(hess + S, hess_floor)
+        T, G = _convexify(hess + S if hessian is None else hessian(u, hess, lam_g), hess_floor)
         A[:ng] = J
         b[:ng] = -g
         b[ng : ng + n] = lb - u

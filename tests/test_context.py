@@ -452,6 +452,65 @@ def test_context_search_starts_the_step_after_a_change_at_the_global_map(
         OnlineLearner(replace(p, context_map=None), OnlineConfig(**base, context_search=9))
 
 
+@pytest.mark.parametrize("kernel", [True, False])
+def test_context_change_gain_over_relaxes_only_the_change_sample(
+    rng: np.random.Generator, kernel: bool
+) -> None:
+    """``context_change_gain = g``: on the sample that detects a change the shared context
+    moves g times as far as with the filter's own step from where it was (clipped to the
+    bound), the nets' predictions are those of the nets at that context, and every other
+    update is the filter's: before the change the runs with and without the gain agree
+    exactly, compiled and in numpy."""
+    p, _ = _teacher(rng)
+    M = np.array([1.5, -0.7, 1.1, -1.3]).reshape(4, 1, 1)
+    p = replace(p, context_map=M)
+    base = {
+        "method": "context",
+        "context_shared": True,
+        "covariance_init": 1.0,
+        "measurement_noise": 1e-2,
+        "process_noise": 1e-4,
+        "context_bound": 4.0,
+        "window": 20,
+        "change_factor": 10.0,
+        "change_min_deg": 0.0,
+    }
+    q, dq, V = _samples(rng, 32)
+    s_true = [0.2] * 30 + [-1.5, -1.5]
+    runs = {}
+    for gain in (1.0, 1.3, 3.0):
+        lr = OnlineLearner(p, OnlineConfig(**base, context_change_gain=gain))
+        lr._use_kernel = kernel
+        s_hist, changes = [], []
+        for k in range(31):
+            truth = p.with_context(M[:, :, 0] * s_true[k])
+            qn, dqn = truth.predict(q[k], dq[k], V[k])
+            s_hist.append(float(lr._s[0]))
+            changes.append(lr.update(q[k], dq[k], V[k], qn[0], dqn[0])["change"])
+        s_hist.append(float(lr._s[0]))
+        runs[gain] = (np.array(s_hist), changes, lr)
+    s1, ch1, _ = runs[1.0]
+    assert ch1[30] and not any(ch1[1:30])  # the change is detected at its first sample
+    step = s1[31] - s1[30]
+    assert abs(step) > 0.1
+    for gain in (1.3, 3.0):
+        sg, chg, lr = runs[gain]
+        assert chg == ch1
+        np.testing.assert_array_equal(sg[:31], s1[:31])  # before the change: the filter's own
+        expected = float(np.clip(s1[30] + gain * step, -4.0, 4.0))
+        assert abs(sg[31] - expected) < 1e-12, (gain, sg[31], expected)
+        # the predictor and the learner's nets are the nets at the over-relaxed context
+        x = p.inputs(q[31], dq[31], V[31])
+        np.testing.assert_allclose(
+            lr.params.forward(x), p.with_context(M[:, :, 0] * sg[31]).forward(x), atol=1e-12
+        )
+        q_roll, _ = lr.predictor.rollout(q[31], dq[31], V[31][None])
+        q_net, _ = lr.params.predict(q[31], dq[31], V[31])
+        np.testing.assert_allclose(q_roll[0], q_net[0], rtol=0.0, atol=1e-12)
+    with pytest.raises(ValidationError):
+        OnlineConfig(**base, context_change_gain=0.5)
+
+
 def _offset_stream(
     lr: OnlineLearner,
     p: NetParams,

@@ -301,3 +301,35 @@ def test_mlp_jacobian_is_right(rng: np.random.Generator) -> None:
             qm, dm = pred.rollout(q0, dq0, V - E)
             assert np.allclose(dQ[:, :, l, m], (qp - qm) / (2 * h), atol=1e-7)
             assert np.allclose(dD[:, :, l, m], (dp - dm) / (2 * h), atol=1e-7)
+
+
+def test_sqp_hessian_hook_replaces_the_hessian_model() -> None:
+    """``solve_sqp(hessian=)``: the QP's Hessian comes from the hook (given the point, the
+    evaluation's Hessian and the last multipliers). On a quadratic whose evaluation reports
+    a poor Hessian (the identity), the exact one from the hook solves it in one step, to
+    the closed-form minimiser; the solver's own model needs more iterations."""
+    rng = np.random.default_rng(3)
+    M = rng.normal(size=(6, 6))
+    Q = M @ M.T + 0.1 * np.eye(6)
+    c = rng.normal(size=6)
+
+    def evaluate(u: np.ndarray, jac: bool) -> CostEval:
+        d = u - c
+        ev = CostEval(f=0.5 * float(d @ Q @ d), g=np.zeros(0), D_P=np.zeros(1), D_O=np.zeros(1))
+        if jac:
+            ev.grad, ev.hess, ev.jac_g = Q @ d, np.eye(6), np.zeros((0, 6))
+        return ev
+
+    seen = []
+
+    def exact(u: np.ndarray, H: np.ndarray, lam: np.ndarray) -> np.ndarray:
+        seen.append((H.copy(), lam.size))
+        return Q
+
+    lb, ub = np.full(6, -100.0), np.full(6, 100.0)
+    r = solve_sqp(evaluate, np.zeros(6), lb, ub, max_iter=50, kkt_tol=1e-9, hessian=exact)
+    assert r.converged and r.iterations <= 2
+    np.testing.assert_allclose(r.u, c, atol=1e-9)
+    assert all(np.array_equal(H, np.eye(6)) and n == 0 for H, n in seen)
+    own = solve_sqp(evaluate, np.zeros(6), lb, ub, max_iter=50, kkt_tol=1e-9)
+    assert own.iterations > r.iterations

@@ -399,6 +399,14 @@ class OnlineConfig(_Section):
         "would end more than this above the grid's best MAP cost (chi-square units; 9: three "
         "standard deviations of one parameter; 0: always search) [-]",
     )
+    context_change_gain: float = Field(
+        1.0,
+        ge=1.0,
+        le=3.0,
+        description="(ours) method 'context': on the sample that detects a change, the context "
+        "moves this many times as far as the filter's step from where it was (over-relaxation: "
+        "the first loaded sample under-reports a payload); 1: the filter's step [-]",
+    )
     context_bound: float = Field(
         4.0,
         gt=0.0,
