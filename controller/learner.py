@@ -694,11 +694,8 @@ class OnlineLearner:
         if A is None or not self.cfg.context_shared:
             return
         gain, bound = self.cfg.context_change_gain, self.cfg.context_bound
-        s = np.clip(s_before + gain * (self._s - s_before), -bound, bound)
-        if not np.isfinite(s).all():
-            return
-        self._s = s
-        self._p = p.with_context(np.einsum("ikl,l->ik", A, s))
+        self._s = np.clip(s_before + gain * (self._s - s_before), -bound, bound)
+        self._p = p.with_context(np.einsum("ikl,l->ik", A, self._s))
         self.predictor.set_params(self._p)
 
     def _plain_context_step(self, p: NetParams, A: np.ndarray) -> float:
