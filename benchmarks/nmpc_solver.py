@@ -582,7 +582,7 @@ def run(
                     )  # fmt: skip
         ours_med = _pct(rec["ours"].times, 50) if rec["ours"].times else None
         labels = {
-            "ours": f"ours (SQP, stop: {ours_stop})",
+            "ours": f"ours (SQP, {cfg.sqp_hessian} Hessian, stop: {ours_stop})",
             "sqpmethod": f"CasADi sqpmethod+qpOASES, {hess}",
             "ipopt": "CasADi IPOPT (exact Hessian)",
         }
@@ -666,6 +666,13 @@ def add_args(ap: argparse.ArgumentParser) -> None:
     )
     ap.add_argument("--seed", type=int, default=0, help="seed of the random weights")
     ap.add_argument(
+        "--ours-hessian",
+        choices=("gauss_newton", "exact"),
+        default=None,
+        help="the QP Hessian of this project's SQP ([controller] sqp_hessian; default: the "
+        "workflow's)",
+    )
+    ap.add_argument(
         "--ours-stop",
         choices=("kkt", "native"),
         default="kkt",
@@ -682,6 +689,9 @@ def parse_configs(text: str | None) -> list[tuple[int, int]]:
 def problem(a: argparse.Namespace):
     """``(wf, params, source, states, tol, configs)`` of the parsed arguments."""
     wf = load_workflow(a.workflow)
+    if a.ours_hessian is not None:
+        ctrl = wf.controller.model_copy(update={"sqp_hessian": a.ours_hessian})
+        wf = wf.model_copy(update={"controller": ctrl})
     params, source = load_params(wf, a.model, a.seed)
     arm = Arm.from_config(wf.plant, wf.controller.link_radius)
     obs = Spheres.from_config(wf.obstacles)
@@ -738,6 +748,7 @@ def main(argv: list[str] | None = None) -> int:
             "--workflow", a.workflow, "--states", str(a.states), "--repeat", str(a.repeat),
             "--kkt-tol", repr(a.kkt_tol), "--feas-tol", repr(a.feas_tol),
             "--max-iter", str(a.max_iter), "--seed", str(a.seed), "--ours-stop", a.ours_stop,
+            "--ours-hessian", wf.controller.sqp_hessian,
             "--configs", ",".join(f"{n}:{c}" for n, c in configs),
         ]  # fmt: skip
         if a.model is not None:

@@ -11,7 +11,12 @@ the QP's Hessian taken per iteration from one of these models (``--models``):
   contracted with the tracking term's gradient in the end-effector position);
 * ``cost``: the exact Hessian of the cost (central differences of its gradient);
 * ``exact``: the exact Hessian of the Lagrangian, the cost's minus the constraints'
-  curvature weighted by the last QP's multipliers (central differences).
+  curvature weighted by the last QP's multipliers (central differences);
+* ``gn_net``: the Gauss-Newton Hessian plus the nets' rollout curvature (the adjoint pass
+  of :meth:`FastPredictor.rollout_curvature`), the outer curvature still Gauss-Newton's;
+* ``analytic``: ``[controller] sqp_hessian = "exact"``, the cost's exact Hessian as the
+  controller computes it (:meth:`NmpcCost.exact_hessian`: the outer curvature through the
+  rollout plus the rollout's own).
 
 The difference models cost 2·4 Nc extra gradient evaluations per iteration: this counts
 iterations, it does not time them. Prints one line per state and the median (max) of
@@ -42,7 +47,7 @@ from nmpc.controller.geometry import Arm, Spheres, end_effector_jac
 from nmpc.controller.path import PolylinePath
 from nmpc.controller.solver import solve_sqp
 
-MODELS = ("gn_sr1", "gn", "gn_fk", "cost", "exact")
+MODELS = ("gn_sr1", "gn", "gn_fk", "cost", "exact", "gn_net", "analytic")
 
 
 def fd_hessian(evaluate, u: np.ndarray, lam: np.ndarray, h: float = 1e-5) -> np.ndarray:
@@ -83,7 +88,21 @@ def fk_curvature(ours, pred, arm, cost, delta, q0, dq0, ref, u, h: float = 1e-6)
     return H
 
 
-def hook(model: str, evaluate, fk):
+def rollout_terms(ours, pred, cost, q0, dq0, ref, u):
+    """``(nets, analytic)`` at ``u``: the nets' rollout curvature in ``u`` and the cost's
+    exact Hessian (:meth:`NmpcCost.exact_hessian`)."""
+    V = u.reshape(ours.Nc, 4)[ours.hold]
+    qp, _, dQ, _ = pred.rollout_jac(q0, dq0, V)
+    Qu = ours.map_jac(dQ)
+    g_q, _ = cost.outer_derivatives(qp, ref)
+    Mh = np.zeros((V.size, u.size))
+    for j, l in enumerate(ours.hold):
+        Mh[4 * j : 4 * j + 4, 4 * l : 4 * l + 4] = np.eye(4)
+    nets = Mh.T @ pred.rollout_curvature(q0, dq0, V, g_q) @ Mh
+    return nets, cost.exact_hessian(pred, q0, dq0, V, qp, Qu, ref, ours.hold)
+
+
+def hook(model: str, evaluate, fk, terms):
     """The ``hessian`` argument of :func:`solve_sqp` for one model (None: the solver's own)."""
     if model == "gn":
         return lambda u, H, lam: H
@@ -93,6 +112,10 @@ def hook(model: str, evaluate, fk):
         return lambda u, H, lam: fd_hessian(evaluate, u, 0.0 * lam)
     if model == "exact":
         return lambda u, H, lam: fd_hessian(evaluate, u, lam)
+    if model == "gn_net":
+        return lambda u, H, lam: H + terms(u)[0]
+    if model == "analytic":
+        return lambda u, H, lam: terms(u)[1]
     return None
 
 
@@ -123,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
             ref = path.reference(t + wf.Ts * np.arange(1, Np + 1))
             evaluate = ours.evaluator(q0, dq0, ref)
             fk = partial(fk_curvature, ours, pred, arm, cost, cfg.smooth_delta, q0, dq0, ref)
-            hooks = {m: hook(m, evaluate, fk) for m in models}
+            terms = partial(rollout_terms, ours, pred, cost, q0, dq0, ref)
+            hooks = {m: hook(m, evaluate, fk, terms) for m in models}
             u0 = bench.warm_start(u_prev, Nc, lb, ub)
             line = []
             for m in models:

@@ -26,7 +26,9 @@ and C-contiguous unless said otherwise:
   :class:`~nmpc.controller.fastpred.FastPredictor`.
 * ``mode`` int64 (2,): ``[simple, vel]``; ``simple``: ``s' = [q + y, y]``;
   ``vel``: the internal ``d`` is dq (else ``d = q(k) - q(k-1)``, dq = d / Ts).
-* ``cst`` float64: ``[Ts, cP, eP0, cR, eO0, delta², kappa, dq_max, d_min, hard, has_qlim]``.
+* ``cst`` float64: ``[Ts, cP, eP0, cR, eO0, delta², kappa, dq_max, d_min, hard, has_qlim,
+  W_posture, exact]``; ``exact`` (not 0): the Hessian :func:`evaluate` returns w.r.t. the
+  inputs is the exact one of the cost (:func:`exact_hessian`), not the Gauss-Newton one.
 * ``geo`` float64 (3 + 3 + 8 + 4 M,): ``[L (3), 1/L² (3), q_min (4), q_max (4), centres (M, 3), r (M)]``
   (``r``: sphere radius plus link radius).
 * ``work``: a scratch buffer of at least :func:`work_size` entries, reused between calls.
@@ -42,7 +44,15 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["evaluate", "recursive_update", "rollout", "shared_context_update", "work_size"]
+__all__ = [
+    "evaluate",
+    "exact_hessian",
+    "outer_gradient",
+    "recursive_update",
+    "rollout",
+    "shared_context_update",
+    "work_size",
+]
 
 
 def work_size(Np: int, Nc: int, M: int, nh: int, no: int, nx: int = 0) -> int:
@@ -463,7 +473,315 @@ def evaluate(
                 if has_qlim:
                     G[oq + 4 * j + k, col] = -dq_du[j, k, col]
                     G[oq + nv + 4 * j + k, col] = dq_du[j, k, col]
+    if cst.shape[0] > 12 and cst[12] != 0.0 and nu == 4 * Nc:
+        exact_hessian(
+            q0, dq0, u, ref, waT, wa, wo, bo, wl, A, B, mode, Nc, cst, geo, q, dq_du, hess
+        )
     return f
+
+
+@njit(cache=True)
+def outer_gradient(qj, refj, cst, geo, gq, scr):
+    """The cost of one predicted posture ``qj`` (4,) [rad] (tracking, obstacle and posture
+    terms of :func:`evaluate` at reference row ``refj``) and its gradient in ``qj`` into
+    ``gq`` (4,); returns the cost. ``scr``: scratch of at least ``80 + 18 M`` entries (M
+    obstacles)."""
+    cP, eP0, cR, eO0 = cst[1], cst[2], cst[3], cst[4]
+    delta2, kappa = cst[5], cst[6]
+    Wq = cst[11] if refj.shape[0] >= 7 else 0.0
+    M = (geo.shape[0] - 14) // 4
+    oc = 14
+    orr = oc + 3 * M
+    c1, s1 = math.cos(qj[0]), math.sin(qj[0])
+    R, o = _take(scr, 0, 4)
+    Z, o = _take(scr, o, 4)
+    pts_f, o = _take(scr, o, 12)
+    Pq_f, o = _take(scr, o, 48)
+    e, o = _take(scr, o, 3)
+    pts = pts_f.reshape((4, 3))
+    Pq = Pq_f.reshape((4, 3, 4))
+    R[0] = 0.0
+    Z[0] = 0.0
+    phi = 0.0
+    for k in range(3):
+        phi += qj[1 + k]
+        R[k + 1] = R[k] + geo[k] * math.cos(phi)
+        Z[k + 1] = Z[k] + geo[k] * math.sin(phi)
+    for k in range(4):
+        pts[k, 0] = c1 * R[k]
+        pts[k, 1] = s1 * R[k]
+        pts[k, 2] = Z[k]
+    # d point_k / d q_i (4 points, 3 coordinates, 4 joints): q1 turns the arm plane; joint
+    # i = 2..4 moves the points beyond it in the plane (d R_k = Z_(i-2) - Z_k, d Z_k = R_k -
+    # R_(i-2), point indices from 0)
+    for k in range(48):
+        Pq_f[k] = 0.0
+    for k in range(1, 4):
+        Pq[k, 0, 0] = -s1 * R[k]
+        Pq[k, 1, 0] = c1 * R[k]
+        for i in range(1, k + 1):
+            dR = Z[i - 1] - Z[k]
+            dZ = R[k] - R[i - 1]
+            Pq[k, 0, i] = c1 * dR
+            Pq[k, 1, i] = s1 * dR
+            Pq[k, 2, i] = dZ
+    n2 = 0.0
+    for k in range(3):
+        e[k] = pts[3, k] - refj[k]
+        n2 += e[k] * e[k]
+    DP = math.sqrt(n2 + delta2)
+    expP = math.exp(DP)
+    f = cP * (expP - eP0)
+    w1 = cP * expP / DP
+    for i in range(4):
+        gq[i] = w1 * (e[0] * Pq[3, 0, i] + e[1] * Pq[3, 1, i] + e[2] * Pq[3, 2, i])
+    if Wq > 0.0:
+        for i in range(4):
+            dqr = qj[i] - refj[3 + i]
+            f += Wq * dqr * dqr
+            gq[i] += 2.0 * Wq * dqr
+    if M > 0:
+        nd3 = 3 * M
+        dd, o = _take(scr, o, nd3)
+        dd_qf, o = _take(scr, o, 4 * nd3)
+        z, o = _take(scr, o, nd3)
+        dd_q = dd_qf.reshape((nd3, 4))
+        dmin = np.inf
+        for sg in range(3):
+            ab0 = pts[sg + 1, 0] - pts[sg, 0]
+            ab1 = pts[sg + 1, 1] - pts[sg, 1]
+            ab2 = pts[sg + 1, 2] - pts[sg, 2]
+            for m in range(M):
+                p = sg * M + m
+                ac0 = geo[oc + 3 * m] - pts[sg, 0]
+                ac1 = geo[oc + 3 * m + 1] - pts[sg, 1]
+                ac2 = geo[oc + 3 * m + 2] - pts[sg, 2]
+                t = (ac0 * ab0 + ac1 * ab1 + ac2 * ab2) * geo[3 + sg]
+                t = min(max(t, 0.0), 1.0)
+                v0, v1, v2 = ac0 - t * ab0, ac1 - t * ab1, ac2 - t * ab2
+                dist = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+                dv = max(dist, 1e-12)
+                m0, m1, m2 = v0 / dv, v1 / dv, v2 / dv
+                dd[p] = dist - geo[orr + m]
+                if dd[p] < dmin or dd[p] != dd[p]:
+                    dmin = dd[p]
+                for i in range(4):  # the closest point a + t (b - a), t fixed (optimal or clamped)
+                    xa = m0 * Pq[sg, 0, i] + m1 * Pq[sg, 1, i] + m2 * Pq[sg, 2, i]
+                    xb = m0 * Pq[sg + 1, 0, i] + m1 * Pq[sg + 1, 1, i] + m2 * Pq[sg + 1, 2, i]
+                    dd_q[p, i] = -(xa + t * (xb - xa))
+        zs = 0.0
+        for p in range(nd3):
+            z[p] = math.exp(-kappa * (dd[p] - dmin))
+            zs += z[p]
+        DOs = dmin - math.log(zs) / kappa
+        expO = math.exp(-DOs)
+        f += cR * (expO - eO0)
+        w2 = cR * expO / zs
+        for p in range(nd3):
+            for i in range(4):
+                gq[i] -= w2 * z[p] * dd_q[p, i]
+    else:
+        f -= cR * eO0
+    return f
+
+
+@njit(cache=True)
+def exact_hessian(q0, dq0, u, ref, waT, wa, wo, bo, wl, A, B, mode, Nc, cst, geo, q, dq_du, hess):
+    """The exact Hessian of the cost w.r.t. the inputs ``u`` (4 Nc,) into ``hess``, given the
+    rollout ``q`` (Np, 4) and its Jacobian ``dq_du`` (Np, 4, 4 Nc) at ``u``.
+
+    The cost is a sum of functions ``f_j(q_j)`` of the predicted postures, so
+
+        ∇²f = Σ_j Q_jᵀ ∇²f_j Q_j + Σ_j Σ_r c_jr ∇²y_jr,     Q_j = d q_j / d u,
+
+    the outer curvature through the rollout's Jacobian, plus the rollout's own: the
+    second derivatives of the nets' outputs ``y_j`` at step j weighted by the adjoint
+    ``c_j = d f / d y_j`` (a backward pass over the state update ``s' = A s + B y``). For
+    the tanh layer ``y = wo tanh(wa x) + ...`` with ``x = [s_j, V_j, 1]``,
+    ``Σ_r c_r ∇²_x y_r = waᵀ diag((woᵀ c) ⊙ tanh'') wa``, carried to ``u`` by
+    ``d x_j / d u``. ``∇²f_j`` (4 x 4) is taken by central differences of the analytic
+    gradient :func:`outer_gradient` (step 1e-5 rad); everything else is analytic.
+    Not positive semidefinite in general: the SQP floors its eigenvalues."""
+    Np = ref.shape[0]
+    nu = 4 * Nc
+    simple, vel = mode[0] != 0, mode[1] != 0
+    nh = wa.shape[0]
+    Hn = nh // 4
+    no = wo.shape[0]
+    Ts = cst[0]
+    for i in range(nu):
+        for k in range(nu):
+            hess[i, k] = 0.0
+    # outer part: gradient and curvature of each f_j in q_j
+    gq = np.empty((Np, 4))
+    gp = np.empty(4)
+    gm = np.empty(4)
+    qp = np.empty(4)
+    Hq = np.empty((4, 4))
+    QH = np.empty((4, nu))
+    h = 1e-5
+    scr = np.empty(80 + 18 * ((geo.shape[0] - 14) // 4))
+    for j in range(Np):
+        outer_gradient(q[j], ref[j], cst, geo, gq[j], scr)
+        for b in range(4):
+            for k in range(4):
+                qp[k] = q[j, k]
+            qp[b] = q[j, b] + h
+            outer_gradient(qp, ref[j], cst, geo, gp, scr)
+            qp[b] = q[j, b] - h
+            outer_gradient(qp, ref[j], cst, geo, gm, scr)
+            for k in range(4):
+                Hq[k, b] = (gp[k] - gm[k]) / (2.0 * h)
+        for a in range(4):
+            for b in range(a + 1, 4):
+                v = 0.5 * (Hq[a, b] + Hq[b, a])
+                Hq[a, b] = v
+                Hq[b, a] = v
+        for a in range(4):
+            for col in range(nu):
+                v = 0.0
+                for b in range(4):
+                    v += Hq[a, b] * dq_du[j, b, col]
+                QH[a, col] = v
+        for i in range(nu):
+            for col in range(nu):
+                v = 0.0
+                for a in range(4):
+                    v += dq_du[j, a, i] * QH[a, col]
+                hess[i, col] += v
+    # the rollout's curvature: forward pass keeping each step's activations and d x_j / d u
+    acts = np.empty((Np, nh))
+    Tx = np.zeros((Np, 12, nu))  # d [s_j, V_j] / d u
+    T = np.zeros((8, nu))
+    Tn = np.empty((8, nu))
+    Dy = np.empty((no, nu))
+    s = np.empty(8)
+    sn = np.empty(8)
+    x = np.empty(13)
+    y = np.empty(no)
+    r = np.empty(12)
+    Gs = np.empty((Np, no, 8))  # d y_j / d s_j
+    for k in range(4):
+        s[k] = q0[k]
+        s[4 + k] = dq0[k] if vel else dq0[k] * Ts
+    x[12] = 1.0
+    for j in range(Np):
+        hj = j if j < Nc else Nc - 1
+        nj = 4 * (hj + 1)  # causality: step j depends on the inputs held up to it
+        for k in range(8):
+            x[k] = s[k]
+            for col in range(nj):
+                Tx[j, k, col] = T[k, col]
+        for k in range(4):
+            x[8 + k] = u[4 * hj + k]
+            Tx[j, 8 + k, 4 * hj + k] = 1.0
+        for hh in range(nh):
+            acc = 0.0
+            for k in range(13):
+                acc += waT[k, hh] * x[k]
+            acts[j, hh] = math.tanh(acc)
+        for oo in range(no):
+            b0 = (oo % 4) * Hn
+            acc = bo[oo]
+            for hh in range(Hn):
+                acc += wo[oo, hh] * acts[j, b0 + hh]
+            for k in range(13):
+                acc += wl[oo, k] * x[k]
+            y[oo] = acc
+            for k in range(12):
+                r[k] = wl[oo, k]
+            for hh in range(Hn):
+                a_ = acts[j, b0 + hh]
+                w = wo[oo, hh] * (1.0 - a_ * a_)
+                for k in range(12):
+                    r[k] += w * wa[b0 + hh, k]
+            for k in range(8):
+                Gs[j, oo, k] = r[k]
+            for col in range(nj):
+                acc = 0.0
+                for k in range(12):
+                    acc += r[k] * Tx[j, k, col]
+                Dy[oo, col] = acc
+        if simple:
+            for k in range(4):
+                s[k] += y[k]
+                s[4 + k] = y[k]
+                for col in range(nj):
+                    T[k, col] += Dy[k, col]
+                    T[4 + k, col] = Dy[k, col]
+        else:
+            for k in range(8):
+                acc = 0.0
+                for m in range(8):
+                    acc += A[k, m] * s[m]
+                for m in range(no):
+                    acc += B[k, m] * y[m]
+                sn[k] = acc
+                for col in range(nj):
+                    acc = 0.0
+                    for m in range(8):
+                        acc += A[k, m] * T[m, col]
+                    for m in range(no):
+                        acc += B[k, m] * Dy[m, col]
+                    Tn[k, col] = acc
+            for k in range(8):
+                s[k] = sn[k]
+                for col in range(nj):
+                    T[k, col] = Tn[k, col]
+    # backward: mu = d f / d s_(j+1) (all later steps), c = d f / d y_j = Bᵀ mu
+    mu = np.zeros(8)
+    mu2 = np.empty(8)
+    c = np.empty(no)
+    wv = np.empty(nh)
+    K = np.empty((12, 12))
+    KT = np.empty((12, nu))
+    for j in range(Np - 1, -1, -1):
+        nj = 4 * (min(j, Nc - 1) + 1)
+        for k in range(4):
+            mu[k] += gq[j, k]
+        for oo in range(no):
+            acc = 0.0
+            for k in range(8):
+                acc += B[k, oo] * mu[k]
+            c[oo] = acc
+        for hh in range(nh):
+            wv[hh] = 0.0
+        for oo in range(no):
+            b0 = (oo % 4) * Hn
+            for hh in range(Hn):
+                wv[b0 + hh] += wo[oo, hh] * c[oo]
+        for hh in range(nh):
+            a_ = acts[j, hh]
+            wv[hh] *= -2.0 * a_ * (1.0 - a_ * a_)  # tanh''
+        for k in range(12):
+            for l in range(k, 12):
+                acc = 0.0
+                for hh in range(nh):
+                    acc += wa[hh, k] * wv[hh] * wa[hh, l]
+                K[k, l] = acc
+                K[l, k] = acc
+        for k in range(12):
+            for col in range(nj):
+                acc = 0.0
+                for l in range(12):
+                    acc += K[k, l] * Tx[j, l, col]
+                KT[k, col] = acc
+        for i in range(nj):
+            for col in range(nj):
+                acc = 0.0
+                for k in range(12):
+                    acc += Tx[j, k, i] * KT[k, col]
+                hess[i, col] += acc
+        # mu_j = Aᵀ mu + (d y_j / d s_j)ᵀ c
+        for k in range(8):
+            acc = 0.0
+            for m in range(8):
+                acc += A[m, k] * mu[m]
+            for oo in range(no):
+                acc += Gs[j, oo, k] * c[oo]
+            mu2[k] = acc
+        for k in range(8):
+            mu[k] = mu2[k]
 
 
 @njit(cache=True)

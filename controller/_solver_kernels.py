@@ -3,7 +3,8 @@ iteration compiled in one call (numba) around the fused evaluation
 (:func:`nmpc.controller._kernels.evaluate`).
 
 :func:`sqp` follows :func:`~nmpc.controller.solver.solve_sqp` step by step: the same
-Hessian model (Gauss-Newton plus the structured SR1 correction, eigenvalue floor), the
+Hessian model (Gauss-Newton plus the structured SR1 correction, eigenvalue floor; or the
+exact Hessian of the evaluation without the correction, ``cst[12]``), the
 same QP (working set of the previous iteration first, then the Goldfarb-Idnani dual
 active-set method, then the elastic QP), the same l1-merit line search with its
 second-order correction, the same stopping tests. Only the order of some floating-point
@@ -489,6 +490,8 @@ def sqp(
     yv = np.empty(n)
     rvec = np.empty(n)
     full_ok = False
+    cst = P[12]
+    secant = not (cst.shape[0] > 12 and cst[12] != 0.0)  # the exact Hessian needs no secant
     status, converged, it = MAX_ITER, False, 0
     for it in range(1, max_iter + 1):
         g, grad, hess, J, f = Gb[cur], GRb[cur], Hb[cur], Jb[cur], fb[cur]
@@ -592,30 +595,8 @@ def sqp(
         if not _eval_finite_jac(new, Gb, GRb, Hb, Jb, fb):
             u_out[:] = un
             return new, NON_FINITE, it, False, np.inf
-        # structured SR1 update of the correction: B s = y on the Lagrangian's gradient
-        grad_n, hess_n, J_n = GRb[new], Hb[new], Jb[new]
-        for a in range(n):
-            sv[a] = un[a] - u[a]
-        for a in range(n):
-            v = grad_n[a] - grad[a]
-            for r in range(ng):
-                v -= (J_n[r, a] - J[r, a]) * lam[r]
-            yv[a] = v
-        den = 0.0
-        nr = 0.0
-        ns = 0.0
-        for a in range(n):
-            v = yv[a]
-            for c in range(n):
-                v -= (hess_n[a, c] + S[a, c]) * sv[c]
-            rvec[a] = v
-            den += v * sv[a]
-            nr += v * v
-            ns += sv[a] * sv[a]
-        if abs(den) > 1e-8 * math.sqrt(nr) * math.sqrt(ns) and den != 0.0:
-            for a in range(n):
-                for c in range(n):
-                    S[a, c] += rvec[a] * rvec[c] / den
+        if secant:
+            _sr1(S, u, un, grad, J, lam, GRb[new], Hb[new], Jb[new], sv, yv, rvec)
         u[:] = un
         cur, new = new, cur
     u_out[:] = u
@@ -624,6 +605,36 @@ def sqp(
     for r in range(ng):
         vmax = max(vmax, -gc[r])
     return cur, status, it, converged, vmax
+
+
+@njit(cache=True)
+def _sr1(S, u, un, grad, J, lam, grad_n, hess_n, J_n, sv, yv, rvec):
+    """The structured SR1 update of the correction ``S``: ``(hess_n + S) s = y`` on the
+    secant ``s = un - u`` of the Lagrangian's gradient."""
+    n = u.size
+    ng = J.shape[0]
+    for a in range(n):
+        sv[a] = un[a] - u[a]
+    for a in range(n):
+        v = grad_n[a] - grad[a]
+        for r in range(ng):
+            v -= (J_n[r, a] - J[r, a]) * lam[r]
+        yv[a] = v
+    den = 0.0
+    nr = 0.0
+    ns = 0.0
+    for a in range(n):
+        v = yv[a]
+        for c in range(n):
+            v -= (hess_n[a, c] + S[a, c]) * sv[c]
+        rvec[a] = v
+        den += v * sv[a]
+        nr += v * v
+        ns += sv[a] * sv[a]
+    if abs(den) > 1e-8 * math.sqrt(nr) * math.sqrt(ns) and den != 0.0:
+        for a in range(n):
+            for c in range(n):
+                S[a, c] += rvec[a] * rvec[c] / den
 
 
 @njit(cache=True)

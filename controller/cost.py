@@ -93,6 +93,7 @@ class NmpcCost:
         self._dmin = float(c.min_clearance)
         self._dmin0 = self._dmin
         self._Wq = float(c.posture_weight)
+        self._exact = c.sqp_hessian == "exact"
         if not (self._kappa > 0):
             raise NmpcError("softmin_sharpness must be positive")
         self._L = arm.lengths
@@ -186,6 +187,7 @@ class NmpcCost:
                     float(self._hard),
                     float(self._q_lim is not None),
                     self._Wq,
+                    float(self._exact),
                 ]
             )
             q_lo, q_hi = self._q_lim if self._q_lim is not None else (np.zeros(4), np.zeros(4))
@@ -284,6 +286,54 @@ class NmpcCost:
             return out, q, dq
 
         return evaluate
+
+    def outer_derivatives(
+        self, q: np.ndarray, ref: np.ndarray, q_ref: np.ndarray | None = None, h: float = 1e-5
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Gradient ``g_q`` (Np, 4) and Hessian ``H_q`` (Np, 4, 4) of the cost in the predicted
+        postures ``q`` (Np, 4) (the cost is a sum over the steps: ``H_q`` is block-diagonal),
+        the Hessian by central differences (step ``h`` [rad]) of the analytic gradient."""
+        Np = q.shape[0]
+        eye = np.eye(4 * Np).reshape(Np, 4, 4 * Np)
+        zero = np.zeros((Np, 4, 4 * Np))
+        dq = np.zeros((Np, 4))
+
+        def grad(qq: np.ndarray) -> np.ndarray:
+            ev = self.evaluate(qq, dq, ref, eye, zero, q_ref=q_ref)
+            assert ev.grad is not None
+            return ev.grad.reshape(Np, 4)
+
+        Hq = np.empty((Np, 4, 4))
+        for b in range(4):
+            d = np.zeros((Np, 4))
+            d[:, b] = h
+            Hq[:, :, b] = (grad(q + d) - grad(q - d)) / (2.0 * h)
+        return grad(q), 0.5 * (Hq + Hq.transpose(0, 2, 1))
+
+    def exact_hessian(
+        self,
+        predictor: fastpred.FastPredictor,
+        q0: np.ndarray,
+        dq0: np.ndarray,
+        V: np.ndarray,
+        q: np.ndarray,
+        dq_du: np.ndarray,
+        ref: np.ndarray,
+        hold: np.ndarray,
+        q_ref: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """The exact Hessian of the cost in the decision vector ``u`` (4 Nc,), whose held
+        inputs ``V = u[hold]`` (Np, 4) predict ``q`` (Np, 4) with ``dq_du`` (Np, 4, 4 Nc):
+        ``Σ_j Q_jᵀ H_qj Q_j`` plus the rollout's curvature mapped to ``u``
+        (the numpy twin of :func:`nmpc.controller._kernels.exact_hessian`)."""
+        g_q, Hq = self.outer_derivatives(q, ref, q_ref)
+        H = np.einsum("jai,jab,jbk->ik", dq_du, Hq, dq_du)
+        Hv = predictor.rollout_curvature(q0, dq0, V, g_q)
+        Np, nu = q.shape[0], dq_du.shape[2]
+        Mh = np.zeros((4 * Np, nu))  # d V / d u
+        for j, l in enumerate(hold):
+            Mh[4 * j : 4 * j + 4, 4 * l : 4 * l + 4] = np.eye(4)
+        return H + Mh.T @ Hv @ Mh
 
     def n_constraints(self, Np: int) -> int:
         """Number of entries of ``g`` for horizon ``Np``."""

@@ -687,6 +687,50 @@ class FastPredictor:
             S[j] = s
         return self._out(S)
 
+    def rollout_curvature(
+        self, q0: np.ndarray, dq0: np.ndarray, V: np.ndarray, g_q: np.ndarray
+    ) -> np.ndarray:
+        """The rollout's own curvature, ``Σ_j Σ_r c_jr ∇²_V y_jr`` (4 Np, 4 Np) in the inputs
+        ``V`` (Np, 4), for a cost whose gradient in the predicted postures is ``g_q`` (Np, 4)
+        (``c_j = d cost / d y_j``, the adjoint of the state update; see
+        :func:`nmpc.controller._kernels.exact_hessian`). One hidden layer only."""
+        if self._hidden:
+            raise NmpcError("the rollout curvature needs one-hidden-layer nets")
+        s, V = self._check(q0, dq0, V)
+        npred = V.shape[0]
+        n = 4 * npred
+        wa, wo, A, B = self._wa, self._wo, self._A, self._B
+        wa12 = wa[:, :12]
+        T = np.zeros((12, n))  # d [s_j, V_j] / d V
+        u = np.empty(13)
+        u[12] = 1.0
+        steps = []
+        for j in range(npred):
+            u[:8] = s
+            u[8:12] = V[j]
+            a = np.tanh(wa @ u)
+            T[8:12] = 0.0
+            T[8:12, 4 * j : 4 * j + 4] = np.eye(4)
+            Gy = wo @ ((1.0 - a * a)[:, None] * wa12)
+            y = wo @ a + self._bo
+            if self._has_linear:
+                Gy = Gy + self._wl[:, :12]
+                y = y + self._wl @ u
+            steps.append((a, T.copy(), Gy[:, :8]))
+            s = A @ s + B @ y
+            T[0:8] = A @ T[0:8] + B @ (Gy @ T)
+        H = np.zeros((n, n))
+        mu = np.zeros(8)  # d cost / d s_(j+1), all later steps included
+        for j in range(npred - 1, -1, -1):
+            a, Tj, Gs = steps[j]
+            mu[:4] += g_q[j]
+            c = B.T @ mu
+            w = (wo.T @ c) * (-2.0 * a * (1.0 - a * a))  # tanh''
+            K = wa12.T @ (w[:, None] * wa12)
+            H += Tj.T @ K @ Tj
+            mu = A.T @ mu + Gs.T @ c
+        return H
+
     def _out(self, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         q = S[:, :4].copy()
         dq = S[:, 4:] if self._p.predict_velocity else S[:, 4:] / self._p.Ts

@@ -28,6 +28,7 @@ import numpy as np
 
 from nmpc import NmpcError
 from nmpc.controller.cost import CostEval, NmpcCost
+from nmpc.controller.fastpred import FastPredictor
 from nmpc.controller.geometry import Arm, Spheres, link_points
 from nmpc.controller.kinds import ControlStep
 from nmpc.controller.path import Reference
@@ -289,9 +290,33 @@ class NMPC:
                 tol=float(self.cfg.tol),
                 hess_floor=float(self.cfg.rti_hessian_floor),
             )
-        solver = solve_slsqp if self.cfg.solver == "slsqp" else solve_sqp
-        return solver(
-            evaluate, u0, self.lb, self.ub, max_iter=int(self.cfg.max_iter), tol=float(self.cfg.tol)
+        if self.cfg.solver == "slsqp":
+            return solve_slsqp(
+                evaluate,
+                u0,
+                self.lb,
+                self.ub,
+                max_iter=int(self.cfg.max_iter),
+                tol=float(self.cfg.tol),
+            )
+        return solve_sqp(
+            evaluate,
+            u0,
+            self.lb,
+            self.ub,
+            max_iter=int(self.cfg.max_iter),
+            tol=float(self.cfg.tol),
+            secant=not self._exact_hessian(),
+        )
+
+    def _exact_hessian(self) -> bool:
+        """Whether the solver's Hessian is the exact one (``[controller] sqp_hessian =
+        "exact"`` with one-hidden-layer nets; other predictors keep Gauss-Newton)."""
+        pred = self._predictor
+        return (
+            self.cfg.sqp_hessian == "exact"
+            and isinstance(pred, FastPredictor)
+            and pred.kernel_params is not None
         )
 
     def _restart(
@@ -382,9 +407,13 @@ class NMPC:
                 ev = self.cost.evaluate(qp, dqp, ref, dQu, dDu, q_ref=q_ref)
             elif jac:
                 qp, dqp, dQ, dD = pred.rollout_jac(q, dq, V)
-                ev = self.cost.evaluate(
-                    qp, dqp, ref, self._map_jac(dQ), self._map_jac(dD), q_ref=q_ref
-                )
+                dQu = self._map_jac(dQ)
+                ev = self.cost.evaluate(qp, dqp, ref, dQu, self._map_jac(dD), q_ref=q_ref)
+                if self._exact_hessian():
+                    assert isinstance(pred, FastPredictor)
+                    ev.hess = self.cost.exact_hessian(
+                        pred, q, dq, V, qp, dQu, ref, self._hold, q_ref
+                    )
             else:
                 qp, dqp = pred.rollout(q, dq, V)
                 ev = self.cost.evaluate(qp, dqp, ref, q_ref=q_ref)

@@ -11,7 +11,10 @@ where ``evaluate(u, jac)`` returns a :class:`~nmpc.controller.cost.CostEval`
   secant of the Lagrangian gradient (it supplies what Gauss-Newton leaves out: the
   curvature of the predictor, the kinematics and the constraints, which matters in
   the flat redundant direction of the arm), made positive definite by an eigenvalue
-  floor. QP subproblem: :func:`_qp_dual` (Goldfarb-Idnani dual active set); the
+  floor. With ``[controller] sqp_hessian = "exact"`` the evaluation's ``hess`` is the
+  cost's exact Hessian instead (:meth:`NmpcCost.exact_hessian
+  <nmpc.controller.cost.NmpcCost.exact_hessian>`, the nets' rollout curvature by an
+  adjoint pass) and the SQP runs with ``secant = False``. QP subproblem: :func:`_qp_dual` (Goldfarb-Idnani dual active set); the
   working set of the previous iteration is tried first (one KKT solve); an
   infeasible linearisation falls back to an elastic QP (one shared slack).
   Globalisation: Armijo backtracking (safeguarded quadratic interpolation) on the
@@ -344,6 +347,7 @@ def solve_sqp(
     final_derivatives: bool = True,
     hess_floor: float = 1e-8,
     hessian: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
+    secant: bool = True,
 ) -> SolveResult:
     """Dedicated SQP from ``u0`` (clipped to the bounds); ``tol``, ``kkt_tol``: see the module
     docstring; ``hess_floor``: the eigenvalue floor of the QP's Hessian, relative to its
@@ -353,7 +357,8 @@ def solve_sqp(
     the constraints' multipliers of the last QP (zeros at the first).
     The returned ``ev`` is the evaluation (with derivatives) at ``u``, the last point
     evaluated; with ``final_derivatives = False`` the last iteration's new point is not
-    differentiated (its ``ev`` may lack them)."""
+    differentiated (its ``ev`` may lack them). ``secant = False``: no SR1 correction (the
+    evaluation's ``hess`` is exact: ``[controller] sqp_hessian = "exact"``)."""
     lb = np.asarray(lb, dtype=float)
     ub = np.asarray(ub, dtype=float)
     u = np.clip(np.asarray(u0, dtype=float), lb, ub)
@@ -445,6 +450,9 @@ def solve_sqp(
             evn = evaluate(un, True)
         if not _finite(evn, True):
             return SolveResult(un, float(evn.f), evn, "non_finite", it, False, np.inf)
+        if not secant:
+            u, ev = un, evn
+            continue
         # structured SR1 update of the correction: B s = y on the Lagrangian's gradient
         s = un - u
         grad_n, hess_n, J_n = evn.derivatives()

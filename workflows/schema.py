@@ -551,6 +551,14 @@ class ControllerConfig(_Section):
         description="scipy SLSQP, the dedicated SQP, or one real-time iteration of it per step "
         "(rti: one QP on the Gauss-Newton model, full step; max_iter and tol unused)",
     )
+    sqp_hessian: Literal["gauss_newton", "exact"] = Field(
+        "gauss_newton",
+        description="(ours) solver = 'sqp' or 'rti': the QP's Hessian. 'gauss_newton': the "
+        "Gauss-Newton one of the cost (sqp: plus a secant SR1 correction); 'exact': the exact "
+        "Hessian of the cost, the nets' rollout curvature included (an adjoint pass; "
+        "eigenvalues floored), where the prediction model is one-hidden-layer nets (others, "
+        "and the oracle's plant model, keep the Gauss-Newton one)",
+    )
     rti_hessian_floor: float = Field(
         1e-4,
         gt=0.0,
