@@ -599,8 +599,9 @@ def exact_hessian(q0, dq0, u, ref, waT, wa, wo, bo, wl, A, B, mode, Nc, cst, geo
     ``c_j = d f / d y_j`` (a backward pass over the state update ``s' = A s + B y``). For
     the tanh layer ``y = wo tanh(wa x) + ...`` with ``x = [s_j, V_j, 1]``,
     ``Σ_r c_r ∇²_x y_r = waᵀ diag((woᵀ c) ⊙ tanh'') wa``, carried to ``u`` by
-    ``d x_j / d u``. ``∇²f_j`` (4 x 4) is taken by central differences of the analytic
-    gradient :func:`outer_gradient` (step 1e-5 rad); everything else is analytic.
+    ``d x_j / d u``. ``∇²f_j`` (4 x 4) is taken by forward differences of the analytic
+    gradient :func:`outer_gradient` (step 1e-7 rad, symmetrised: about 1e-6 relative);
+    everything else is analytic.
     Not positive semidefinite in general: the SQP floors its eigenvalues."""
     Np = ref.shape[0]
     nu = 4 * Nc
@@ -615,11 +616,10 @@ def exact_hessian(q0, dq0, u, ref, waT, wa, wo, bo, wl, A, B, mode, Nc, cst, geo
     # outer part: gradient and curvature of each f_j in q_j
     gq = np.empty((Np, 4))
     gp = np.empty(4)
-    gm = np.empty(4)
     qp = np.empty(4)
     Hq = np.empty((4, 4))
     QH = np.empty((4, nu))
-    h = 1e-5
+    h = 1e-7
     scr = np.empty(80 + 18 * ((geo.shape[0] - 14) // 4))
     for j in range(Np):
         outer_gradient(q[j], ref[j], cst, geo, gq[j], scr)
@@ -628,10 +628,8 @@ def exact_hessian(q0, dq0, u, ref, waT, wa, wo, bo, wl, A, B, mode, Nc, cst, geo
                 qp[k] = q[j, k]
             qp[b] = q[j, b] + h
             outer_gradient(qp, ref[j], cst, geo, gp, scr)
-            qp[b] = q[j, b] - h
-            outer_gradient(qp, ref[j], cst, geo, gm, scr)
             for k in range(4):
-                Hq[k, b] = (gp[k] - gm[k]) / (2.0 * h)
+                Hq[k, b] = (gp[k] - gq[j, k]) / h
         for a in range(4):
             for b in range(a + 1, 4):
                 v = 0.5 * (Hq[a, b] + Hq[b, a])
@@ -754,12 +752,13 @@ def exact_hessian(q0, dq0, u, ref, waT, wa, wo, bo, wl, A, B, mode, Nc, cst, geo
             a_ = acts[j, hh]
             wv[hh] *= -2.0 * a_ * (1.0 - a_ * a_)  # tanh''
         for k in range(12):
-            for l in range(k, 12):
-                acc = 0.0
-                for hh in range(nh):
-                    acc += wa[hh, k] * wv[hh] * wa[hh, l]
-                K[k, l] = acc
-                K[l, k] = acc
+            for l in range(12):
+                K[k, l] = 0.0
+        for hh in range(nh):  # rank-one updates: the inner loop runs along contiguous rows
+            for k in range(12):
+                wk = wa[hh, k] * wv[hh]
+                for l in range(12):
+                    K[k, l] += wk * wa[hh, l]
         for k in range(12):
             for col in range(nj):
                 acc = 0.0

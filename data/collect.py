@@ -60,7 +60,10 @@ Design (per episode, ``steps_per_episode`` steps of one held voltage each):
    episode (beyond the paper, which pretrains without payload variety); with
    ``vary``, other plant parameters scaled per episode by factors drawn
    log-uniformly in stated ranges, after the payload draw (data across plant
-   variations for context models). The last ``nominal_episodes`` episodes take
+   variations for context models); with ``payload_switches``, the payload is drawn anew
+   that many times per episode at random steps while the episode carries on, so the data
+   contain the transition of a change itself (the rows after a switch are an episode of
+   their own: one plant per episode). The last ``nominal_episodes`` episodes take
    the workflow's plant as configured (no draw): a context model places its
    reference context (``z = 0``, where the controller starts) at those episodes.
 
@@ -290,8 +293,26 @@ def _episode(
     q = np.empty((n + 1, 4))
     dq = np.empty((n + 1, 4))
     V = np.empty((n, 4))
+    mass = np.full(n, payload)
+    segment = np.zeros(n, dtype=np.int64)
+    switch_at: dict[int, float] = {}
+    n_sw = min(cfg.payload_switches, n - 1) if cfg.random_payload and not as_built else 0
+    if n_sw and isinstance(seq, np.random.SeedSequence):
+        # from another child of the episode's seed: the excitation stream stays the same
+        srng = np.random.default_rng(seq.spawn(1)[0])
+        # the j-th switch within ±1/4 of a segment of the j-th equal split: every plant
+        # holds for at least half a segment (n / (2 (switches + 1)) steps)
+        for j in range(1, n_sw + 1):
+            kj = int((j + srng.uniform(-0.25, 0.25)) * n / (n_sw + 1))
+            switch_at[min(max(kj, 1), n - 1)] = float(srng.uniform(0.0, cfg.payload_max_kg))
     q[0], dq[0] = m.q, m.dq
     for k in range(n):
+        if k in switch_at:  # the payload changes at this sample instant
+            payload = switch_at[k]
+            plant.set_params({"payload_mass": payload})
+        if k:
+            mass[k] = payload
+            segment[k] = segment[k - 1] + (k in switch_at)
         proposal = policy.propose(q[k], dq[k])
         v = proposal
         state = plant.get_state()
@@ -311,8 +332,13 @@ def _episode(
         V[k] = v
         q[k + 1], dq[k + 1] = m.q, m.dq
     steps = np.arange(n, dtype=np.int64)
+    # the rows after the j-th switch of this episode: episode E + (switches before it) + j
+    episode = np.full(n, index, dtype=np.int64)
+    if n_sw:
+        first = cfg.episodes + index * cfg.payload_switches - 1
+        episode = np.where(segment > 0, first + segment, episode)
     return Transitions(
-        episode=np.full(n, index, dtype=np.int64),
+        episode=episode,
         k=steps,
         t=steps * Ts,
         q=q[:-1],
@@ -320,7 +346,7 @@ def _episode(
         V=V,
         q_next=q[1:],
         dq_next=dq[1:],
-        payload_mass=np.full(n, payload),
+        payload_mass=mass,
     )
 
 

@@ -233,3 +233,46 @@ def test_nominal_episodes_are_the_last_and_keep_the_others_draws(tmp_path, arm):
     assert a[a["episode"] == 2]["payload_mass"].iloc[0] != plain.plant.payload_mass
     early_a, early_b = a[a["episode"] < 2], b[b["episode"] < 2]
     assert early_a.reset_index(drop=True).equals(early_b.reset_index(drop=True))
+
+
+def test_payload_switches_change_the_plant_mid_episode(tmp_path, arm):
+    """With `payload_switches`, each drawn episode carries on across new payloads: the rows
+    before the first switch are those of the collection without switches (the excitation
+    stream does not move), every row is a true transition of the plant its payload names
+    (replayed on the plant, the row after a switch included), the rows after each switch
+    are an episode of their own numbered after the collected ones, and the nominal
+    episodes never switch."""
+    kw = {"random_payload": True, "payload_max_kg": 20.0, "episodes": 3, "steps_per_episode": 24}
+    plain = _workflow(**kw, nominal_episodes=1)
+    wf = _workflow(**kw, nominal_episodes=1, payload_switches=2)
+    a = read_dataset(collect(plain, tmp_path / "a.parquet", seed=4, quiet=True, plant=arm)).frame
+    ds = read_dataset(collect(wf, tmp_path / "b.parquet", seed=4, quiet=True, plant=arm))
+    b = ds.frame
+    assert len(b) == len(a) == 3 * 24
+    assert sorted(b["episode"].unique()) == [0, 1, 2, 3, 4, 5, 6]  # 3 collected + 2 x 2 switches
+    for e in (0, 1):
+        rows = b[(b["episode"] == e) | (b["episode"] >= 3) & (b.index // 24 == e)]
+        assert len(rows) == 24 and rows["k"].tolist() == list(range(24))
+        segs = rows["episode"].to_numpy()
+        assert segs[0] == e and (np.diff(segs) >= 0).all()
+        assert list(np.unique(segs[1:][np.diff(segs) > 0])) == [3 + 2 * e, 4 + 2 * e]
+        # each plant holds for at least half of a third of the episode
+        assert np.bincount(segs)[np.unique(segs)].min() >= 24 // 6
+        assert rows.groupby("episode")["payload_mass"].nunique().eq(1).all()
+        assert rows["payload_mass"].nunique() == 3
+        first = rows[rows["episode"] == e]
+        np.testing.assert_array_equal(
+            first.drop(columns="episode").to_numpy(),
+            a[a["episode"] == e].iloc[: len(first)].drop(columns="episode").to_numpy(),
+        )
+    assert b[b["episode"] == 2]["payload_mass"].eq(wf.plant.payload_mass).all()
+    tr = ds.transitions()
+    params = wf.plant.fmu_parameters()
+    params.pop("solver_step")
+    switch_rows = np.flatnonzero(np.r_[False, np.diff(tr.episode) != 0] & (tr.k > 0))
+    assert switch_rows.size == 4
+    for i in np.r_[switch_rows, np.random.default_rng(1).choice(len(tr), 6, replace=False)]:
+        arm.reset(tr.q[i], tr.dq[i], params={**params, "payload_mass": tr.payload_mass[i]})
+        m = arm.step(tr.V[i], wf.Ts)
+        np.testing.assert_allclose(m.q, tr.q_next[i], atol=1e-9)
+        np.testing.assert_allclose(m.dq, tr.dq_next[i], atol=1e-7)

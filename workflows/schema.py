@@ -192,6 +192,15 @@ class CollectConfig(_Section):
     )
     random_payload: bool = Field(False, description="draw a payload per episode")
     payload_max_kg: float = Field(20.0, ge=0.0, le=100.0, description="max random payload [kg]")
+    payload_switches: int = Field(
+        0,
+        ge=0,
+        le=1000,
+        description="(ours) with random_payload: times per episode the payload is drawn anew "
+        "at a random step, the episode carrying on (the data then hold the change transition "
+        "itself, the collection's pull still set for the old load); the rows after each "
+        "switch are an episode of their own, numbered after the collected ones [-]",
+    )
     nominal_episodes: int = Field(
         0,
         ge=0,
