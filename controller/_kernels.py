@@ -47,7 +47,7 @@ from numba import njit
 __all__ = [
     "evaluate",
     "exact_hessian",
-    "outer_gradient",
+    "outer_hessian",
     "recursive_update",
     "rollout",
     "shared_context_update",
@@ -396,6 +396,8 @@ def evaluate(
                 Pu[j, k + 1, 0, col] = c1[j] * dR - s1[j] * Rq1
                 Pu[j, k + 1, 1, col] = s1[j] * dR + c1[j] * Rq1
                 Pu[j, k + 1, 2, col] = dZ
+    # the exact Hessian (cst[12]) is formed afterwards: no Gauss-Newton terms then
+    gn = not (cst.shape[0] > 12 and cst[12] != 0.0 and nu == 4 * Nc)
     for i in range(nu):
         grad[i] = 0.0
         gO[i] = 0.0
@@ -411,13 +413,13 @@ def evaluate(
             grad[col] += w1 * nd[col]
             bw[col] = nd[col] * sb
         # Gauss-Newton curvature of the tracking term (see NmpcCost.evaluate)
-        for k in range(3):
+        for k in range(3 if gn else 0):
             for col in range(nu):
                 aw[col] = Pu[j, 3, k, col] * sa
             for i in range(nu):
                 for col in range(nu):
                     hess[i, col] += aw[i] * aw[col]
-        for i in range(nu):
+        for i in range(nu if gn else 0):
             for col in range(nu):
                 hess[i, col] += bw[i] * bw[col]
         if M > 0:
@@ -449,7 +451,7 @@ def evaluate(
             for col in range(nu):
                 gO[col] += w2 * dDO[col]
                 aw[col] = dDO[col] * sc
-            for i in range(nu):
+            for i in range(nu if gn else 0):
                 for col in range(nu):
                     hess[i, col] += aw[i] * aw[col]
     if M > 0:
@@ -463,7 +465,7 @@ def evaluate(
                     a = dq_du[j, k, i]
                     grad[i] += dqr * a
                     aw2 = 2.0 * Wq * a
-                    for col in range(nu):
+                    for col in range(nu if gn else 0):
                         hess[i, col] += aw2 * dq_du[j, k, col]
     for j in range(Np):
         for k in range(4):
@@ -473,7 +475,7 @@ def evaluate(
                 if has_qlim:
                     G[oq + 4 * j + k, col] = -dq_du[j, k, col]
                     G[oq + nv + 4 * j + k, col] = dq_du[j, k, col]
-    if cst.shape[0] > 12 and cst[12] != 0.0 and nu == 4 * Nc:
+    if not gn:  # the exact Hessian in place of the Gauss-Newton one
         exact_hessian(
             q0, dq0, u, ref, waT, wa, wo, bo, wl, A, B, mode, Nc, cst, geo, q, dq_du, hess
         )
@@ -481,11 +483,19 @@ def evaluate(
 
 
 @njit(cache=True)
-def outer_gradient(qj, refj, cst, geo, gq, scr):
-    """The cost of one predicted posture ``qj`` (4,) [rad] (tracking, obstacle and posture
-    terms of :func:`evaluate` at reference row ``refj``) and its gradient in ``qj`` into
-    ``gq`` (4,); returns the cost. ``scr``: scratch of at least ``80 + 18 M`` entries (M
-    obstacles)."""
+def outer_hessian(qj, refj, cst, geo, gq, Hq, scr):
+    """The cost of one predicted posture ``qj`` (4,) [rad] (the tracking, obstacle and
+    posture terms of :func:`evaluate` at reference row ``refj``), its gradient ``gq`` (4,)
+    and its exact Hessian ``Hq`` (4, 4) in ``qj``; returns the cost. ``scr``: scratch of at
+    least ``320 + 3 M`` entries (M obstacles).
+
+    Second derivatives of the link points from the planar chain (``d² R_k / d q_m d q_n =
+    -(R_k - R_(max(m,n)-1))`` and the like, the base rotation on top); the tracking term's
+    ``φ'' n nᵀ + φ'/D (I - n nᵀ)`` in the end effector (``φ = cP e^D``) plus ``φ'/D e·∇²p``;
+    each link-sphere distance ``d = |v|``, ``v = c - a - t (b - a)``, with ``∇²d =
+    ∂vᵀ (I - n nᵀ) ∂v / |v| + n·∇²v`` (``t`` the closest point's parameter, its
+    derivative where it is not clamped); the soft minimum's
+    ``∇²D_O = Σ w ∇²d - κ (Σ w ∇d ∇dᵀ - ∇D_O ∇D_Oᵀ)``."""
     cP, eP0, cR, eO0 = cst[1], cst[2], cst[3], cst[4]
     delta2, kappa = cst[5], cst[6]
     Wq = cst[11] if refj.shape[0] >= 7 else 0.0
@@ -497,9 +507,11 @@ def outer_gradient(qj, refj, cst, geo, gq, scr):
     Z, o = _take(scr, o, 4)
     pts_f, o = _take(scr, o, 12)
     Pq_f, o = _take(scr, o, 48)
+    Pqq_f, o = _take(scr, o, 192)
     e, o = _take(scr, o, 3)
     pts = pts_f.reshape((4, 3))
-    Pq = Pq_f.reshape((4, 3, 4))
+    Pq = Pq_f.reshape((4, 3, 4))  # d point_k / d q_i
+    Pqq = Pqq_f.reshape((4, 3, 4, 4))  # d² point_k / d q_i d q_l
     R[0] = 0.0
     Z[0] = 0.0
     phi = 0.0
@@ -511,20 +523,34 @@ def outer_gradient(qj, refj, cst, geo, gq, scr):
         pts[k, 0] = c1 * R[k]
         pts[k, 1] = s1 * R[k]
         pts[k, 2] = Z[k]
-    # d point_k / d q_i (4 points, 3 coordinates, 4 joints): q1 turns the arm plane; joint
-    # i = 2..4 moves the points beyond it in the plane (d R_k = Z_(i-2) - Z_k, d Z_k = R_k -
-    # R_(i-2), point indices from 0)
     for k in range(48):
         Pq_f[k] = 0.0
+    for k in range(192):
+        Pqq_f[k] = 0.0
+    # q1 turns the arm plane; joint i = 2..4 moves the points beyond it in the plane:
+    # d R_k = Z_(i-1) - Z_k, d Z_k = R_k - R_(i-1) (i counted from 1 here, points from 0)
     for k in range(1, 4):
         Pq[k, 0, 0] = -s1 * R[k]
         Pq[k, 1, 0] = c1 * R[k]
+        Pqq[k, 0, 0, 0] = -c1 * R[k]
+        Pqq[k, 1, 0, 0] = -s1 * R[k]
         for i in range(1, k + 1):
             dR = Z[i - 1] - Z[k]
             dZ = R[k] - R[i - 1]
             Pq[k, 0, i] = c1 * dR
             Pq[k, 1, i] = s1 * dR
             Pq[k, 2, i] = dZ
+            Pqq[k, 0, 0, i] = -s1 * dR
+            Pqq[k, 1, 0, i] = c1 * dR
+            Pqq[k, 0, i, 0] = -s1 * dR
+            Pqq[k, 1, i, 0] = c1 * dR
+            for m in range(1, k + 1):
+                mx = max(i, m)
+                rr = R[k] - R[mx - 1]
+                zz = Z[k] - Z[mx - 1]
+                Pqq[k, 0, i, m] = -c1 * rr
+                Pqq[k, 1, i, m] = -s1 * rr
+                Pqq[k, 2, i, m] = -zz
     n2 = 0.0
     for k in range(3):
         e[k] = pts[3, k] - refj[k]
@@ -532,57 +558,140 @@ def outer_gradient(qj, refj, cst, geo, gq, scr):
     DP = math.sqrt(n2 + delta2)
     expP = math.exp(DP)
     f = cP * (expP - eP0)
-    w1 = cP * expP / DP
+    d1 = cP * expP  # φ' = φ''
+    w1 = d1 / DP
     for i in range(4):
-        gq[i] = w1 * (e[0] * Pq[3, 0, i] + e[1] * Pq[3, 1, i] + e[2] * Pq[3, 2, i])
+        acc = 0.0
+        for c in range(3):
+            acc += e[c] * Pq[3, c, i]
+        gq[i] = w1 * acc
+    # tracking curvature: Jᵀ (w1 I + (φ'' - w1) n nᵀ) J + w1 Σ_c e_c ∇² p_c
+    for i in range(4):
+        ni = 0.0
+        for c in range(3):
+            ni += e[c] * Pq[3, c, i]
+        ni /= DP
+        for m in range(i, 4):
+            nm = 0.0
+            jj = 0.0
+            ec = 0.0
+            for c in range(3):
+                nm += e[c] * Pq[3, c, m]
+                jj += Pq[3, c, i] * Pq[3, c, m]
+                ec += e[c] * Pqq[3, c, i, m]
+            nm /= DP
+            v = w1 * jj + (d1 - w1) * ni * nm + w1 * ec
+            Hq[i, m] = v
+            Hq[m, i] = v
     if Wq > 0.0:
         for i in range(4):
             dqr = qj[i] - refj[3 + i]
             f += Wq * dqr * dqr
             gq[i] += 2.0 * Wq * dqr
-    if M > 0:
-        nd3 = 3 * M
-        dd, o = _take(scr, o, nd3)
-        dd_qf, o = _take(scr, o, 4 * nd3)
-        z, o = _take(scr, o, nd3)
-        dd_q = dd_qf.reshape((nd3, 4))
-        dmin = np.inf
-        for sg in range(3):
-            ab0 = pts[sg + 1, 0] - pts[sg, 0]
-            ab1 = pts[sg + 1, 1] - pts[sg, 1]
-            ab2 = pts[sg + 1, 2] - pts[sg, 2]
-            for m in range(M):
-                p = sg * M + m
-                ac0 = geo[oc + 3 * m] - pts[sg, 0]
-                ac1 = geo[oc + 3 * m + 1] - pts[sg, 1]
-                ac2 = geo[oc + 3 * m + 2] - pts[sg, 2]
-                t = (ac0 * ab0 + ac1 * ab1 + ac2 * ab2) * geo[3 + sg]
-                t = min(max(t, 0.0), 1.0)
-                v0, v1, v2 = ac0 - t * ab0, ac1 - t * ab1, ac2 - t * ab2
-                dist = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-                dv = max(dist, 1e-12)
-                m0, m1, m2 = v0 / dv, v1 / dv, v2 / dv
-                dd[p] = dist - geo[orr + m]
-                if dd[p] < dmin or dd[p] != dd[p]:
-                    dmin = dd[p]
-                for i in range(4):  # the closest point a + t (b - a), t fixed (optimal or clamped)
-                    xa = m0 * Pq[sg, 0, i] + m1 * Pq[sg, 1, i] + m2 * Pq[sg, 2, i]
-                    xb = m0 * Pq[sg + 1, 0, i] + m1 * Pq[sg + 1, 1, i] + m2 * Pq[sg + 1, 2, i]
-                    dd_q[p, i] = -(xa + t * (xb - xa))
-        zs = 0.0
-        for p in range(nd3):
-            z[p] = math.exp(-kappa * (dd[p] - dmin))
-            zs += z[p]
-        DOs = dmin - math.log(zs) / kappa
-        expO = math.exp(-DOs)
-        f += cR * (expO - eO0)
-        w2 = cR * expO / zs
-        for p in range(nd3):
+            Hq[i, i] += 2.0 * Wq
+    if M == 0:
+        return f - cR * eO0
+    nd3 = 3 * M
+    dd, o = _take(scr, o, nd3)
+    dv_f, o = _take(scr, o, 12)
+    dt, o = _take(scr, o, 4)
+    gd, o = _take(scr, o, 4)
+    gO, o = _take(scr, o, 4)
+    SH_f, o = _take(scr, o, 16)
+    dv = dv_f.reshape((3, 4))
+    SH = SH_f.reshape((4, 4))  # Σ w (∇²d - κ ∇d ∇dᵀ)
+    dmin = np.inf
+    for sg in range(3):
+        for m in range(M):
+            p = sg * M + m
+            dd[p] = _segment_distance(pts, sg, m, geo)[0] - geo[orr + m]
+            if dd[p] < dmin or dd[p] != dd[p]:  # NaN propagates, as in numpy
+                dmin = dd[p]
+    zs = 0.0
+    for p in range(nd3):
+        zs += math.exp(-kappa * (dd[p] - dmin))
+    DOs = dmin - math.log(zs) / kappa
+    expO = math.exp(-DOs)
+    f += cR * (expO - eO0)
+    for i in range(4):
+        gO[i] = 0.0
+        for m in range(4):
+            SH[i, m] = 0.0
+    for sg in range(3):
+        for m in range(M):
+            p = sg * M + m
+            w = math.exp(-kappa * (dd[p] - dmin)) / zs
+            if not w > 1e-15:  # a pair this far beyond the nearest adds nothing in double
+                continue
+            dist, t, inner, n0, n1, n2_, ab0, ab1, ab2, ac0, ac1, ac2 = _segment_distance(
+                pts, sg, m, geo
+            )
+            dvs = max(dist, 1e-12)
+            # d t (only where t is not clamped), then d v = -(d a + t (d b - d a)) - ab d t
             for i in range(4):
-                gq[i] -= w2 * z[p] * dd_q[p, i]
-    else:
-        f -= cR * eO0
+                if inner:
+                    acc = -ab0 * Pq[sg, 0, i] + ac0 * (Pq[sg + 1, 0, i] - Pq[sg, 0, i])
+                    acc += -ab1 * Pq[sg, 1, i] + ac1 * (Pq[sg + 1, 1, i] - Pq[sg, 1, i])
+                    acc += -ab2 * Pq[sg, 2, i] + ac2 * (Pq[sg + 1, 2, i] - Pq[sg, 2, i])
+                    dt[i] = acc * geo[3 + sg]
+                else:
+                    dt[i] = 0.0
+            for i in range(4):
+                for c in range(3):
+                    da = Pq[sg, c, i]
+                    abc = ab0 if c == 0 else (ab1 if c == 1 else ab2)
+                    dv[c, i] = -(da + t * (Pq[sg + 1, c, i] - da)) - abc * dt[i]
+                gd[i] = n0 * dv[0, i] + n1 * dv[1, i] + n2_ * dv[2, i]
+                gO[i] += w * gd[i]
+            # ∇²d = ∂vᵀ (I - n nᵀ) ∂v / |v| + n·∇²v
+            for i in range(4):
+                nbi = 0.0
+                for c in range(3):
+                    nc = n0 if c == 0 else (n1 if c == 1 else n2_)
+                    nbi += nc * (Pq[sg + 1, c, i] - Pq[sg, c, i])
+                for l in range(i, 4):
+                    nbl = 0.0
+                    vv = 0.0
+                    nv2 = 0.0
+                    for c in range(3):
+                        nc = n0 if c == 0 else (n1 if c == 1 else n2_)
+                        nbl += nc * (Pq[sg + 1, c, l] - Pq[sg, c, l])
+                        vv += dv[c, i] * dv[c, l]
+                        a2 = Pqq[sg, c, i, l]
+                        nv2 -= nc * (a2 + t * (Pqq[sg + 1, c, i, l] - a2))
+                    h = (vv - gd[i] * gd[l]) / dvs + nv2 - dt[i] * nbl - nbi * dt[l]
+                    SH[i, l] += w * (h - kappa * gd[i] * gd[l])
+    w2 = cR * expO
+    for i in range(4):
+        gq[i] -= w2 * gO[i]
+    # ∇²f_O = cR e^(-D_O) (∇D_O ∇D_Oᵀ - ∇²D_O), ∇²D_O = Σ w ∇²d - κ (Σ w ∇d ∇dᵀ - ∇D_O ∇D_Oᵀ)
+    for i in range(4):
+        for l in range(i, 4):
+            v = w2 * (gO[i] * gO[l] - SH[i, l] - kappa * gO[i] * gO[l])
+            Hq[i, l] += v
+            if l != i:
+                Hq[l, i] += v
     return f
+
+
+@njit(cache=True)
+def _segment_distance(pts, sg, m, geo):
+    """Distance from obstacle centre ``m`` to link segment ``sg`` (points ``sg``, ``sg +
+    1`` of ``pts``): ``(|v|, t, t not clamped, n (3), ab (3), ac (3))`` with the closest
+    point ``a + t (b - a)``, ``v`` from it to the centre and ``n = v / |v|``."""
+    oc = 14
+    ab0 = pts[sg + 1, 0] - pts[sg, 0]
+    ab1 = pts[sg + 1, 1] - pts[sg, 1]
+    ab2 = pts[sg + 1, 2] - pts[sg, 2]
+    ac0 = geo[oc + 3 * m] - pts[sg, 0]
+    ac1 = geo[oc + 3 * m + 1] - pts[sg, 1]
+    ac2 = geo[oc + 3 * m + 2] - pts[sg, 2]
+    t_raw = (ac0 * ab0 + ac1 * ab1 + ac2 * ab2) * geo[3 + sg]
+    t = min(max(t_raw, 0.0), 1.0)
+    v0, v1, v2 = ac0 - t * ab0, ac1 - t * ab1, ac2 - t * ab2
+    dist = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    dv = max(dist, 1e-12)
+    return (dist, t, 0.0 < t_raw < 1.0, v0 / dv, v1 / dv, v2 / dv, ab0, ab1, ab2, ac0, ac1, ac2)
 
 
 @njit(cache=True)
@@ -599,9 +708,7 @@ def exact_hessian(q0, dq0, u, ref, waT, wa, wo, bo, wl, A, B, mode, Nc, cst, geo
     ``c_j = d f / d y_j`` (a backward pass over the state update ``s' = A s + B y``). For
     the tanh layer ``y = wo tanh(wa x) + ...`` with ``x = [s_j, V_j, 1]``,
     ``Σ_r c_r ∇²_x y_r = waᵀ diag((woᵀ c) ⊙ tanh'') wa``, carried to ``u`` by
-    ``d x_j / d u``. ``∇²f_j`` (4 x 4) is taken by forward differences of the analytic
-    gradient :func:`outer_gradient` (step 1e-7 rad, symmetrised: about 1e-6 relative);
-    everything else is analytic.
+    ``d x_j / d u``; ``∇²f_j`` (4 x 4) from :func:`outer_hessian`. All of it analytic.
     Not positive semidefinite in general: the SQP floors its eigenvalues."""
     Np = ref.shape[0]
     nu = 4 * Nc
@@ -613,36 +720,22 @@ def exact_hessian(q0, dq0, u, ref, waT, wa, wo, bo, wl, A, B, mode, Nc, cst, geo
     for i in range(nu):
         for k in range(nu):
             hess[i, k] = 0.0
-    # outer part: gradient and curvature of each f_j in q_j
+    # outer part: gradient and exact curvature of each f_j in q_j
     gq = np.empty((Np, 4))
-    gp = np.empty(4)
-    qp = np.empty(4)
     Hq = np.empty((4, 4))
     QH = np.empty((4, nu))
-    h = 1e-7
-    scr = np.empty(80 + 18 * ((geo.shape[0] - 14) // 4))
+    scr = np.empty(320 + 3 * ((geo.shape[0] - 14) // 4))
     for j in range(Np):
-        outer_gradient(q[j], ref[j], cst, geo, gq[j], scr)
-        for b in range(4):
-            for k in range(4):
-                qp[k] = q[j, k]
-            qp[b] = q[j, b] + h
-            outer_gradient(qp, ref[j], cst, geo, gp, scr)
-            for k in range(4):
-                Hq[k, b] = (gp[k] - gq[j, k]) / h
+        outer_hessian(q[j], ref[j], cst, geo, gq[j], Hq, scr)
+        nj = 4 * (min(j, Nc - 1) + 1)
         for a in range(4):
-            for b in range(a + 1, 4):
-                v = 0.5 * (Hq[a, b] + Hq[b, a])
-                Hq[a, b] = v
-                Hq[b, a] = v
-        for a in range(4):
-            for col in range(nu):
+            for col in range(nj):
                 v = 0.0
                 for b in range(4):
                     v += Hq[a, b] * dq_du[j, b, col]
                 QH[a, col] = v
-        for i in range(nu):
-            for col in range(nu):
+        for i in range(nj):
+            for col in range(nj):
                 v = 0.0
                 for a in range(4):
                     v += dq_du[j, a, i] * QH[a, col]
@@ -733,6 +826,7 @@ def exact_hessian(q0, dq0, u, ref, waT, wa, wo, bo, wl, A, B, mode, Nc, cst, geo
     wv = np.empty(nh)
     K = np.empty((12, 12))
     KT = np.empty((12, nu))
+    Pm = np.empty((nh, nu))
     for j in range(Np - 1, -1, -1):
         nj = 4 * (min(j, Nc - 1) + 1)
         for k in range(4):
@@ -751,26 +845,42 @@ def exact_hessian(q0, dq0, u, ref, waT, wa, wo, bo, wl, A, B, mode, Nc, cst, geo
         for hh in range(nh):
             a_ = acts[j, hh]
             wv[hh] *= -2.0 * a_ * (1.0 - a_ * a_)  # tanh''
-        for k in range(12):
-            for l in range(12):
-                K[k, l] = 0.0
-        for hh in range(nh):  # rank-one updates: the inner loop runs along contiguous rows
+        if nh * nj * (12 + nj) < nh * 144 + 12 * nj * (12 + nj):
+            # few free inputs: P = wa d x_j / d u (nh x nj), then Pᵀ diag(w) P
+            for hh in range(nh):
+                for col in range(nj):
+                    acc = 0.0
+                    for k in range(12):
+                        acc += wa[hh, k] * Tx[j, k, col]
+                    Pm[hh, col] = acc
+            for hh in range(nh):
+                w = wv[hh]
+                for i in range(nj):
+                    wp = w * Pm[hh, i]
+                    for col in range(nj):
+                        hess[i, col] += wp * Pm[hh, col]
+        else:
+            # K = waᵀ diag(w) wa (12 x 12), then (d x_j / d u)ᵀ K (d x_j / d u)
             for k in range(12):
-                wk = wa[hh, k] * wv[hh]
                 for l in range(12):
-                    K[k, l] += wk * wa[hh, l]
-        for k in range(12):
-            for col in range(nj):
-                acc = 0.0
-                for l in range(12):
-                    acc += K[k, l] * Tx[j, l, col]
-                KT[k, col] = acc
-        for i in range(nj):
-            for col in range(nj):
-                acc = 0.0
+                    K[k, l] = 0.0
+            for hh in range(nh):  # rank-one updates along contiguous rows
                 for k in range(12):
-                    acc += Tx[j, k, i] * KT[k, col]
-                hess[i, col] += acc
+                    wk = wa[hh, k] * wv[hh]
+                    for l in range(12):
+                        K[k, l] += wk * wa[hh, l]
+            for k in range(12):
+                for col in range(nj):
+                    acc = 0.0
+                    for l in range(12):
+                        acc += K[k, l] * Tx[j, l, col]
+                    KT[k, col] = acc
+            for i in range(nj):
+                for col in range(nj):
+                    acc = 0.0
+                    for k in range(12):
+                        acc += Tx[j, k, i] * KT[k, col]
+                    hess[i, col] += acc
         # mu_j = Aᵀ mu + (d y_j / d s_j)ᵀ c
         for k in range(8):
             acc = 0.0

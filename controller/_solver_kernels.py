@@ -128,20 +128,21 @@ def _clip_step(u, alpha, p, lb, ub, out):
 
 
 @njit(cache=True)
-def _convexify(B, floor):
-    """``(T, G)``: ``G`` is ``B`` with its eigenvalues raised to ``floor * max eig``, and
-    ``Tᵀ G T = I``."""
+def _convexify(B, floor, reflect=False):
+    """``(T, G)``: ``G`` is ``B`` with its eigenvalues raised to ``floor * max eig`` (with
+    ``reflect``: their magnitudes, raised to ``floor * max |eig|``), and ``Tᵀ G T = I``."""
     n = B.shape[0]
     Bs = np.empty((n, n))
     for a in range(n):
         for c in range(n):
             Bs[a, c] = 0.5 * (B[a, c] + B[c, a])
     e, V = np.linalg.eigh(Bs)
-    lo = floor * max(e[n - 1], 1e-300)
+    top = max(e[n - 1], -e[0]) if reflect else e[n - 1]
+    lo = floor * max(top, 1e-300)
     T = np.empty((n, n))
     G = np.zeros((n, n))
     for c in range(n):
-        ec = max(e[c], lo)
+        ec = max(abs(e[c]) if reflect else e[c], lo)
         sc = 1.0 / math.sqrt(ec)
         for a in range(n):
             T[a, c] = V[a, c] * sc
@@ -498,7 +499,9 @@ def sqp(
         for a in range(n):
             for c in range(n):
                 B[a, c] = hess[a, c] + S[a, c]
-        T, G = _convexify(B, hess_floor)
+        # an exact Hessian is indefinite where the problem is: its negative curvature
+        # reflected (the magnitudes, not a floor that makes those directions flat)
+        T, G = _convexify(B, hess_floor, not secant)
         for r in range(ng):
             for a in range(n):
                 A[r, a] = J[r, a]

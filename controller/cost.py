@@ -288,12 +288,13 @@ class NmpcCost:
         return evaluate
 
     def outer_derivatives(
-        self, q: np.ndarray, ref: np.ndarray, q_ref: np.ndarray | None = None, h: float = 1e-7
+        self, q: np.ndarray, ref: np.ndarray, q_ref: np.ndarray | None = None, h: float = 1e-5
     ) -> tuple[np.ndarray, np.ndarray]:
         """Gradient ``g_q`` (Np, 4) and Hessian ``H_q`` (Np, 4, 4) of the cost in the predicted
         postures ``q`` (Np, 4) (the cost is a sum over the steps: ``H_q`` is block-diagonal),
-        the Hessian by forward differences (step ``h`` [rad]) of the analytic gradient,
-        symmetrised, as the compiled kernel takes it."""
+        the Hessian by central differences (step ``h`` [rad]) of the analytic gradient,
+        symmetrised (about 1e-9 relative; the compiled kernel's is analytic,
+        :func:`nmpc.controller._kernels.outer_hessian`)."""
         Np = q.shape[0]
         eye = np.eye(4 * Np).reshape(Np, 4, 4 * Np)
         zero = np.zeros((Np, 4, 4 * Np))
@@ -304,13 +305,12 @@ class NmpcCost:
             assert ev.grad is not None
             return ev.grad.reshape(Np, 4)
 
-        g0 = grad(q)
         Hq = np.empty((Np, 4, 4))
         for b in range(4):
             d = np.zeros((Np, 4))
             d[:, b] = h
-            Hq[:, :, b] = (grad(q + d) - g0) / h
-        return g0, 0.5 * (Hq + Hq.transpose(0, 2, 1))
+            Hq[:, :, b] = (grad(q + d) - grad(q - d)) / (2.0 * h)
+        return grad(q), 0.5 * (Hq + Hq.transpose(0, 2, 1))
 
     def exact_hessian(
         self,

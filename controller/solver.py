@@ -14,7 +14,8 @@ where ``evaluate(u, jac)`` returns a :class:`~nmpc.controller.cost.CostEval`
   floor. With ``[controller] sqp_hessian = "exact"`` the evaluation's ``hess`` is the
   cost's exact Hessian instead (:meth:`NmpcCost.exact_hessian
   <nmpc.controller.cost.NmpcCost.exact_hessian>`, the nets' rollout curvature by an
-  adjoint pass) and the SQP runs with ``secant = False``. QP subproblem: :func:`_qp_dual` (Goldfarb-Idnani dual active set); the
+  adjoint pass) and the SQP runs with ``secant = False`` (no SR1 correction; negative
+  eigenvalues reflected, then floored). QP subproblem: :func:`_qp_dual` (Goldfarb-Idnani dual active set); the
   working set of the previous iteration is tried first (one KKT solve); an
   infeasible linearisation falls back to an elastic QP (one shared slack).
   Globalisation: Armijo backtracking (safeguarded quadratic interpolation) on the
@@ -216,11 +217,16 @@ def _qp_on_working_set(G: np.ndarray, c: np.ndarray, A: np.ndarray, b: np.ndarra
     return x, lam
 
 
-def _convexify(B: np.ndarray, floor: float = 1e-8) -> tuple[np.ndarray, np.ndarray]:
-    """``(T, G)``: ``G`` is ``B`` with its eigenvalues raised to ``floor * max eig`` and
-    ``Tᵀ G T = I``."""
+def _convexify(
+    B: np.ndarray, floor: float = 1e-8, reflect: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(T, G)``: ``G`` is ``B`` with its eigenvalues raised to ``floor * max eig`` (with
+    ``reflect``: their magnitudes, raised to ``floor * max |eig|``) and ``Tᵀ G T = I``."""
     e, V = np.linalg.eigh(0.5 * (B + B.T))
-    e = np.maximum(e, floor * max(float(e[-1]), 1e-300))
+    if reflect:
+        e = np.maximum(np.abs(e), floor * max(float(np.abs(e).max()), 1e-300))
+    else:
+        e = np.maximum(e, floor * max(float(e[-1]), 1e-300))
     return V * (1.0 / np.sqrt(e)), (V * e) @ V.T
 
 
@@ -357,8 +363,11 @@ def solve_sqp(
     the constraints' multipliers of the last QP (zeros at the first).
     The returned ``ev`` is the evaluation (with derivatives) at ``u``, the last point
     evaluated; with ``final_derivatives = False`` the last iteration's new point is not
-    differentiated (its ``ev`` may lack them). ``secant = False``: no SR1 correction (the
-    evaluation's ``hess`` is exact: ``[controller] sqp_hessian = "exact"``)."""
+    differentiated (its ``ev`` may lack them). ``secant = False``: no SR1 correction, and the
+    QP's Hessian is the evaluation's ``hess`` with its negative eigenvalues reflected
+    (their magnitudes) before the floor: for an exact, indefinite ``hess``
+    (``[controller] sqp_hessian = "exact"``); a floor alone would make the directions of
+    negative curvature flat, and the QP's steps along them huge."""
     lb = np.asarray(lb, dtype=float)
     ub = np.asarray(ub, dtype=float)
     u = np.clip(np.asarray(u0, dtype=float), lb, ub)
@@ -378,7 +387,8 @@ def solve_sqp(
     for it in range(1, max_iter + 1):
         g = ev.g
         grad, hess, J = ev.derivatives()
-        T, G = _convexify(hess + S if hessian is None else hessian(u, hess, lam_g), hess_floor)
+        B = hess + S if hessian is None else hessian(u, hess, lam_g)
+        T, G = _convexify(B, hess_floor, reflect=not secant)
         A[:ng] = J
         b[:ng] = -g
         b[ng : ng + n] = lb - u

@@ -113,7 +113,7 @@ def test_exact_hessian_is_the_cost_s_second_derivative(
         H_fd = _fd_hessian(grad, u)
         assert ev.hess is not None and ev_gn.hess is not None
         np.testing.assert_allclose(ev.grad, ev_gn.grad, rtol=0, atol=0)  # only the Hessian moves
-        assert _rel(ev.hess, H_fd) < 1e-5
+        assert _rel(ev.hess, H_fd) < 1e-6
         worse += _rel(ev_gn.hess, H_fd) > 1e-3  # the Gauss-Newton model is not it
     assert worse >= 2
 
@@ -138,7 +138,7 @@ def test_numpy_exact_hessian_is_the_compiled_one(rng: np.random.Generator, varia
         H = cost.exact_hessian(pred, q0, dq0, V, q, dQu, ref, hold, q_ref)
         ev = fused(q0, dq0, ref, u, True, q_ref)[0]
         assert ev.hess is not None
-        assert _rel(H, ev.hess) < 1e-6  # forward differences of gradients equal to rounding
+        assert _rel(H, ev.hess) < 1e-6  # the twin's outer curvature by differences
 
 
 def test_rollout_curvature_needs_one_hidden_layer(rng: np.random.Generator) -> None:
@@ -228,3 +228,14 @@ def test_numpy_controller_uses_the_exact_hessian(rng: np.random.Generator) -> No
         cfg.model_copy(update={"sqp_hessian": "gauss_newton"}), path, wf.obstacles, pred, wf.Ts
     )
     assert not gn._exact_hessian()
+
+
+def test_convexify_reflects_negative_curvature(rng: np.random.Generator) -> None:
+    """For an exact (indefinite) Hessian the QP takes the eigenvalues' magnitudes, floored;
+    the default only floors them (the Gauss-Newton model is positive semidefinite)."""
+    V = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    B = (V * np.array([-2.0, 1e-12, 3.0])) @ V.T
+    for reflect, want in ((True, [2.0, 3e-8, 3.0]), (False, [3e-8, 3e-8, 3.0])):
+        T, G = slv._convexify(B, 1e-8, reflect=reflect)
+        np.testing.assert_allclose(np.linalg.eigvalsh(G), sorted(want), rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(T.T @ G @ T, np.eye(3), atol=1e-6)
