@@ -16,7 +16,8 @@ the QP's Hessian taken per iteration from one of these models (``--models``):
   of :meth:`FastPredictor.rollout_curvature`), the outer curvature still Gauss-Newton's;
 * ``analytic``: ``[controller] sqp_hessian = "exact"``, the cost's exact Hessian as the
   controller computes it (:meth:`NmpcCost.exact_hessian`: the outer curvature through the
-  rollout plus the rollout's own).
+  rollout plus the rollout's own), and solved as it does (``secant = False``: negative
+  eigenvalues reflected before the floor; the other models are floored only).
 
 The difference models cost 2·4 Nc extra gradient evaluations per iteration: this counts
 iterations, it does not time them. Prints one line per state and the median (max) of
@@ -160,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
                     tol=tol,
                     kkt_tol=a.kkt_tol,
                     hessian=hooks[m],
+                    secant=m != "analytic",
                 )
                 if m == models[0]:
                     u_prev = r.u
