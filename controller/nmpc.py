@@ -22,6 +22,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -290,23 +291,13 @@ class NMPC:
                 tol=float(self.cfg.tol),
                 hess_floor=float(self.cfg.rti_hessian_floor),
             )
-        if self.cfg.solver == "slsqp":
-            return solve_slsqp(
-                evaluate,
-                u0,
-                self.lb,
-                self.ub,
-                max_iter=int(self.cfg.max_iter),
-                tol=float(self.cfg.tol),
-            )
-        return solve_sqp(
-            evaluate,
-            u0,
-            self.lb,
-            self.ub,
-            max_iter=int(self.cfg.max_iter),
-            tol=float(self.cfg.tol),
-            secant=not self._exact_hessian(),
+        solver = (
+            solve_slsqp
+            if self.cfg.solver == "slsqp"
+            else partial(solve_sqp, secant=not self._exact_hessian())
+        )
+        return solver(
+            evaluate, u0, self.lb, self.ub, max_iter=int(self.cfg.max_iter), tol=float(self.cfg.tol)
         )
 
     def _exact_hessian(self) -> bool:
