@@ -454,7 +454,11 @@ def simulate(
                     )
                 V = np.asarray(res.V, dtype=float)
                 V_held = V
-                engaged = res.clearance_margin > 0.0 or res.joint_margin_deg > 0.0
+                engaged = (
+                    res.clearance_margin > 0.0
+                    or res.joint_margin_deg > 0.0
+                    or res.velocity_margin_deg_s > 0.0
+                )
                 if engaged != tube_on:
                     tube_on = engaged
                     log.event(
@@ -464,6 +468,7 @@ def simulate(
                             "engaged": tube_on,
                             "margin_m": float(res.clearance_margin),
                             "joint_margin_deg": float(res.joint_margin_deg),
+                            "velocity_margin_deg_s": float(res.velocity_margin_deg_s),
                         },
                     )
                 if res.fallback:

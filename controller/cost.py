@@ -89,6 +89,7 @@ class NmpcCost:
         self._delta2 = float(c.smooth_delta) ** 2
         self._kappa = float(c.softmin_sharpness)
         self._dq_max = math.radians(c.dq_max_deg_s)
+        self._dq_max0 = self._dq_max
         self._hard = bool(c.hard_clearance) and len(obstacles) > 0
         self._dmin = float(c.min_clearance)
         self._dmin0 = self._dmin
@@ -129,6 +130,22 @@ class NmpcCost:
         for key, val in self._fused_ws.items():
             if key[0] == "consts":
                 val[0][8] = self._dmin  # the compiled evaluation reads the bound from cst[8]
+
+    @property
+    def velocity_margin(self) -> float:
+        """The lowering of the joint-velocity bound in force [rad/s]."""
+        return self._dq_max0 - self._dq_max
+
+    def set_velocity_margin(self, margin: float) -> None:
+        """Ask the predicted joint velocities to stay ``margin`` [rad/s] (>= 0) under
+        ``dq_max_deg_s`` from the next evaluation on (the NMPC's velocity tube); the margin
+        is capped at half the bound."""
+        if not (math.isfinite(margin) and margin >= 0.0):
+            raise NmpcError(f"velocity margin must be finite and >= 0, got {margin}")
+        self._dq_max = self._dq_max0 - min(float(margin), 0.5 * self._dq_max0)
+        for key, val in self._fused_ws.items():
+            if key[0] == "consts":
+                val[0][7] = self._dq_max  # the compiled evaluation reads the bound from cst[7]
 
     @property
     def joint_margin(self) -> np.ndarray:

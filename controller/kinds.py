@@ -40,7 +40,8 @@ class ControlStep:
     or None for a controller that predicts nothing; ``clearance_margin`` [m] is the extra
     clearance the controller asked of its predictions at this step (the NMPC's safety tube),
     ``joint_margin_deg`` [deg] the largest tightening of its joint-position bounds (the
-    joint-limit tube). ``solve_time_s`` is the wall time from the measurement to ``V``;
+    joint-limit tube), ``velocity_margin_deg_s`` [deg/s] the lowering of its velocity bound
+    (the velocity tube). ``solve_time_s`` is the wall time from the measurement to ``V``;
     ``prepare_time_s`` the time spent after that, within the step, on the next step (the
     preparation phase of a split real-time iteration; 0 for the others).
     """
@@ -55,6 +56,7 @@ class ControlStep:
     predicted_q: np.ndarray | None = None
     clearance_margin: float = 0.0
     joint_margin_deg: float = 0.0
+    velocity_margin_deg_s: float = 0.0
     prepare_time_s: float = 0.0
 
 

@@ -175,17 +175,21 @@ class NMPC:
         self.steps = 0
         self.fallbacks = 0
         self._q_next_pred: np.ndarray | None = None
+        self._dq_next_pred: np.ndarray | None = None
         self._prepared_t = None
         if self._rti is not None and self._rti[1] is not None:
             self._rti[1].discard()
         self._tube_errors: list[float] = []
         self._joint_errors: list[np.ndarray] = []
+        self._velocity_errors: list[float] = []
         self.clearance_margin = 0.0
         self.joint_margin = np.zeros(4)
+        self.velocity_margin = 0.0
         self.cost.set_clearance_margin(0.0)
         self.cost.set_joint_margin(self.joint_margin)
+        self.cost.set_velocity_margin(0.0)
 
-    def _update_tube(self, q: np.ndarray) -> None:
+    def _update_tube(self, q: np.ndarray, dq: np.ndarray | None = None) -> None:
         """The safety tube: while the model is wrong, the clearance of its predictions does
         not protect the real arm, so the hard clearance bound grows with the recent one-step
         prediction error ``e`` of the link points (the largest over the last ``tube_window``
@@ -195,6 +199,8 @@ class NMPC:
             return
         if c.joint_tube_gain > 0.0:
             self._update_joint_tube(q)
+        if c.velocity_tube_gain > 0.0 and dq is not None and self._dq_next_pred is not None:
+            self._update_velocity_tube(dq)
         if c.tube_gain <= 0.0:
             return
         e = float(
@@ -227,6 +233,23 @@ class NMPC:
         if not np.array_equal(margin, self.joint_margin):
             self.cost.set_joint_margin(margin)
             self.joint_margin = self.cost.joint_margin
+
+    def _update_velocity_tube(self, dq: np.ndarray) -> None:
+        """The velocity tube (ours): the joint-velocity bound on the predictions (eq. 13) is
+        lowered by ``velocity_tube_gain`` times the recent one-step velocity prediction error
+        (the largest over the joints and the last ``tube_window`` steps), at most
+        ``velocity_tube_max_deg_s``: the bound holds on the predictions, so while the model
+        errs the real joints, mispredicted by about that much, stay under it."""
+        c = self.cfg
+        assert self._dq_next_pred is not None
+        e = float(np.max(np.abs(self._dq_next_pred - dq)))
+        cap = math.radians(c.velocity_tube_max_deg_s)
+        self._velocity_errors.append(e if math.isfinite(e) else cap)
+        del self._velocity_errors[: -c.tube_window]
+        margin = min(c.velocity_tube_gain * max(self._velocity_errors), cap)
+        if margin != self.velocity_margin:
+            self.cost.set_velocity_margin(margin)
+            self.velocity_margin = self.cost.velocity_margin
 
     # -- helpers ---------------------------------------------------------------
     def expand(self, u: np.ndarray) -> np.ndarray:
@@ -379,8 +402,8 @@ class NMPC:
         phases = self._rti_phases()
         if phases is not None:
             return self._step_split(phases, t, q, dq)
-        self._update_tube(q)
-        self._q_next_pred = None
+        self._update_tube(q, dq)
+        self._q_next_pred = self._dq_next_pred = None
         ref, q_ref = self._references(t)
         pred = self._predictor
         last: dict[str, np.ndarray] = {}
@@ -470,6 +493,7 @@ class NMPC:
             fallback=True,
             clearance_margin=self.clearance_margin,
             joint_margin_deg=float(np.degrees(self.joint_margin.max())),
+            velocity_margin_deg_s=math.degrees(self.velocity_margin),
             max_violation=float("nan"),
             predicted_q=None,
             q_pred=None,
@@ -495,6 +519,7 @@ class NMPC:
         self._u_prev = u.copy()
         self._u_good = u.copy()
         self._q_next_pred = qp[0].copy()
+        self._dq_next_pred = dqp[0].copy()
         V_seq = u.reshape(self.Nc, 4)
         return StepResult(
             V=V_seq[0].copy(),
@@ -509,6 +534,7 @@ class NMPC:
             fallback=False,
             clearance_margin=self.clearance_margin,
             joint_margin_deg=float(np.degrees(self.joint_margin.max())),
+            velocity_margin_deg_s=math.degrees(self.velocity_margin),
             max_violation=res.max_violation,
             predicted_q=qp[0].copy(),
             q_pred=qp.copy(),
@@ -568,8 +594,8 @@ class NMPC:
                 res = SolveResult(u, float(ev.f), ev, status, 1, False, viol)
             else:
                 reason = "non_finite"
-        self._update_tube(q)
-        self._q_next_pred = None
+        self._update_tube(q, dq)
+        self._q_next_pred = self._dq_next_pred = None
         if res is None:
             return self._fallback(dq, ref, reason or "non_finite", 0, solve_time)
         out = self._result(res, qp, dqp, ref, solve_time)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from _nets import random_params as _params
 
+from nmpc import NmpcError
 from nmpc.controller import fastpred
 from nmpc.controller.cost import NmpcCost
 from nmpc.controller.fastpred import FastPredictor, NetParams
@@ -312,3 +313,27 @@ def test_fused_follows_the_joint_tube(rng: np.random.Generator) -> None:
     assert np.allclose(rows[:20], (np.radians(hi) - m - q).ravel())
     assert np.allclose(rows[20:], (q - np.radians(lo) - m).ravel())
     assert np.allclose(after.g[-40:] - before.g[-40:], -np.tile(m, 10))
+
+
+def test_fused_evaluation_reads_the_velocity_margin(rng: np.random.Generator) -> None:
+    """The velocity tube's margin reaches the compiled constants in place: the velocity rows
+    of g drop by the margin, as in the numpy evaluation."""
+    cfg = ControllerConfig(Np=5, Nc=2)
+    cost = NmpcCost(cfg, Arm(), OBS)
+    pred = FastPredictor(_params(rng))
+    fused = cost.fused(pred, 2)
+    assert fused is not None
+    q0, dq0 = _state(rng)
+    ref = np.tile([0.5, 0.0, 0.4], (5, 1))
+    u = rng.uniform(-5, 5, 8)
+    a, q, dq = fused(q0, dq0, ref, u, False)
+    cost.set_velocity_margin(0.3)
+    b, _, _ = fused(q0, dq0, ref, u, False)
+    nv = 4 * 5
+    np.testing.assert_allclose(b.g[: 2 * nv], a.g[: 2 * nv] - 0.3, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(b.g[2 * nv :], a.g[2 * nv :])
+    np.testing.assert_allclose(cost.evaluate(q, dq, ref).g, b.g, rtol=0, atol=1e-12)
+    cost.set_velocity_margin(1e9)  # capped at half the bound
+    assert cost.velocity_margin == pytest.approx(0.5 * np.radians(cfg.dq_max_deg_s))
+    with pytest.raises(NmpcError, match="velocity margin"):
+        cost.set_velocity_margin(-1.0)

@@ -115,6 +115,60 @@ def test_safety_tube_grows_the_clearance_bound_with_the_measured_model_error() -
     assert off.step(Ts, q2, np.zeros(4)).clearance_margin == 0.0
 
 
+class _VelBiased(LinearToyPredictor):
+    """The toy model with a constant error of its velocity predictions [rad/s]."""
+
+    def __init__(self, Ts: float, bias: np.ndarray) -> None:
+        super().__init__(Ts)
+        self.bias = bias
+
+    def rollout(self, q0, dq0, V):
+        q, dq = super().rollout(q0, dq0, V)
+        return q, dq + self.bias
+
+    def rollout_jac(self, q0, dq0, V):
+        q, dq, a, b = super().rollout_jac(q0, dq0, V)
+        return q, dq + self.bias, a, b
+
+
+@pytest.mark.parametrize("solver", ["slsqp", "sqp"])
+def test_velocity_tube_lowers_the_velocity_bound_by_the_measured_velocity_error(
+    solver: str,
+) -> None:
+    """margin = min(velocity_tube_gain * max recent |dq pred - dq| (over the joints),
+    velocity_tube_max_deg_s); the predicted velocities then keep that far under the bound
+    (hard rows); reset and gain 0 leave the bound as configured."""
+    Ts = 0.1
+    path = PolylinePath([(0.5, -0.3, 0.5), (0.5, 0.3, 0.5)], closed=False, lap_time_s=3.0)
+    bias = np.radians([0.0, 20.0, 0.0, -5.0])
+    cfg = ControllerConfig(
+        Np=5, Nc=1, solver=solver, dq_max_deg_s=60.0, velocity_tube_gain=1.5,
+        velocity_tube_max_deg_s=25.0,
+    )  # fmt: skip
+    toy = LinearToyPredictor(Ts)
+    ctrl = NMPC(cfg, path, [], _VelBiased(Ts, bias), Ts)
+    q, dq = inverse_kinematics([0.5, -0.3, 0.5], np.radians([-30, 60, -60, -60])), np.zeros(4)
+    res = ctrl.step(0.0, q, dq)
+    assert res.velocity_margin_deg_s == 0.0  # nothing measured yet
+    dq_pred = res.dq_pred[0].copy()
+    q, dq = toy.step(q, dq, res.V)  # the true plant: the toy without the bias
+    res = ctrl.step(Ts, q, dq)
+    e = float(np.max(np.abs(dq_pred - dq)))
+    assert e > np.radians(10.0)  # the model errs
+    expect = min(1.5 * e, np.radians(25.0))
+    assert expect == np.radians(25.0)  # capped
+    assert ctrl.velocity_margin == pytest.approx(expect, abs=1e-15)
+    assert res.velocity_margin_deg_s == pytest.approx(25.0)
+    assert np.all(np.abs(res.dq_pred) <= np.radians(60.0) - expect + 1e-6)
+    ctrl.reset()
+    assert ctrl.cost.velocity_margin == 0.0
+    off = NMPC(
+        cfg.model_copy(update={"velocity_tube_gain": 0.0}), path, [], _VelBiased(Ts, bias), Ts
+    )
+    off.step(0.0, q, dq)
+    assert off.step(Ts, q, dq).velocity_margin_deg_s == 0.0
+
+
 def test_joint_tube_tightens_the_joint_bounds_by_the_measured_joint_error() -> None:
     """margin_i = min(joint_tube_gain * max recent |q_i pred - q_i|, joint_tube_max_deg), per
     joint; the predictions then keep that far inside the bounds (hard rows)."""

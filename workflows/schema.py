@@ -552,6 +552,17 @@ class ControllerConfig(_Section):
     posture_samples: int = Field(
         121, ge=5, le=100_000, description="postures planned per lap of the path [-]"
     )
+    velocity_tube_gain: float = Field(
+        0.0,
+        ge=0.0,
+        le=100.0,
+        description="(ours) velocity tube: the joint-velocity bound on the predictions (eq. 13) "
+        "is lowered by this times the recent one-step velocity prediction error (the largest "
+        "over the joints and tube_window steps), at most velocity_tube_max_deg_s (0: off) [-]",
+    )
+    velocity_tube_max_deg_s: float = Field(
+        50.0, ge=0.0, le=400.0, description="largest lowering of the velocity bound [deg/s]"
+    )
     joint_tube_max_deg: float = Field(
         5.0, ge=0.0, le=90.0, description="largest tightening of a joint bound by the tube [deg]"
     )
