@@ -610,8 +610,10 @@ def plan_postures(wf: Any, q0: np.ndarray, duration_s: float | None = None) -> P
     :func:`plan_branch` over all the run's laps at once (``controller.posture_samples`` per
     lap; clearance >= ``min_clearance``, and ``posture_margin_m`` more where the branch can
     keep it). Where that finds none (its grid can miss a narrow passage), the greedy branch
-    of :func:`check_layout` lap after lap, as far as it goes. Beyond the plan the last lap
-    repeats. None when no branch is found. Remembered per layout for this process."""
+    of :func:`check_layout` lap after lap, as far as it goes. On a closed path one more lap
+    follows, planned from the plan's last posture (the horizon reaches past the run's end:
+    :func:`_continued`); beyond that the last lap repeats. None when no branch is found.
+    Remembered per layout for this process."""
 
     c = wf.controller
     lap = float(wf.path.lap_time_s)
@@ -638,8 +640,31 @@ def plan_postures(wf: Any, q0: np.ndarray, duration_s: float | None = None) -> P
             plan = PosturePlan(
                 np.concatenate(ts), np.concatenate(qs), float(np.concatenate(cs).min()), period
             )
+    if plan is not None and period is not None:
+        plan = _continued(wf, plan, period)
     _PLANS[key] = plan
     return plan
+
+
+def _continued(wf: Any, plan: PosturePlan, lap: float) -> PosturePlan:
+    """``plan`` with one more lap planned from its last posture (the greedy branch of
+    :func:`check_layout`), where one is found: the NMPC's horizon reaches past the run's
+    end, and the last lap repeated from there would jump back to where that lap began
+    (measured: up to 26° on joint 4, which the 50-Hz controller with Nc = 5 chased with a
+    wrist flick over the velocity bound in the run's last steps). The run's part of the
+    plan is unchanged."""
+    found, _ = _greedy_laps(wf, plan.q[-1], 1)
+    if not found:
+        return plan
+    res = found[0]
+    t_end = float(plan.t[-1])
+    tk = t_end + np.linspace(0.0, lap, len(res.postures))
+    return PosturePlan(
+        np.concatenate([plan.t, tk[1:]]),
+        np.concatenate([plan.q, res.postures[1:]]),
+        min(plan.min_clearance_m, float(res.clearances[1:].min())),
+        plan.period_s,
+    )
 
 
 Range = tuple[float, float]

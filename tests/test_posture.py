@@ -96,7 +96,13 @@ def test_plan_is_on_the_path_clear_continuous_and_periodic(paper) -> None:
     plan = plan_postures(paper, q0, duration_s=50.0)
     assert plan is not None
     lap = paper.path.lap_time_s
-    assert plan.t[0] == 0.0 and plan.t[-1] == pytest.approx(2 * lap)
+    # the run's two laps and one more, planned from the last posture (the horizon reaches
+    # past the run's end): continuous there, not a jump back to where the last lap began
+    assert plan.t[0] == 0.0 and plan.t[-1] == pytest.approx(3 * lap)
+    eps = 1e-6
+    np.testing.assert_allclose(
+        plan.posture(2 * lap + eps), plan.posture(2 * lap - eps), rtol=0, atol=1e-4
+    )
     assert np.all(np.diff(plan.t) > 0)
     np.testing.assert_array_equal(plan.q[0], q0)
     path = PolylinePath.from_config(paper.path)
