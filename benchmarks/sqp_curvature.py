@@ -42,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import nmpc_solver as bench
 
-from nmpc.controller.cost import NmpcCost
+from nmpc.controller.cost import NmpcCost, hold_matrix
 from nmpc.controller.fastpred import FastPredictor
 from nmpc.controller.geometry import Arm, Spheres, end_effector_jac
 from nmpc.controller.path import PolylinePath
@@ -96,9 +96,7 @@ def rollout_terms(ours, pred, cost, q0, dq0, ref, u):
     qp, _, dQ, _ = pred.rollout_jac(q0, dq0, V)
     Qu = ours.map_jac(dQ)
     g_q, _ = cost.outer_derivatives(qp, ref)
-    Mh = np.zeros((V.size, u.size))
-    for j, l in enumerate(ours.hold):
-        Mh[4 * j : 4 * j + 4, 4 * l : 4 * l + 4] = np.eye(4)
+    Mh = hold_matrix(ours.hold, u.size)
     nets = Mh.T @ pred.rollout_curvature(q0, dq0, V, g_q) @ Mh
     return nets, cost.exact_hessian(pred, q0, dq0, V, qp, Qu, ref, ours.hold)
 

@@ -709,7 +709,7 @@ def exact_hessian(q0, dq0, u, ref, waT, wa, wo, bo, wl, A, B, mode, Nc, cst, geo
     the tanh layer ``y = wo tanh(wa x) + ...`` with ``x = [s_j, V_j, 1]``,
     ``Σ_r c_r ∇²_x y_r = waᵀ diag((woᵀ c) ⊙ tanh'') wa``, carried to ``u`` by
     ``d x_j / d u``; ``∇²f_j`` (4 x 4) from :func:`outer_hessian`. All of it analytic.
-    Not positive semidefinite in general: the SQP floors its eigenvalues."""
+    Not positive semidefinite in general: the SQP takes its eigenvalues' magnitudes, floored."""
     Np = ref.shape[0]
     nu = 4 * Nc
     simple, vel = mode[0] != 0, mode[1] != 0

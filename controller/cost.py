@@ -45,7 +45,7 @@ if TYPE_CHECKING:
     from nmpc.controller.predictors import Predictor
     from nmpc.workflows.schema import ControllerConfig
 
-__all__ = ["CostEval", "NmpcCost"]
+__all__ = ["CostEval", "NmpcCost", "hold_matrix"]
 
 
 @dataclass
@@ -67,6 +67,14 @@ class CostEval:
         if self.grad is None or self.hess is None or self.jac_g is None:
             raise NmpcError("cost evaluated without derivatives")
         return self.grad, self.hess, self.jac_g
+
+
+def hold_matrix(hold: np.ndarray, nu: int) -> np.ndarray:
+    """``d V / d u`` (4 Np, nu) of the held inputs ``V = u.reshape(-1, 4)[hold]``."""
+    Mh = np.zeros((4 * len(hold), nu))
+    for j, l in enumerate(hold):
+        Mh[4 * j : 4 * j + 4, 4 * l : 4 * l + 4] = np.eye(4)
+    return Mh
 
 
 class NmpcCost:
@@ -347,12 +355,8 @@ class NmpcCost:
         (the numpy twin of :func:`nmpc.controller._kernels.exact_hessian`)."""
         g_q, Hq = self.outer_derivatives(q, ref, q_ref)
         H = np.einsum("jai,jab,jbk->ik", dq_du, Hq, dq_du)
-        Hv = predictor.rollout_curvature(q0, dq0, V, g_q)
-        Np, nu = q.shape[0], dq_du.shape[2]
-        Mh = np.zeros((4 * Np, nu))  # d V / d u
-        for j, l in enumerate(hold):
-            Mh[4 * j : 4 * j + 4, 4 * l : 4 * l + 4] = np.eye(4)
-        return H + Mh.T @ Hv @ Mh
+        Mh = hold_matrix(hold, dq_du.shape[2])
+        return H + Mh.T @ predictor.rollout_curvature(q0, dq0, V, g_q) @ Mh
 
     def n_constraints(self, Np: int) -> int:
         """Number of entries of ``g`` for horizon ``Np``."""

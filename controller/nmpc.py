@@ -409,6 +409,7 @@ class NMPC:
         last: dict[str, np.ndarray] = {}
         fused = self.cost.fused(pred, self.Nc) if self.use_kernels else None
         held_jac = getattr(pred, "rollout_jac_held", None)
+        exact = fused is None and self._exact_hessian()
 
         def evaluate(u: np.ndarray, jac: bool):
             if fused is not None:  # compiled rollout + cost, same results
@@ -423,7 +424,7 @@ class NMPC:
                 qp, dqp, dQ, dD = pred.rollout_jac(q, dq, V)
                 dQu = self._map_jac(dQ)
                 ev = self.cost.evaluate(qp, dqp, ref, dQu, self._map_jac(dD), q_ref=q_ref)
-                if self._exact_hessian():
+                if exact:
                     assert isinstance(pred, FastPredictor)
                     ev.hess = self.cost.exact_hessian(
                         pred, q, dq, V, qp, dQu, ref, self._hold, q_ref

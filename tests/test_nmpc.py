@@ -67,19 +67,21 @@ def test_failed_solve_falls_back_and_predictor_is_swappable(solver: str) -> None
 
 
 class _Biased(LinearToyPredictor):
-    """The toy model with a constant error of its one-step position prediction [rad]."""
+    """The toy model with constant errors of its position [rad] and velocity [rad/s]
+    predictions."""
 
-    def __init__(self, Ts: float, bias: np.ndarray) -> None:
+    def __init__(self, Ts: float, bias: np.ndarray, dq_bias: np.ndarray | float = 0.0) -> None:
         super().__init__(Ts)
         self.bias = bias
+        self.dq_bias = dq_bias
 
     def rollout(self, q0, dq0, V):
         q, dq = super().rollout(q0, dq0, V)
-        return q + self.bias, dq
+        return q + self.bias, dq + self.dq_bias
 
     def rollout_jac(self, q0, dq0, V):
         q, dq, a, b = super().rollout_jac(q0, dq0, V)
-        return q + self.bias, dq, a, b
+        return q + self.bias, dq + self.dq_bias, a, b
 
 
 def test_safety_tube_grows_the_clearance_bound_with_the_measured_model_error() -> None:
@@ -115,22 +117,6 @@ def test_safety_tube_grows_the_clearance_bound_with_the_measured_model_error() -
     assert off.step(Ts, q2, np.zeros(4)).clearance_margin == 0.0
 
 
-class _VelBiased(LinearToyPredictor):
-    """The toy model with a constant error of its velocity predictions [rad/s]."""
-
-    def __init__(self, Ts: float, bias: np.ndarray) -> None:
-        super().__init__(Ts)
-        self.bias = bias
-
-    def rollout(self, q0, dq0, V):
-        q, dq = super().rollout(q0, dq0, V)
-        return q, dq + self.bias
-
-    def rollout_jac(self, q0, dq0, V):
-        q, dq, a, b = super().rollout_jac(q0, dq0, V)
-        return q, dq + self.bias, a, b
-
-
 @pytest.mark.parametrize("solver", ["slsqp", "sqp"])
 def test_velocity_tube_lowers_the_velocity_bound_by_the_measured_velocity_error(
     solver: str,
@@ -146,7 +132,7 @@ def test_velocity_tube_lowers_the_velocity_bound_by_the_measured_velocity_error(
         velocity_tube_max_deg_s=25.0,
     )  # fmt: skip
     toy = LinearToyPredictor(Ts)
-    ctrl = NMPC(cfg, path, [], _VelBiased(Ts, bias), Ts)
+    ctrl = NMPC(cfg, path, [], _Biased(Ts, 0.0, bias), Ts)
     q, dq = inverse_kinematics([0.5, -0.3, 0.5], np.radians([-30, 60, -60, -60])), np.zeros(4)
     res = ctrl.step(0.0, q, dq)
     assert res.velocity_margin_deg_s == 0.0  # nothing measured yet
@@ -163,7 +149,7 @@ def test_velocity_tube_lowers_the_velocity_bound_by_the_measured_velocity_error(
     ctrl.reset()
     assert ctrl.cost.velocity_margin == 0.0
     off = NMPC(
-        cfg.model_copy(update={"velocity_tube_gain": 0.0}), path, [], _VelBiased(Ts, bias), Ts
+        cfg.model_copy(update={"velocity_tube_gain": 0.0}), path, [], _Biased(Ts, 0.0, bias), Ts
     )
     off.step(0.0, q, dq)
     assert off.step(Ts, q, dq).velocity_margin_deg_s == 0.0
