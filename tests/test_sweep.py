@@ -70,6 +70,30 @@ def test_events_relative_and_absolute() -> None:
     assert got[2] == [{"t": 1.0, "set": {"payload_mass": 5.0}}]
 
 
+def test_a_table_value_sets_the_fields_of_a_section_it_names() -> None:
+    from nmpc.workflows.schema import load_workflow
+
+    base = load_workflow("smoke").to_dict()
+    online = [{"method": "rls"}, {"method": "ekf", "process_noise": 1e-5}, {"enabled": False}]
+    vary = [{"Dv": [1.0, 3.0]}]
+    jobs = expand_jobs(_sweep(axes={"online": online, "collect.vary": vary}))
+    assert len(jobs) == 3
+    for j, given in zip(jobs, online, strict=True):
+        got = j.workflow["online"]
+        assert {k: got[k] for k in given} == given
+        # every field the value does not name keeps the workflow's value
+        assert {k: v for k, v in got.items() if k not in given} == {
+            k: v for k, v in base["online"].items() if k not in given
+        }
+        # a field whose value is a table is replaced, not merged
+        assert j.workflow["collect"]["vary"] == {"Dv": [1.0, 3.0]}
+    assert len({j.job_id for j in jobs}) == 3
+    # a nested section (one scenario) is merged too
+    (job,) = expand_jobs(_sweep(axes={"scenarios.nominal": [{"description": "short"}]}))
+    assert job.workflow["scenarios"]["nominal"]["description"] == "short"
+    assert job.workflow["scenarios"]["nominal"]["duration_s"] == 2.0
+
+
 def test_bad_sweep_files_name_the_problem() -> None:
     with pytest.raises(NmpcError, match="axes.controller: unknown controller"):
         _sweep(axes={"controller": ["nope"]})

@@ -75,3 +75,13 @@ def test_documented_defaults_match_collect_section():
             assert [float(x) for x in cell.strip("[]").split(",")] == list(want), name
         else:
             assert float(cell) == float(want), name
+
+
+def test_the_readme_names_every_builtin_sweep():
+    from nmpc.workflows.sweep import builtin_sweep_names
+
+    text = (README.parents[1] / "README.md").read_text()
+    start = text.index("built in: `robustness`")
+    listed = text[start : text.index("(`workflows/sweeps/`)", start)]
+    missing = [n for n in builtin_sweep_names() if f"`{n}`" not in listed]
+    assert not missing, f"README's list of built-in sweeps lacks {missing}"

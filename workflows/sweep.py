@@ -21,7 +21,10 @@ A sweep file (TOML; built-in ones in ``workflows/sweeps/``)::
     n = 20
     rules = { n_spheres = 4 }
 
-``events`` replaces the scenario's events; ``scale`` multiplies the job's plant
+A table value for a section of the workflow (``online = [{ method = "rls" },
+{ method = "ekf", process_noise = 1e-5 }]``) sets the fields it names and keeps the
+section's others; a table value for a field that is itself a table (``collect.vary``)
+replaces it. ``events`` replaces the scenario's events; ``scale`` multiplies the job's plant
 parameter, ``set`` gives its value. Each job is one run (:func:`run_job`);
 datasets and models are made once per distinct collect/train config, keyed as
 the pipeline keys them, and shared by the jobs. Results: ``results.parquet``,
@@ -299,7 +302,40 @@ def _set_dotted(data: dict[str, Any], name: str, value: Any, source: str) -> Non
         if not isinstance(nxt, dict):
             raise _err(source, f"{name}: {'.'.join(parts[: i + 1])!r} is not a table")
         cur = nxt
-    cur[parts[-1]] = value
+    last = parts[-1]
+    if isinstance(value, dict) and isinstance(cur.get(last), dict) and _is_section(parts):
+        # a table value for a section of the workflow sets the fields it names; the
+        # section's other fields keep the workflow's values
+        cur[last] = {**cur[last], **value}
+    else:
+        cur[last] = value
+
+
+def _is_section(parts: list[str]) -> bool:
+    """Whether the dotted path names a table of the workflow schema (a pydantic model:
+    ``online``, ``controller``, ``scenarios.payload`` ...) rather than a field whose value
+    is itself a table (``collect.vary``), which a table value replaces."""
+    import types
+    import typing
+
+    from pydantic import BaseModel
+
+    from nmpc.workflows.schema import Workflow
+
+    t: Any = Workflow
+    for p in parts:
+        if isinstance(t, type) and issubclass(t, BaseModel):
+            f = t.model_fields.get(p)
+            if f is None:
+                return False
+            t = f.annotation
+        elif typing.get_origin(t) is dict:
+            t = typing.get_args(t)[1]
+        else:
+            return False
+        while typing.get_origin(t) in (typing.Union, types.UnionType):
+            t = next(a for a in typing.get_args(t) if a is not type(None))
+    return isinstance(t, type) and issubclass(t, BaseModel)
 
 
 def _events(value: Any, plant: dict[str, float], source: str) -> list[dict[str, Any]]:
