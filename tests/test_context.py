@@ -511,6 +511,42 @@ def test_context_change_gain_over_relaxes_only_the_change_sample(
         OnlineConfig(**base, context_change_gain=0.5)
 
 
+@pytest.mark.parametrize("method", ["rls", "ekf", "lm"])
+def test_context_only_settings_leave_the_other_rules_alone(
+    rng: np.random.Generator, method: str
+) -> None:
+    """A workflow that inherits a context filter's settings (context_shared,
+    context_search, context_change_gain) and changes only ``method`` runs that method on
+    the context model as if those settings were absent, through a detected change (they
+    once made the search read a covariance that only the context rule keeps)."""
+    p, _ = _teacher(rng)
+    M = np.array([1.5, -0.7, 1.1, -1.3]).reshape(4, 1, 1)
+    p = replace(p, context_map=M)
+    base = {
+        "method": method,
+        "covariance_init": 1.0,
+        "window": 20,
+        "change_factor": 10.0,
+        "change_min_deg": 1e-3,
+    }
+    context_only = {"context_shared": True, "context_search": 41, "context_change_gain": 2.0}
+    q, dq, V = _samples(rng, 40)
+    s_true = [0.0] * 30 + [-3.0] * 10
+    runs = []
+    for extra in ({}, context_only):
+        lr = OnlineLearner(p, OnlineConfig(**base, **extra))
+        changes = []
+        for k in range(40):
+            qn, dqn = p.with_context(M[:, :, 0] * s_true[k]).predict(q[k], dq[k], V[k])
+            changes.append(lr.update(q[k], dq[k], V[k], qn[0], dqn[0])["change"])
+        runs.append((changes, lr.params.flat(), lr._s.copy()))
+    (ch0, w0, s0), (ch1, w1, s1) = runs
+    assert any(ch0[30:]) and not any(ch0[:30]) and ch0 == ch1
+    assert np.all(np.isfinite(w0)) and not np.array_equal(w0, p.flat())  # it learned
+    np.testing.assert_array_equal(w1, w0)
+    np.testing.assert_array_equal(s1, s0)
+
+
 def _offset_stream(
     lr: OnlineLearner,
     p: NetParams,
