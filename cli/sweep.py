@@ -30,7 +30,7 @@ def _summary(df, title: str):
     for label, _k in shown:
         table.add_column(label, justify="right")
     for g in groups[:30]:
-        cells = [str(g[c]) for c in cols]
+        cells = [_axis_cell(g[c]) for c in cols]
         for _label, k in shown:
             v = g[k]
             if v is None:
@@ -41,6 +41,18 @@ def _summary(df, title: str):
                 cells.append(f"{v * 1e3:.1f}" if k.endswith("_m") else str(v))
         table.add_row(*cells)
     return table
+
+
+def _axis_cell(v) -> str:
+    """An axis value for the table: a table value (stored as JSON) as ``k=v`` pairs."""
+    if isinstance(v, str) and v.startswith("{"):
+        try:
+            d = json.loads(v)
+        except ValueError:
+            return v
+        if isinstance(d, dict):
+            return " ".join(f"{k}={json.dumps(x)}" for k, x in d.items())
+    return str(v)
 
 
 _METRIC_LABELS = [
