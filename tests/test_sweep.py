@@ -228,6 +228,29 @@ def test_cli_sweep_json_and_errors(tmp_path) -> None:
     assert r.exit_code == 2 and "axes.controller: must be a non-empty list" in r.stderr
 
 
+def test_summary_table_shows_a_table_axis_as_key_value_pairs() -> None:
+    import pandas as pd
+
+    from nmpc.cli.sweep import _summary
+
+    online = ['{"method": "rls"}', '{"enabled": false, "window": 1}']
+    df = pd.DataFrame(
+        {
+            "axis.online": online,
+            "status": ["ok", "ok"],
+            "rms_tracking_error_m": [0.01, 0.02],
+            "max_tracking_error_m": [0.02, 0.03],
+            "min_clearance_m": [0.04, 0.03],
+            "collision_count": [0, 1],
+            "violation_count": [0, 2],
+            "axis.controller": ["neuro", "neuro"],
+        }
+    )
+    table = _summary(df, "t")
+    cells = list(table.columns[0].cells)
+    assert sorted(cells) == ["enabled=false window=1", 'method="rls"']
+
+
 def test_report_on_a_sweep_directory(tmp_path) -> None:
     sw = _sweep(axes={"controller": ["jacobian"], "controller.min_clearance": [0.02, 0.3]})
     run_sweep(sw, tmp_path / "s", workers=1)
