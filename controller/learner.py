@@ -391,8 +391,8 @@ class OnlineLearner:
                         biases=(*p.biases[:-1], p0.biases[-1]),
                         linear=p0.linear,
                     )
-            shared_context = cfg.method == "context" and cfg.context_shared
-            if change and cfg.context_search > 0 and cfg.method == "context":
+            context_rule = cfg.method == "context"  # the search and gain are its steps
+            if change and cfg.context_search > 0 and context_rule:
                 self._search_left = cfg.context_search_updates
                 self._s_change = self._s.copy()
             if self._search_left > 0:
@@ -403,7 +403,7 @@ class OnlineLearner:
                 out = self._recursive_update(change, loss0, t0)
             finally:
                 self._s_lin = None
-            if change and cfg.context_change_gain != 1.0 and shared_context:
+            if change and cfg.context_change_gain != 1.0 and context_rule:
                 self._over_relax(s_before)
             return out
         boost = self._boost > 0

@@ -43,6 +43,8 @@ import os
 import sys
 import time
 import traceback
+import types
+import typing
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from importlib import resources
@@ -53,11 +55,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import tomllib
+from pydantic import BaseModel
 
 from nmpc import NmpcError, __version__
 from nmpc.controller.kinds import CONTROLLERS, KINDS
 from nmpc.data.artefact import atomic_path, ensure_dir, sha256_file
-from nmpc.workflows.schema import builtin_sweep_names, section_hash
+from nmpc.workflows.schema import Workflow, builtin_sweep_names, section_hash
 
 __all__ = [
     "Job",
@@ -315,13 +318,6 @@ def _is_section(parts: list[str]) -> bool:
     """Whether the dotted path names a table of the workflow schema (a pydantic model:
     ``online``, ``controller``, ``scenarios.payload`` ...) rather than a field whose value
     is itself a table (``collect.vary``), which a table value replaces."""
-    import types
-    import typing
-
-    from pydantic import BaseModel
-
-    from nmpc.workflows.schema import Workflow
-
     t: Any = Workflow
     for p in parts:
         if isinstance(t, type) and issubclass(t, BaseModel):
